@@ -45,33 +45,32 @@ def _backward(
     ``relax[i]`` is the relaxation of hidden layer ``i`` (< j). Returns
     ``(A_lo, b_lo, A_up, b_up)`` of shapes ``(batch, m, n_in)`` and ``(batch, m)``.
     """
+    # A lower bound of g is minus an upper bound of -g: stack [W; -W] and run one upper pass.
     W = net.weights[j]
-    A_up = np.broadcast_to(W, (batch, *W.shape))
-    A_lo = A_up
-    b_up = np.broadcast_to(net.biases[j], (batch, W.shape[0])).copy()
-    b_lo = b_up.copy()
+    m = W.shape[0]
+    lam = np.broadcast_to(np.concatenate([W, -W]), (batch, 2 * m, W.shape[1]))
+    bias = np.broadcast_to(np.concatenate([net.biases[j], -net.biases[j]]), (batch, 2 * m)).copy()
     for i in range(j - 1, -1, -1):
         su, tu, sl = relax[i]
-        su3, sl3 = su[:, None, :], sl[:, None, :]
-        pos_u, neg_u = np.maximum(A_up, 0.0), np.minimum(A_up, 0.0)
-        pos_l, neg_l = np.maximum(A_lo, 0.0), np.minimum(A_lo, 0.0)
-        # upper bound: positive coefficients take the upper line, negative the lower line
-        b_up += np.matmul(pos_u, tu[:, :, None])[:, :, 0]
-        b_lo += np.matmul(neg_l, tu[:, :, None])[:, :, 0]
-        lam_up = pos_u * su3 + neg_u * sl3
-        lam_lo = pos_l * sl3 + neg_l * su3
-        Wi, bi = net.weights[i], net.biases[i]
-        b_up += lam_up @ bi
-        b_lo += lam_lo @ bi
-        A_up = lam_up @ Wi
-        A_lo = lam_lo @ Wi
-    return np.array(A_lo), b_lo, np.array(A_up), b_up
+        pos = np.maximum(lam, 0.0)
+        # positive coefficients take the upper line, negative ones the lower line
+        bias += np.matmul(pos, tu[:, :, None])[:, :, 0]
+        lam = lam * sl[:, None, :] + pos * (su - sl)[:, None, :]
+        bias += lam @ net.biases[i]
+        lam = lam @ net.weights[i]
+    lam = np.asarray(lam)
+    return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
 
 
 def _concretize(A: FloatArray, b: FloatArray, c: FloatArray, r: FloatArray, upper: bool) -> FloatArray:
     mid = np.matmul(A, c[:, :, None])[:, :, 0] + b
     spread = np.matmul(np.abs(A), r[:, :, None])[:, :, 0]
     return mid + spread if upper else mid - spread
+
+
+# Batches are bounded in chunks: (chunk, 2m, n) temporaries that stay in cache are several
+# times faster than one pass over the whole batch (measured in benchmarks/).
+_CHUNK = 128
 
 
 def crown_preactivations(
@@ -84,6 +83,14 @@ def crown_preactivations(
     ``(A_lo, b_lo, A_up, b_up)``.
     """
     batch = lower.shape[0]
+    if batch > _CHUNK:
+        starts = range(0, batch, _CHUNK)
+        parts = [crown_preactivations(net, lower[i : i + _CHUNK], upper[i : i + _CHUNK]) for i in starts]
+        n_hidden = net.n_layers - 1
+        pre = [tuple(np.concatenate([p[0][h][s] for p in parts]) for s in range(2)) for h in range(n_hidden)]
+        relax = [tuple(np.concatenate([p[1][h][s] for p in parts]) for s in range(3)) for h in range(n_hidden)]
+        out = tuple(np.concatenate([p[2][s] for p in parts]) for s in range(4))
+        return pre, relax, out  # type: ignore[return-value]
     c = (lower + upper) / 2.0
     r = (upper - lower) / 2.0
     pre: list[tuple[FloatArray, FloatArray]] = []
