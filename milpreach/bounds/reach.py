@@ -188,12 +188,28 @@ def _reach_per_step(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
     return ReachResult("per-step", tuple(boxes), bounds, step_bounds=tuple(steps))
 
 
-def _pos(A: FloatArray) -> FloatArray:
-    return np.maximum(A, 0.0)
+def _stacked(step: LinearBounds) -> FloatArray:
+    """``[[A_up, b_up], [A_lo, b_lo]]`` of a one-step bound, shape ``(batch, 2 n_x, n_x + n_u + 1)``."""
+    up = np.concatenate([step.upper_A, step.upper_b[..., None]], axis=-1)
+    lo = np.concatenate([step.lower_A, step.lower_b[..., None]], axis=-1)
+    S = np.concatenate([up, lo], axis=-2)
+    return S if S.ndim == 3 else S[None]
 
 
-def _neg(A: FloatArray) -> FloatArray:
-    return np.minimum(A, 0.0)
+def _substitute(stacked: Sequence[FloatArray], nx: int) -> FloatArray:
+    """Theorem 1 on stacked one-step bounds; returns ``[[W_up, b_up], [-W_lo, -b_lo]]``.
+
+    A lower bound is carried as an upper bound of its negation, so one rule serves both:
+    positive coefficients on ``x_j`` take the upper one-step bound, negative ones the lower.
+    The running matrix has columns ``[x_j | u_j .. u_{k-1} | 1]``.
+    """
+    last = stacked[-1]
+    M = np.concatenate([last[:, :nx], -last[:, nx:]], axis=1)
+    for S in reversed(stacked[:-1]):
+        Mx = M[:, :, :nx]
+        new = np.concatenate([np.maximum(Mx, 0.0), np.minimum(Mx, 0.0)], axis=2) @ S
+        M = np.concatenate([new[:, :, :-1], M[:, :, nx:-1], M[:, :, -1:] + new[:, :, -1:]], axis=2)
+    return M
 
 
 def recursion_bounds(
@@ -202,48 +218,37 @@ def recursion_bounds(
     r"""Theorem 1: substitute one-step bounds backwards into linear bounds of ``x_k``.
 
     ``steps[j]`` bounds ``x_{j+1}`` in ``(x_j, u_j)``. Returns ``(W_lo, b_lo, W_up, b_up)``
-    bounding ``x_k`` (``k = len(steps)``) in ``(x_0, u_0, ..., u_{k-1})``:
+    bounding ``x_k`` (``k = len(steps)``) in ``(x_0, u_0, ..., u_{k-1})``, with a leading
+    batch axis:
 
     .. math::
         \underline W_{i+1} = (\underline W_i)_+ \underline S + (\underline W_i)_- \overline S,
         \quad
         \overline W_{i+1} = (\overline W_i)_+ \overline S + (\overline W_i)_- \underline S,
 
-    where :math:`S` is the one-step bound of the state being eliminated (identity on the
-    control columns), and likewise for the biases. Arrays carry a leading batch axis.
+    where :math:`S` is the one-step bound of the state being eliminated (the identity on
+    the control columns), and likewise for the biases.
     """
-    def as3(A: FloatArray) -> FloatArray:
-        return A if A.ndim == 3 else A[None]
+    return _split(_substitute([_stacked(s) for s in steps], nx), nx)
 
-    last = steps[-1]
-    W_lo, b_lo = as3(last.lower_A), np.atleast_2d(last.lower_b)
-    W_up, b_up = as3(last.upper_A), np.atleast_2d(last.upper_b)
-    # columns: [x_j (nx) | u_j .. u_{k-1}]
-    for j in range(len(steps) - 2, -1, -1):
-        S = steps[j]
-        SA_lo, SA_up = as3(S.lower_A), as3(S.upper_A)
-        Sb_lo, Sb_up = np.atleast_2d(S.lower_b), np.atleast_2d(S.upper_b)
-        Lx, Lrest = W_lo[:, :, :nx], W_lo[:, :, nx:]
-        Ux, Urest = W_up[:, :, :nx], W_up[:, :, nx:]
-        Lp, Ln, Up, Un = _pos(Lx), _neg(Lx), _pos(Ux), _neg(Ux)
-        new_lo = Lp @ SA_lo + Ln @ SA_up  # (batch, nx, nx + nu): columns [x_j | u_j]
-        new_up = Up @ SA_up + Un @ SA_lo
-        b_lo = b_lo + (Lp @ Sb_lo[:, :, None])[:, :, 0] + (Ln @ Sb_up[:, :, None])[:, :, 0]
-        b_up = b_up + (Up @ Sb_up[:, :, None])[:, :, 0] + (Un @ Sb_lo[:, :, None])[:, :, 0]
-        W_lo = np.concatenate([new_lo, Lrest], axis=2)
-        W_up = np.concatenate([new_up, Urest], axis=2)
-    return W_lo, b_lo, W_up, b_up
+
+def _split(M: FloatArray, nx: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    return -M[:, nx:, :-1], -M[:, nx:, -1], M[:, :nx, :-1], M[:, :nx, -1]
 
 
 def _reach_recursion(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
     boxes: list[Box] = []
     steps: list[LinearBounds] = []
+    stacked: list[FloatArray] = []
     bounds: list[LinearBounds] = []
     R = x0
+    nx = dyn.state_dim
     single = not x0.is_batch and not any(U.is_batch for U in controls)
     for k, U in enumerate(controls):
-        steps.append(step_bounds(dyn, R, U))
-        W_lo, b_lo, W_up, b_up = recursion_bounds(steps, dyn.state_dim)
+        S = step_bounds(dyn, R, U)
+        steps.append(S)
+        stacked.append(_stacked(S))
+        W_lo, b_lo, W_up, b_up = _split(_substitute(stacked, nx), nx)
         dom = Box.product(x0, *controls[: k + 1])
         if single:
             W_lo, b_lo, W_up, b_up = W_lo[0], b_lo[0], W_up[0], b_up[0]
