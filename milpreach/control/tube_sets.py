@@ -1,0 +1,361 @@
+"""Set computations of tube MPC: the LQR gain and the outer approximation of the mRPI set.
+
+The tube baseline (the paper's Problem 2) needs a stabilising gain ``K`` and a disturbance
+invariant set ``Z`` of the error dynamics ``e+ = (A + B K) e + w``; both are built here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, as_matrix, check_positive_float, check_positive_int, readonly
+from milpreach.errors import ShapeError, SolverError, ValidationError
+from milpreach.sets import Box, Zonotope
+
+__all__ = [
+    "MRPIApproximation",
+    "disturbance_sum",
+    "dlqr",
+    "mrpi_alpha",
+    "mrpi_approximation",
+    "mrpi_outer",
+]
+
+
+# ====================================================================== LQR
+def _check_symmetric(name: str, M: FloatArray, *, definite: bool) -> None:
+    scale = max(1.0, float(np.abs(M).max()))
+    asym = float(np.abs(M - M.T).max())
+    if asym > 1e-10 * scale:
+        raise ValidationError(f"`{name}` must be symmetric; max |{name} - {name}^T| is {asym:.3g}.")
+    low = float(np.linalg.eigvalsh((M + M.T) / 2.0).min())
+    if definite and low <= 0:
+        raise ValidationError(f"`{name}` must be positive definite; its smallest eigenvalue is {low:.3g}.")
+    if not definite and low < -1e-10 * scale:
+        raise ValidationError(f"`{name}` must be positive semidefinite; its smallest eigenvalue is {low:.3g}.")
+
+
+def _square(name: str, value: ArrayLike) -> FloatArray:
+    M = as_matrix(name, value)
+    if M.shape[0] != M.shape[1] or M.shape[0] == 0:
+        raise ShapeError(f"`{name}` must be a non-empty square matrix; got shape {M.shape}.")
+    return M
+
+
+def _spectral_radius(A: FloatArray) -> float:
+    return float(np.abs(np.linalg.eigvals(A)).max())
+
+
+def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    r"""Infinite-horizon discrete-time LQR gain, with the sign convention ``u = K x``.
+
+    Minimises :math:`\sum_k x_k^\top Q x_k + u_k^\top R u_k` subject to
+    :math:`x_{k+1} = A x_k + B u_k`. With ``P`` the stabilising solution of the discrete
+    algebraic Riccati equation
+    :math:`P = Q + A^\top P A - A^\top P B (R + B^\top P B)^{-1} B^\top P A`,
+
+    .. math:: K = -(R + B^\top P B)^{-1} B^\top P A,
+
+    so that ``A + B K`` is Schur stable. (MATLAB's ``dlqr`` returns ``-K`` for ``u = -K x``.)
+
+    Parameters
+    ----------
+    A : array_like, shape ``(n, n)``
+    B : array_like, shape ``(n, m)``
+    Q : array_like, shape ``(n, n)``
+        Symmetric positive semidefinite.
+    R : array_like, shape ``(m, m)``
+        Symmetric positive definite.
+
+    Returns
+    -------
+    K : ndarray, shape ``(m, n)``
+    P : ndarray, shape ``(n, n)``
+
+    Raises
+    ------
+    ValidationError
+        When no stabilising solution exists (``(A, B)`` not stabilisable, or ``(Q, A)``
+        with an unobservable mode on the unit circle).
+    """
+    from scipy.linalg import solve_discrete_are
+
+    Am = _square("A", A)
+    n = Am.shape[0]
+    Bm = as_matrix("B", B)
+    if Bm.shape[0] != n or Bm.shape[1] == 0:
+        raise ShapeError(f"`B` has shape {Bm.shape}; expected ({n}, m) with m >= 1 to match `A` of shape {Am.shape}.")
+    m = Bm.shape[1]
+    Qm = as_matrix("Q", Q)
+    if Qm.shape != (n, n):
+        raise ShapeError(f"`Q` has shape {Qm.shape}; expected ({n}, {n}) to match `A`.")
+    Rm = as_matrix("R", R)
+    if Rm.shape != (m, m):
+        raise ShapeError(f"`R` has shape {Rm.shape}; expected ({m}, {m}) to match the {m} columns of `B`.")
+    _check_symmetric("Q", Qm, definite=False)
+    _check_symmetric("R", Rm, definite=True)
+    try:
+        P = solve_discrete_are(Am, Bm, Qm, Rm)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ValidationError(
+            f"dlqr: the Riccati equation has no stabilising solution ({exc}); check that (A, B) is "
+            "stabilisable and that no mode of A on the unit circle is unobservable through Q."
+        ) from None
+    P = (P + P.T) / 2.0
+    K = -np.linalg.solve(Rm + Bm.T @ P @ Bm, Bm.T @ P @ Am)
+    rho = _spectral_radius(Am + Bm @ K)
+    if not rho < 1.0:
+        raise ValidationError(
+            f"dlqr: the computed gain does not stabilise (A, B): spectral radius of A + B K is {rho:.6g}; "
+            "check that (A, B) is stabilisable."
+        )
+    return readonly(K), readonly(P)
+
+
+# ====================================================================== mRPI
+@dataclass(frozen=True, eq=False)
+class MRPIApproximation:
+    r"""An invariant outer :math:`\varepsilon`-approximation of the minimal RPI set.
+
+    Attributes
+    ----------
+    zonotope : Zonotope
+        :math:`Z = c_\infty \oplus (1 - \alpha)^{-1} F_s`, robust positively invariant for
+        ``x+ = Acl x + w``, ``w in W``, with :math:`F_\infty \subseteq Z \subseteq F_\infty
+        \oplus B_\infty(\varepsilon)`.
+    s : int
+        Number of terms of :math:`F_s = \bigoplus_{i<s} A_{cl}^i W_0`.
+    alpha : float
+        The :math:`\alpha` of :math:`A_{cl}^s W_0 \subseteq \alpha W_0`.
+    epsilon : float
+        The requested accuracy (absolute, in the infinity norm).
+    inflation : float
+        0 when ``W`` is full-dimensional. Otherwise ``W`` was widened by this much in the
+        directions it does not span (see :func:`mrpi_approximation`).
+    spectral_radius : float
+        Spectral radius of ``Acl``.
+    """
+
+    zonotope: Zonotope
+    s: int
+    alpha: float
+    epsilon: float
+    inflation: float
+    spectral_radius: float
+
+
+def _closed_loop(Acl: ArrayLike) -> tuple[FloatArray, float]:
+    A = _square("Acl", Acl)
+    rho = _spectral_radius(A)
+    if not rho < 1.0:
+        raise ValidationError(
+            f"`Acl` must be Schur stable (spectral radius < 1); got spectral radius {rho:.6g}. "
+            "A minimal robust positively invariant set exists only for a stable closed loop; "
+            "use a stabilising gain, e.g. K from dlqr, and pass A + B K."
+        )
+    return A, rho
+
+
+def _disturbance(W: Zonotope | Box, n: int) -> Zonotope:
+    if isinstance(W, Box):
+        if W.is_batch:
+            raise ShapeError(f"`W` must be a single Box; got a batch of {W.batch_size} boxes.")
+        W = Zonotope.from_box(W)
+    if not isinstance(W, Zonotope):
+        raise TypeError(f"`W` must be a Zonotope or a Box; got {type(W).__name__}.")
+    if W.dim != n:
+        raise ShapeError(f"`W` has dimension {W.dim}; expected {n} to match `Acl` of shape ({n}, {n}).")
+    return W
+
+
+def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Facet normals ``f_i`` and offsets ``g_i > 0`` of the full-dimensional zonotope ``G [-1, 1]^m``."""
+    P = Zonotope._trusted(np.zeros(G.shape[0]), G).to_hpolytope()
+    return P.H, P.h
+
+
+def _alpha(power: FloatArray, G: FloatArray, normals: FloatArray, offsets: FloatArray) -> float:
+    r"""Smallest :math:`\alpha` with :math:`A^s W_0 \subseteq \alpha W_0` (eq. (11) of Raković et al.).
+
+    For the centred zonotope :math:`W_0 = G [-1,1]^m`, :math:`h_{W_0}((A^s)^\top f_i) =
+    \lVert f_i^\top A^s G \rVert_1`; comparing with the facet offsets is exact.
+    """
+    return float((np.abs(normals @ power @ G).sum(axis=1) / offsets).max())
+
+
+def _algorithm1(
+    A: FloatArray, G: FloatArray, epsilon: float, max_terms: int
+) -> tuple[int, float, list[FloatArray], float]:
+    """Algorithm 1 of Raković et al. (2005) for the centred, full-dimensional ``W_0 = G [-1, 1]^m``.
+
+    Returns ``s``, ``alpha``, the blocks ``A^i G`` for ``i < s`` and ``M(s)``.
+    """
+    n = A.shape[0]
+    normals, offsets = _facets(G)
+    power = np.eye(n)  # A^(s-1) at the top of the loop
+    support_e = np.zeros(n)  # h_{F_s}(e_j) = h_{F_s}(-e_j): W_0 is symmetric
+    blocks: list[FloatArray] = []
+    alpha = np.inf
+    for s in range(1, max_terms + 1):
+        block = power @ G
+        blocks.append(block)
+        support_e += np.abs(block).sum(axis=1)
+        power = A @ power
+        alpha = _alpha(power, G, normals, offsets)
+        M = float(support_e.max())
+        # eq. (14): alpha / (1 - alpha) * M(s) <= epsilon, written without the division
+        if alpha <= epsilon / (epsilon + M):
+            return s, alpha, blocks, M
+    raise SolverError(
+        f"mRPI approximation: the accuracy `epsilon` = {epsilon:g} was not reached within "
+        f"`max_terms` = {max_terms} terms (alpha = {alpha:.3g} at s = {max_terms}); "
+        "raise `max_terms` or `epsilon`."
+    )
+
+
+def _complement(G: FloatArray) -> FloatArray:
+    """An orthonormal basis of the orthogonal complement of the column space of ``G``, shape ``(n, n - r)``."""
+    n = G.shape[0]
+    if G.shape[1] == 0:
+        return np.eye(n)
+    U, sv, _ = np.linalg.svd(G, full_matrices=True)
+    rank = int((sv > 1e-10 * sv.max()).sum())
+    return U[:, rank:]
+
+
+def mrpi_approximation(
+    Acl: ArrayLike, W: Zonotope | Box, epsilon: float = 1e-3, max_terms: int = 1000
+) -> MRPIApproximation:
+    r"""Invariant outer :math:`\varepsilon`-approximation of the minimal RPI set of ``x+ = Acl x + w``.
+
+    Algorithm 1 of Raković, Kerrigan, Kouramas and Mayne, "Invariant approximations of the
+    minimal robust positively invariant set", IEEE TAC 50(3), 2005. The minimal RPI set
+    is :math:`F_\infty = \bigoplus_{i \ge 0} A_{cl}^i W`. Writing ``W = c + W_0`` with
+    ``W_0`` centred (so :math:`F_\infty = (I - A_{cl})^{-1} c \oplus F_\infty(W_0)`):
+
+    1. for ``s = 1, 2, ...``: :math:`\alpha(s) = \max_i h_{W_0}((A_{cl}^s)^\top f_i) / g_i`
+       over the facets :math:`f_i^\top w \le g_i` of ``W_0`` (eq. (11); exact for a
+       zonotope) and :math:`M(s) = \max_j h_{F_s}(\pm e_j)` (eq. (13));
+    2. stop at the first ``s`` with :math:`\alpha \le \varepsilon / (\varepsilon + M(s))`,
+       i.e. :math:`\alpha (1 - \alpha)^{-1} M(s) \le \varepsilon` (eq. (14));
+    3. return :math:`Z = (I - A_{cl})^{-1} c \oplus (1 - \alpha)^{-1} F_s`.
+
+    Then ``Z`` is robust positively invariant (Theorem 2) and
+    :math:`F_\infty \subseteq Z \subseteq F_\infty \oplus B_\infty(\varepsilon)` (Theorem 3).
+
+    The paper needs ``0`` in the interior of ``W_0``. A disturbance entering through an
+    input matrix (the tube's ``B W_u`` with fewer inputs than states) spans a subspace
+    only. Then ``W_0`` is widened by ``δ`` times an orthonormal basis ``N`` of the
+    missing directions, with :math:`\delta = \varepsilon / (2 \nu \bar M)`, where
+    ``ν`` bounds ``N [-1, 1]`` in the infinity norm and :math:`\bar M` bounds
+    :math:`h_{F_\infty(B_\infty)}(\pm e_j)` (the algorithm run on the unit box); the
+    algorithm runs on the widened set with :math:`\varepsilon / 2`. The widened set
+    contains ``W``, so ``Z`` is still invariant for ``W``, and the two halves keep
+    :math:`Z \subseteq F_\infty \oplus B_\infty(\varepsilon)`.
+
+    Parameters
+    ----------
+    Acl : array_like, shape ``(n, n)``
+        Schur-stable closed-loop matrix, e.g. ``A + B K``.
+    W : Zonotope or Box
+        The disturbance set, dimension ``n``.
+    epsilon : float
+        Accuracy :math:`\varepsilon > 0`, absolute, in the infinity norm. Scale it with
+        ``W``: a tiny ``W`` with ``epsilon = 1e-3`` gives a loose set.
+    max_terms : int
+        Upper limit on ``s``.
+
+    Returns
+    -------
+    MRPIApproximation
+        The zonotope (``s`` times as many generators as the disturbance set) with
+        ``s``, ``alpha`` and the widening used.
+
+    Raises
+    ------
+    ValidationError
+        When ``Acl`` is not Schur stable.
+    SolverError
+        When the accuracy is not reached within ``max_terms`` terms.
+    """
+    A, rho = _closed_loop(Acl)
+    n = A.shape[0]
+    Wz = _disturbance(W, n)
+    eps = check_positive_float("epsilon", epsilon)
+    terms = check_positive_int("max_terms", max_terms)
+    center = np.asarray(np.linalg.solve(np.eye(n) - A, Wz.center), dtype=np.float64)
+    G = Wz.generators[:, np.abs(Wz.generators).sum(axis=0) > 0]
+    if G.shape[1] == 0:  # W is a point: so is every F_s, exactly
+        return MRPIApproximation(Zonotope._trusted(center, np.zeros((n, 0))), 0, 0.0, eps, 0.0, rho)
+    N = _complement(G)
+    inflation = 0.0
+    target = eps
+    if N.shape[1]:
+        # F_inf(unit box) bounded by the algorithm itself: h_{F_inf} <= M(s) / (1 - alpha)
+        _, a_box, _, m_box = _algorithm1(A, np.eye(n), 1.0, terms)
+        m_bar = m_box / (1.0 - a_box)
+        nu = float(np.abs(N).sum(axis=1).max())
+        inflation = eps / (2.0 * nu * m_bar)
+        G = np.concatenate([G, inflation * N], axis=1)
+        target = eps / 2.0
+    s, alpha, blocks, _ = _algorithm1(A, G, target, terms)
+    gens = np.concatenate(blocks, axis=1) / (1.0 - alpha)
+    return MRPIApproximation(Zonotope._trusted(center, gens), s, alpha, eps, inflation, rho)
+
+
+def mrpi_outer(
+    Acl: ArrayLike, W: Zonotope | Box, epsilon: float = 1e-3, max_terms: int = 1000
+) -> Zonotope:
+    r"""The zonotope of :func:`mrpi_approximation`: RPI, within :math:`\varepsilon` of the minimal RPI set.
+
+    See :func:`mrpi_approximation` for the algorithm, the parameters and the errors.
+    """
+    return mrpi_approximation(Acl, W, epsilon=epsilon, max_terms=max_terms).zonotope
+
+
+def mrpi_alpha(Acl: ArrayLike, W: Zonotope | Box, s: int) -> float:
+    r"""The smallest :math:`\alpha` with :math:`A_{cl}^s W_0 \subseteq \alpha W_0` (eq. (11) of Raković et al.).
+
+    ``W_0`` is ``W`` moved to the origin; it must be full-dimensional.
+
+    Raises
+    ------
+    ValidationError
+        When ``W`` does not span ``R^n`` (no such finite ``alpha`` exists in general).
+    """
+    A = _square("Acl", Acl)
+    Wz = _disturbance(W, A.shape[0])
+    k = check_positive_int("s", s)
+    G = Wz.generators
+    if G.shape[1] < A.shape[0] or np.linalg.matrix_rank(G) < A.shape[0]:
+        raise ValidationError("mrpi_alpha needs a full-dimensional `W`; its generators do not span R^n.")
+    normals, offsets = _facets(G)
+    return _alpha(np.linalg.matrix_power(A, k), G, normals, offsets)
+
+
+def disturbance_sum(Acl: ArrayLike, W: Zonotope | Box, s: int) -> Zonotope:
+    r"""The ``s``-step reachable set from 0, :math:`F_s = \bigoplus_{i=0}^{s-1} A_{cl}^i W`.
+
+    An inner approximation of the minimal RPI set (:math:`F_s \subseteq F_\infty` when
+    ``0`` is in ``W``), and exactly the set of states ``x_s`` reachable from ``x_0 = 0``.
+
+    Parameters
+    ----------
+    Acl : array_like, shape ``(n, n)``
+    W : Zonotope or Box
+    s : int
+        Number of terms, >= 1.
+    """
+    A = _square("Acl", Acl)
+    Wz = _disturbance(W, A.shape[0])
+    k = check_positive_int("s", s)
+    centers, blocks = [], []
+    power = np.eye(A.shape[0])
+    for _ in range(k):
+        centers.append(power @ Wz.center)
+        blocks.append(power @ Wz.generators)
+        power = A @ power
+    return Zonotope._trusted(np.asarray(np.sum(centers, axis=0), dtype=np.float64), np.concatenate(blocks, axis=1))
