@@ -1,0 +1,243 @@
+"""The documentation stays true to the code.
+
+- ``mkdocs build --strict`` passes (any warning fails it), with and without the benchmark
+  results file;
+- every name in ``milpreach.__all__`` has an entry in the API reference;
+- every ``python`` code block of the Markdown pages runs (page by page, in order, in a
+  temporary directory);
+- every tutorial script runs end to end and writes the figures its page shows.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+TUTORIALS = DOCS / "tutorials"
+
+# Tutorials that take more than a few seconds (measured on 2 cores); they run under `-m slow`.
+SLOW_TUTORIALS: set[str] = set()
+
+_FENCE = re.compile(r"^```python[^\n]*\n(.*?)^```", re.S | re.M)
+_DIRECTIVE = re.compile(r"^:::\s+([\w.]+)", re.M)
+_FIGURE = re.compile(r"!\[[^\]]*\]\(figures/([^)\s]+)\)")
+
+
+def _load(path: Path, name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["MPLBACKEND"] = "Agg"
+    env["NO_MKDOCS_2_WARNING"] = "1"
+    return env
+
+
+def _mkdocs_build(config: Path, site: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(config), "-d", str(site)],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        cwd=config.parent,
+        timeout=300,
+    )
+
+
+# ---------------------------------------------------------------------- the strict build
+def test_mkdocs_build_is_strict_clean(tmp_path: Path) -> None:
+    result = _mkdocs_build(ROOT / "mkdocs.yml", tmp_path / "site")
+    assert result.returncode == 0, result.stderr + result.stdout
+    assert (tmp_path / "site" / "index.html").is_file()
+
+
+def _copy_docs(dest: Path) -> Path:
+    """The docs and their config in ``dest``, without ``benchmarks/`` (the package is imported installed)."""
+    shutil.copytree(DOCS, dest / "docs")
+    shutil.copy(ROOT / "mkdocs.yml", dest / "mkdocs.yml")
+    return dest / "mkdocs.yml"
+
+
+def test_build_passes_without_benchmark_results(tmp_path: Path) -> None:
+    config = _copy_docs(tmp_path)
+    result = _mkdocs_build(config, tmp_path / "site")
+    assert result.returncode == 0, result.stderr + result.stdout
+    page = (tmp_path / "site" / "benchmarks" / "index.html").read_text(encoding="utf-8")
+    assert "python -m benchmarks" in page
+
+
+def test_build_includes_benchmark_results(tmp_path: Path) -> None:
+    config = _copy_docs(tmp_path)
+    (tmp_path / "benchmarks").mkdir()
+    (tmp_path / "benchmarks" / "results.md").write_text(
+        "# Benchmark results\n\n## CROWN speed\n\n| method | boxes/s |\n| --- | --- |\n| crown | 75000 |\n",
+        encoding="utf-8",
+    )
+    result = _mkdocs_build(config, tmp_path / "site")
+    assert result.returncode == 0, result.stderr + result.stdout
+    page = (tmp_path / "site" / "benchmarks" / "index.html").read_text(encoding="utf-8")
+    assert "<td>75000</td>" in page
+    assert re.search(r"<h2[^>]*>CROWN speed", page), "the results' headings nest under the page title"
+
+
+# ---------------------------------------------------------------------- hooks
+def test_benchmark_results_note_when_missing(tmp_path: Path) -> None:
+    hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
+    assert hooks.benchmark_results(tmp_path / "nope.md") == hooks.MISSING_RESULTS
+
+
+def test_benchmark_results_drops_its_title(tmp_path: Path) -> None:
+    hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
+    path = tmp_path / "results.md"
+    path.write_text("# Results\n\n## Speed\n\n```text\n# not a heading\n```\n", encoding="utf-8")
+    assert hooks.benchmark_results(path) == "## Speed\n\n```text\n# not a heading\n```\n"
+
+
+def test_benchmark_results_nests_further_top_level_headings(tmp_path: Path) -> None:
+    hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
+    path = tmp_path / "results.md"
+    path.write_text("# Results\n\n# Speed\n\n## CROWN\n\n```text\n# not a heading\n```\n", encoding="utf-8")
+    assert hooks.benchmark_results(path) == "## Speed\n\n### CROWN\n\n```text\n# not a heading\n```\n"
+
+
+def test_public_api_table_lists_every_name() -> None:
+    import milpreach
+
+    hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
+    table = hooks.public_api_table()
+    for name in milpreach.__all__:
+        assert f"`milpreach.{name}`" in table, name
+
+
+def test_rst_roles_become_markdown() -> None:
+    import griffe
+
+    ext = _load(DOCS / "_griffe_rst.py", "_docs_griffe_rst")
+    pkg = griffe.load("milpreach", extensions=griffe.load_extensions(ext.RstToMarkdown))
+    doc = pkg["bounds.crown.relu_relaxation"].docstring.value
+    assert ":math:" not in doc and "$l < 0 < u$" in doc
+    # A cross-reference to a public object becomes an autorefs link, a private one inline code.
+    obj = pkg["bounds.crown.crown"]
+    converted = ext.RstToMarkdown()._convert(pkg, obj, "see :class:`~milpreach.sets.Box`, :func:`crown` and :mod:`_x`")
+    assert converted == "see [`Box`][milpreach.sets.Box], [`crown`][milpreach.bounds.crown.crown] and `_x`"
+    block = ext.RstToMarkdown()._convert(pkg, obj, "Bounds:\n\n.. math::\n    a \\le b\n\nthen text.")
+    assert block == "Bounds:\n\n$$\na \\le b\n$$\n\nthen text."
+
+
+# ---------------------------------------------------------------------- the API reference
+def _documented_paths() -> set[str]:
+    paths: set[str] = set()
+    for page in (DOCS / "reference").glob("*.md"):
+        paths.update(_DIRECTIVE.findall(page.read_text(encoding="utf-8")))
+    return paths
+
+
+def _reference_text() -> str:
+    return "\n".join(p.read_text(encoding="utf-8") for p in (DOCS / "reference").glob("*.md"))
+
+
+def test_every_public_name_is_in_the_reference() -> None:
+    """Each ``milpreach.__all__`` name has a ``::: path`` block (its own or its module's) in docs/reference."""
+    import milpreach
+
+    documented = _documented_paths()
+    text = _reference_text()
+    missing = []
+    for name in milpreach.__all__:
+        obj = getattr(milpreach, name)
+        if inspect.ismodule(obj):
+            ok = obj.__name__ in documented
+        elif inspect.isclass(obj) or inspect.isfunction(obj):
+            module = importlib.import_module(obj.__module__)
+            in_module = obj.__module__ in documented and name in getattr(module, "__all__", [name])
+            ok = f"{obj.__module__}.{obj.__qualname__}" in documented or in_module
+        else:  # a plain value such as __version__: named in the text
+            ok = name in text
+        if not ok:
+            missing.append(name)
+    assert not missing, (
+        f"milpreach.__all__ names without an API reference entry: {missing}. Add a `::: module.path` block "
+        "for them to the page of their subpackage in docs/reference/."
+    )
+
+
+def test_reference_directives_name_real_objects() -> None:
+    for path in sorted(_documented_paths()):
+        obj = importlib.import_module(path.split(".")[0])
+        for part in path.split(".")[1:]:
+            try:
+                obj = getattr(obj, part)
+            except AttributeError:
+                obj = importlib.import_module(f"{obj.__name__}.{part}")
+        assert obj is not None, path
+
+
+# ---------------------------------------------------------------------- code in the pages
+_PAGES = sorted(
+    [p for p in DOCS.rglob("*.md") if _FENCE.search(p.read_text(encoding="utf-8"))]
+    + [p for p in (ROOT / "README.md", ROOT / "CONTRIBUTING.md") if p.is_file()]
+)
+
+
+@pytest.mark.parametrize("page", _PAGES, ids=[str(p.relative_to(ROOT)) for p in _PAGES])
+def test_page_code_blocks_run(page: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ``python`` blocks of one page run in order in one namespace, as a reader would paste them."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    namespace: dict[str, object] = {"__name__": "__docs__"}
+    for i, block in enumerate(_FENCE.findall(page.read_text(encoding="utf-8"))):
+        code = compile(block, f"{page.relative_to(ROOT)}[block {i}]", "exec")
+        exec(code, namespace)
+
+
+# ---------------------------------------------------------------------- tutorials
+_SCRIPTS = sorted(TUTORIALS.glob("[0-9][0-9]_*.py"))
+
+
+def _tutorial_params() -> list[object]:
+    return [
+        pytest.param(s, id=s.stem, marks=[pytest.mark.slow] if s.stem in SLOW_TUTORIALS else [])
+        for s in _SCRIPTS
+    ]
+
+
+def _figures(script: Path) -> list[str]:
+    return _FIGURE.findall(script.with_suffix(".md").read_text(encoding="utf-8"))
+
+
+@pytest.mark.parametrize("script", _tutorial_params())
+def test_tutorial_runs_and_writes_its_figures(script: Path, tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, env=_env(), timeout=600
+    )
+    assert result.returncode == 0, result.stderr[-4000:]
+    figures = _figures(script)
+    assert figures, f"{script.with_suffix('.md').name} shows no figure"
+    for name in figures:
+        assert (tmp_path / name).is_file(), f"{script.name} did not write {name}"
+        assert (TUTORIALS / "figures" / name).is_file(), f"docs/tutorials/figures/{name} is not committed"
+
+
+def test_every_tutorial_has_a_page_that_includes_it() -> None:
+    for script in _SCRIPTS:
+        page = script.with_suffix(".md")
+        assert page.is_file(), f"{script.name} has no page {page.name}"
+        assert f'--8<-- "tutorials/{script.name}"' in page.read_text(encoding="utf-8"), (
+            f"{page.name} does not include {script.name} with pymdownx.snippets"
+        )
