@@ -1,0 +1,515 @@
+"""The paper's benchmark systems: sets, costs, tasks, ground-truth dynamics and trained NNDMs.
+
+:data:`SYSTEMS` holds the untrained descriptions (:class:`SystemSpec`); :func:`pendulum`
+and :func:`dubins_car` load the pretrained NNDMs shipped in ``milpreach/systems/models``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from os import PathLike
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, as_float_array, as_matrix, check_finite, check_positive_int, readonly
+from milpreach.errors import ShapeError, ValidationError
+from milpreach.network import ReLUNetwork
+from milpreach.nndm import NNDM
+from milpreach.sets import Box
+from milpreach.systems.dynamics import ODE, dubins_ode, pendulum_ode, rk4_step
+from milpreach.systems.references import DubinsPlanner, PendulumReference, Planner, ReferenceTask
+
+__all__ = [
+    "SYSTEMS",
+    "System",
+    "SystemSpec",
+    "decode_metadata",
+    "dubins_car",
+    "dubins_near_constraint_tasks",
+    "dubins_tasks",
+    "encode_metadata",
+    "get_spec",
+    "pendulum",
+    "pendulum_initial_states",
+]
+
+#: Sampling time of every benchmark NNDM (s), as in the paper.
+DT = 0.1
+
+#: How far the training domain reaches past ``X × U``, as a fraction of each half-width.
+#: Closed-loop runs apply ``u + w`` with ``w`` up to ``eps`` (1.0 in the paper) and the
+#: ``naive`` formulation lets states cross the boundary of ``X``; a model fitted exactly
+#: on ``X × U`` would be extrapolating right where those runs are judged.
+TRAIN_MARGIN = 0.1
+
+
+# ---------------------------------------------------------------------- metadata
+def encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
+    """JSON-encode every value, the form :meth:`ReLUNetwork.save` stores as strings."""
+    return {key: json.dumps(value, sort_keys=True) for key, value in metadata.items()}
+
+
+def decode_metadata(raw: Mapping[str, str]) -> dict[str, Any]:
+    """Inverse of :func:`encode_metadata`; a value that is not JSON stays a string."""
+    out: dict[str, Any] = {}
+    for key, value in raw.items():
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _readonly_matrix(name: str, value: ArrayLike, n: int) -> FloatArray:
+    M = as_matrix(name, value, (n, n))
+    return readonly(M)
+
+
+# ---------------------------------------------------------------------- spec
+@dataclass(frozen=True, eq=False)
+class SystemSpec:
+    """A benchmark system without its trained network: what training and loading need.
+
+    Parameters
+    ----------
+    name : str
+        Registry key (``"pendulum"``, ``"dubins"``).
+    state_dim, control_dim : int
+        ``n_x`` and ``n_u``.
+    X, U : Box
+        State and control constraints, dimensions ``n_x`` and ``n_u``.
+    Q, R : array_like, shapes ``(n_x, n_x)`` and ``(n_u, n_u)``
+        Stage cost matrices; ``Qf`` (terminal, ``(n_x, n_x)``) defaults to ``Q``.
+    ode : callable
+        The true continuous-time right-hand side, batched (see :data:`~milpreach.systems.dynamics.ODE`).
+    train_domain : Box or None
+        Box over ``[x; u]`` the NNDM is fitted on; default ``X × U`` widened by
+        :data:`TRAIN_MARGIN` of each half-width.
+    dt : float
+        Sampling time of the NNDM (s).
+    model_file : str
+        File name of the shipped weights in ``milpreach/systems/models``.
+    default_task : ReferenceTask or None
+        The paper's task when it needs no further data (the pendulum); None when a task
+        needs a target (the car, see :meth:`System.with_target`).
+    task_factory : callable or None
+        ``target -> ReferenceTask``; None when the system has no target-based task.
+    state_names, control_names : tuple of str
+        Labels for tables and plots.
+    """
+
+    name: str
+    state_dim: int
+    control_dim: int
+    X: Box
+    U: Box
+    Q: FloatArray
+    R: FloatArray
+    ode: ODE
+    Qf: FloatArray | None = None
+    train_domain: Box | None = None
+    dt: float = DT
+    model_file: str = ""
+    default_task: ReferenceTask | None = None
+    task_factory: Callable[[FloatArray], ReferenceTask] | None = None
+    state_names: tuple[str, ...] = ()
+    control_names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        nx, nu = self.state_dim, self.control_dim
+        if self.X.dim != nx or self.X.is_batch:
+            raise ShapeError(f"`X` must be one box of dimension {nx} (= `state_dim`); got {self.X!r}.")
+        if self.U.dim != nu or self.U.is_batch:
+            raise ShapeError(f"`U` must be one box of dimension {nu} (= `control_dim`); got {self.U!r}.")
+        object.__setattr__(self, "Q", _readonly_matrix("Q", self.Q, nx))
+        object.__setattr__(self, "R", _readonly_matrix("R", self.R, nu))
+        Qf = self.Q if self.Qf is None else _readonly_matrix("Qf", self.Qf, nx)
+        object.__setattr__(self, "Qf", Qf)
+        if self.train_domain is None:
+            xu = Box.product(self.X, self.U)
+            object.__setattr__(self, "train_domain", Box.linf(xu.center, (1.0 + TRAIN_MARGIN) * xu.radius))
+        elif self.train_domain.dim != nx + nu or self.train_domain.is_batch:
+            raise ShapeError(
+                f"`train_domain` must be one box of dimension {nx + nu} (= state_dim + control_dim); "
+                f"got {self.train_domain!r}."
+            )
+
+    @property
+    def domain(self) -> Box:
+        """The training domain over ``[x; u]`` (never None after construction)."""
+        assert self.train_domain is not None
+        return self.train_domain
+
+    def model_path(self) -> Path:
+        """Path of the shipped weights of this system."""
+        if not self.model_file:
+            raise ValidationError(f"system {self.name!r} ships no pretrained model; pass `model=` a file.")
+        ref = resources.files("milpreach.systems").joinpath("models", self.model_file)
+        return Path(str(ref))
+
+    def build(self, net: ReLUNetwork, metadata: Mapping[str, Any] | None = None) -> System:
+        """The :class:`System` with ``net`` as its NNDM's ``f``.
+
+        Raises
+        ------
+        ShapeError
+            When ``net`` does not map ``[x; u]`` (``n_x + n_u`` inputs) to ``n_x`` outputs.
+        """
+        if not isinstance(net, ReLUNetwork):
+            raise TypeError(f"`net` must be a ReLUNetwork; got {type(net).__name__}.")
+        nx, nu = self.state_dim, self.control_dim
+        if net.n_in != nx + nu or net.n_out != nx:
+            raise ShapeError(
+                f"`net` maps {net.n_in} inputs to {net.n_out} outputs; the {self.name} NNDM needs "
+                f"{nx + nu} inputs ([x; u]) and {nx} outputs (dx/dt)."
+            )
+        meta = dict(metadata or {})
+        return System(
+            spec=self,
+            dyn=NNDM(net, nx, self.dt),
+            metadata=MappingProxyType(meta),
+            task=self.default_task,
+        )
+
+    def load(self, model: str | PathLike[str] | None = None) -> System:
+        """Load trained weights (default: the shipped ones) into a :class:`System`.
+
+        Parameters
+        ----------
+        model : path, optional
+            A ``.npz`` written by :meth:`ReLUNetwork.save`, e.g. by
+            :func:`milpreach.systems.train_and_save`.
+
+        Raises
+        ------
+        ValidationError
+            When the file's metadata names another system or another ``dt``.
+        """
+        path = self.model_path() if model is None else Path(model)
+        net = ReLUNetwork.load(path)
+        meta = decode_metadata(ReLUNetwork.load_metadata(path))
+        if "system" in meta and meta["system"] != self.name:
+            raise ValidationError(
+                f"model file {str(path)!r} was trained for system {meta['system']!r}; expected {self.name!r}."
+            )
+        if "dt" in meta and not np.isclose(float(meta["dt"]), self.dt):
+            raise ValidationError(
+                f"model file {str(path)!r} was trained with dt = {meta['dt']}; expected dt = {self.dt}."
+            )
+        try:
+            return self.build(net, meta)
+        except ShapeError as exc:
+            raise ShapeError(f"model file {str(path)!r}: {exc}") from None
+
+
+# ---------------------------------------------------------------------- system
+@dataclass(frozen=True, eq=False)
+class System:
+    """A benchmark system with its trained NNDM, sets, costs and tracking task.
+
+    Build one with :func:`pendulum`, :func:`dubins_car` or :meth:`SystemSpec.load`.
+
+    Attributes
+    ----------
+    spec : SystemSpec
+        The untrained description (sets, costs, true dynamics).
+    dyn : NNDM
+        The trained model ``x+ = x + dt f(x, u + w)``, ``dt = 0.1``.
+    metadata : mapping
+        What the weights file records: ``seed``, ``recipe`` (a dict), ``heldout_rel_mse``,
+        ``torch_version``, ``date``, ... (empty for a network built in memory).
+    task : ReferenceTask or None
+        The tracking task :meth:`reference` answers from; None for the car until a target
+        is given (:meth:`with_target`).
+    """
+
+    spec: SystemSpec
+    dyn: NNDM
+    metadata: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    task: ReferenceTask | None = None
+
+    def __repr__(self) -> str:
+        return f"System(name={self.name!r}, dyn={self.dyn!r}, task={self.task!r})"
+
+    # ------------------------------------------------------------------ spec facts
+    @property
+    def name(self) -> str:
+        """Registry name of the system."""
+        return self.spec.name
+
+    @property
+    def X(self) -> Box:
+        """State constraint set."""
+        return self.spec.X
+
+    @property
+    def U(self) -> Box:
+        """Control constraint set."""
+        return self.spec.U
+
+    @property
+    def Q(self) -> FloatArray:
+        """Stage state cost, shape ``(n_x, n_x)``, read-only."""
+        return self.spec.Q
+
+    @property
+    def R(self) -> FloatArray:
+        """Stage control cost, shape ``(n_u, n_u)``, read-only."""
+        return self.spec.R
+
+    @property
+    def Qf(self) -> FloatArray:
+        """Terminal state cost, shape ``(n_x, n_x)``, read-only (``Q`` by default)."""
+        assert self.spec.Qf is not None
+        return self.spec.Qf
+
+    @property
+    def train_domain(self) -> Box:
+        """Box over ``[x; u]`` the NNDM was fitted on."""
+        return self.spec.domain
+
+    @property
+    def state_dim(self) -> int:
+        """``n_x``."""
+        return self.spec.state_dim
+
+    @property
+    def control_dim(self) -> int:
+        """``n_u``."""
+        return self.spec.control_dim
+
+    @property
+    def dt(self) -> float:
+        """Sampling time (s)."""
+        return self.dyn.dt
+
+    # ------------------------------------------------------------------ tasks
+    def with_target(self, target: ArrayLike) -> System:
+        """The same system tracking ``target`` (the car: ``[p_x^r, p_y^r]`` or ``[p_x^r, p_y^r, α_r]``).
+
+        Raises
+        ------
+        ValidationError
+            For a system whose task has no target (the pendulum).
+        """
+        if self.spec.task_factory is None:
+            raise ValidationError(
+                f"system {self.name!r} tracks a fixed reference and takes no target; use `reference(k, x)`."
+            )
+        return replace(self, task=self.spec.task_factory(as_float_array("target", target)))
+
+    def _task(self) -> ReferenceTask:
+        if self.task is None:
+            raise ValidationError(
+                f"system {self.name!r} has no task yet: its references need a target. "
+                f"Use `{self.name}.with_target(target)` or `planner(target)`."
+            )
+        return self.task
+
+    def reference(self, k: int, x: ArrayLike, horizon: int = 1) -> FloatArray:
+        """Reference states ``r_k..r_{k+N}`` of the current task, seen from ``x = x_k``.
+
+        Parameters
+        ----------
+        k : int
+            Step index (>= 0).
+        x : array_like, shape ``(n_x,)``
+            Current state.
+        horizon : int
+            ``N >= 1``.
+
+        Returns
+        -------
+        ndarray, shape ``(horizon + 1, n_x)``
+            Row ``i`` is ``r_{k+i}``; see :class:`~milpreach.systems.PendulumReference` and
+            :class:`~milpreach.systems.DubinsPlanner` for each task's definition.
+        """
+        return self._task().refs(k, x, horizon)
+
+    def planner(self, target: ArrayLike | None = None, horizon: int = 1) -> Planner:
+        """The ``(k, x_k) -> refs`` callable that closed-loop simulation takes.
+
+        Parameters
+        ----------
+        target : array_like, optional
+            The car's target (see :meth:`with_target`); must be omitted for the pendulum.
+        horizon : int
+            ``N >= 1``: each call returns ``N + 1`` rows.
+        """
+        system = self if target is None else self.with_target(target)
+        return Planner(system._task(), horizon)
+
+    # ------------------------------------------------------------------ ground truth
+    def _xu(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, bool]:
+        nx, nu = self.state_dim, self.control_dim
+        arrs = []
+        for name, value, size in (("x", x, nx), ("u", u, nu)):
+            arr = as_float_array(name, value)
+            if arr.ndim == 0 and size == 1:
+                arr = arr.reshape(1)
+            if arr.ndim not in (1, 2) or arr.shape[-1] != size:
+                raise ShapeError(f"`{name}` has shape {arr.shape}; expected ({size},) or (batch, {size}).")
+            arrs.append(check_finite(name, arr))
+        X, U = arrs
+        single = X.ndim == 1 and U.ndim == 1
+        X2, U2 = np.atleast_2d(X), np.atleast_2d(U)
+        n = max(X2.shape[0], U2.shape[0])
+        if X2.shape[0] not in (1, n) or U2.shape[0] not in (1, n):
+            raise ShapeError(
+                f"batch sizes of `x` ({X2.shape[0]}) and `u` ({U2.shape[0]}) do not broadcast; "
+                "expected equal sizes or one of them 1."
+            )
+        return np.broadcast_to(X2, (n, nx)), np.broadcast_to(U2, (n, nu)), single
+
+    def true_dynamics(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
+        """The RobotZoo.jl right-hand side ``dx/dt = f(x, u)``, the ground truth the NNDM fits.
+
+        Parameters
+        ----------
+        x : array_like, shape ``(n_x,)`` or ``(batch, n_x)``
+        u : array_like, shape ``(n_u,)`` or ``(batch, n_u)``; a batch of 1 broadcasts.
+
+        Returns
+        -------
+        ndarray, shape ``(n_x,)`` or ``(batch, n_x)``
+        """
+        X, U, single = self._xu(x, u)
+        out = self.spec.ode(X, U)
+        return out[0] if single else out
+
+    def true_step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
+        """One RK4 step of length ``dt`` of the true ODE, ``u`` held constant; shapes as :meth:`true_dynamics`.
+
+        Angles are not wrapped.
+        """
+        X, U, single = self._xu(x, u)
+        out = rk4_step(self.spec.ode, X, U, self.dt)
+        return out[0] if single else out
+
+
+# ---------------------------------------------------------------------- the registry
+_PENDULUM = SystemSpec(
+    name="pendulum",
+    state_dim=2,
+    control_dim=1,
+    X=Box([-np.pi, -10.0], [np.pi, 10.0]),
+    U=Box([-10.0], [10.0]),
+    Q=np.eye(2),
+    R=np.array([[0.01]]),
+    ode=pendulum_ode,
+    model_file="pendulum.npz",
+    default_task=PendulumReference(rate=0.12, dt=DT),
+    state_names=("theta", "theta_dot"),
+    control_names=("tau",),
+)
+
+_DUBINS = SystemSpec(
+    name="dubins",
+    state_dim=3,
+    control_dim=2,
+    X=Box([-1.0, -1.0, -np.pi], [1.0, 1.0, np.pi]),
+    U=Box([-5.0, -5.0], [5.0, 5.0]),
+    Q=np.eye(3),
+    R=0.01 * np.eye(2),
+    ode=dubins_ode,
+    model_file="dubins.npz",
+    task_factory=DubinsPlanner,
+    state_names=("px", "py", "alpha"),
+    control_names=("v", "phi"),
+)
+
+#: The benchmark systems by name (read-only).
+SYSTEMS: Mapping[str, SystemSpec] = MappingProxyType({"pendulum": _PENDULUM, "dubins": _DUBINS})
+
+_ALIASES = {"dubins_car": "dubins", "dubinscar": "dubins"}
+
+
+def get_spec(name: Any) -> SystemSpec:
+    """The :class:`SystemSpec` called ``name`` (``"pendulum"`` or ``"dubins"``; ``"dubins_car"`` works too)."""
+    key = _ALIASES.get(name.lower(), name.lower()) if isinstance(name, str) else ""
+    if key not in SYSTEMS:
+        raise ValidationError(f"`name` must be one of {sorted(SYSTEMS)}; got {name!r}.")
+    return SYSTEMS[key]
+
+
+def pendulum(model: str | PathLike[str] | None = None) -> System:
+    """The paper's Pendulum with its trained NNDM (the shipped weights unless ``model`` is given).
+
+    ``x = [θ, θ̇]``, ``u = τ``; ``X = [-π, π] × [-10, 10]``, ``U = [-10, 10]``,
+    ``Q = I₂``, ``R = 0.01``; reference :class:`~milpreach.systems.PendulumReference`
+    (``θ_r = 0.12 k dt``, ``θ̇_r = 0.12``).
+    """
+    return _PENDULUM.load(model)
+
+
+def dubins_car(model: str | PathLike[str] | None = None, target: ArrayLike | None = None) -> System:
+    """The paper's DubinsCar with its trained NNDM (the shipped weights unless ``model`` is given).
+
+    ``x = [p_x, p_y, α]``, ``u = [v, φ]``; ``|p_x|, |p_y| <= 1``, ``|α| <= π``,
+    ``|v|, |φ| <= 5``; ``Q = I₃``, ``R = 0.01 I₂``. Its references come from the
+    :class:`~milpreach.systems.DubinsPlanner` towards ``target``; without a target, give one
+    later with :meth:`System.with_target` or :meth:`System.planner`.
+    """
+    car = _DUBINS.load(model)
+    return car if target is None else car.with_target(target)
+
+
+# ---------------------------------------------------------------------- experiment tasks
+def _rng(seed: Any) -> np.random.Generator:
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValidationError(f"`seed` must be an integer >= 0; got {seed!r}.")
+    return np.random.default_rng(int(seed))
+
+
+def pendulum_initial_states(n: int, seed: int = 0) -> FloatArray:
+    """The paper's pendulum starts: ``θ ~ U[-π/2, π/2]``, ``θ̇ = 0``.
+
+    Returns
+    -------
+    ndarray, shape ``(n, 2)``
+    """
+    n = check_positive_int("n", n)
+    rng = _rng(seed)
+    theta = rng.uniform(-np.pi / 2, np.pi / 2, size=n)
+    return np.stack([theta, np.zeros(n)], axis=1)
+
+
+def dubins_tasks(n: int, seed: int = 0) -> tuple[FloatArray, FloatArray]:
+    """Random start/target pairs of the paper: positions uniform in ``[-1, 1]²``, ``α = 0``.
+
+    Returns
+    -------
+    starts, targets : ndarray, shape ``(n, 3)``
+        Row ``j`` is the start state and the target state ``[p_x^r, p_y^r, 0]`` of task ``j``.
+    """
+    n = check_positive_int("n", n)
+    rng = _rng(seed)
+    pos = rng.uniform(-1.0, 1.0, size=(2, n, 2))
+    zeros = np.zeros((n, 1))
+    return np.hstack([pos[0], zeros]), np.hstack([pos[1], zeros])
+
+
+def dubins_near_constraint_tasks(n: int, seed: int = 0) -> tuple[FloatArray, FloatArray]:
+    """Tasks along the top edge ``p_y = 1`` of ``X`` (the paper's near-constraint comparison).
+
+    Start ``p_x ~ U[-0.9, -0.5]``, target ``p_x ~ U[0.5, 0.9]``, both ``p_y ~ U[0.85, 0.95]``
+    (drawn independently), ``α = 0``: the straight path runs within 0.15 of the constraint.
+
+    Returns
+    -------
+    starts, targets : ndarray, shape ``(n, 3)``
+    """
+    n = check_positive_int("n", n)
+    rng = _rng(seed)
+    start_x = rng.uniform(-0.9, -0.5, size=n)
+    target_x = rng.uniform(0.5, 0.9, size=n)
+    ys = rng.uniform(0.85, 0.95, size=(2, n))
+    zeros = np.zeros(n)
+    return np.stack([start_x, ys[0], zeros], axis=1), np.stack([target_x, ys[1], zeros], axis=1)

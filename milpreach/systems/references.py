@@ -1,0 +1,244 @@
+"""Reference trajectories of the paper's tracking tasks (Section 5.1), as values.
+
+A task maps ``(k, x_k, horizon)`` to the reference states ``r_k..r_{k+N}``; a
+:class:`Planner` fixes the horizon, giving the ``(k, x_k) -> refs`` callable that
+closed-loop simulation takes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, as_vector, check_positive_float, check_positive_int, readonly
+from milpreach.errors import ValidationError
+
+__all__ = [
+    "DubinsPlanner",
+    "PendulumReference",
+    "Planner",
+    "ReferenceTask",
+    "check_step_index",
+]
+
+
+def check_step_index(k: Any) -> int:
+    """The time-step index ``k``: an integer >= 0 (bools refused)."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+        raise ValidationError(f"`k` must be an integer >= 0 (the time-step index); got {k!r}.")
+    return int(k)
+
+
+@runtime_checkable
+class ReferenceTask(Protocol):
+    """What a tracking task provides: the references ``r_k..r_{k+N}`` seen from ``x_k``."""
+
+    @property
+    def state_dim(self) -> int:
+        """``n_x`` of the system the references are for."""
+        ...
+
+    def refs(self, k: int, x: ArrayLike, horizon: int = 1) -> FloatArray:
+        """Reference states, shape ``(horizon + 1, n_x)``; row ``i`` is ``r_{k+i}``."""
+        ...
+
+
+@dataclass(frozen=True)
+class PendulumReference:
+    r"""The pendulum lifted at a constant rate: :math:`\theta_r(t) = \omega_r t`, :math:`\dot\theta_r = \omega_r`.
+
+    The paper writes :math:`\theta_r = 0.12\,t,\ \dot\theta_r = 0.12`. We read ``t`` as time in
+    seconds, ``t = k\,dt``: it is the only reading in which the second formula is the time
+    derivative of the first (with ``t = k`` the angle would grow at ``0.12 / dt = 1.2`` rad/s
+    while the velocity reference says 0.12 rad/s), and it keeps the reference inside
+    ``X = [-π, π] × [-10, 10]`` over the paper's 50 steps (``θ_r`` reaches 0.6 rad; with
+    ``t = k`` it would reach 6 rad and leave ``X`` at step 27). The angle is not wrapped: it
+    leaves ``[-π, π]`` after ``k > π / (ω_r dt) ≈ 262`` steps.
+
+    Parameters
+    ----------
+    rate : float
+        ``ω_r`` in rad/s (the paper: 0.12).
+    dt : float
+        Sampling time in s (the paper: 0.1).
+    """
+
+    rate: float = 0.12
+    dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        rate = float(self.rate)
+        if not np.isfinite(rate):
+            raise ValidationError(f"`rate` must be a finite number; got {self.rate!r}.")
+        object.__setattr__(self, "rate", rate)
+        object.__setattr__(self, "dt", check_positive_float("dt", self.dt))
+
+    @property
+    def state_dim(self) -> int:
+        """``n_x = 2``: ``[θ, θ̇]``."""
+        return 2
+
+    def refs(self, k: int, x: ArrayLike, horizon: int = 1) -> FloatArray:
+        """``r_{k+i} = [ω_r (k + i) dt, ω_r]`` for ``i = 0..horizon``.
+
+        Parameters
+        ----------
+        k : int
+            Current step index (>= 0).
+        x : array_like, shape ``(2,)``
+            Current state; checked, but the reference does not depend on it.
+        horizon : int
+            ``N >= 1``.
+
+        Returns
+        -------
+        ndarray, shape ``(horizon + 1, 2)``
+        """
+        k = check_step_index(k)
+        as_vector("x", x, self.state_dim)
+        n = check_positive_int("horizon", horizon)
+        t = (k + np.arange(n + 1)) * self.dt
+        out = np.stack([self.rate * t, np.full(n + 1, self.rate)], axis=1)
+        return readonly(out)
+
+
+@dataclass(frozen=True, eq=False)
+class DubinsPlanner:
+    r"""The paper's DubinsCar planner: head for the target, at most ``max_step`` per step.
+
+    From the position :math:`p = (p_x, p_y)` and the target :math:`p_r`, the planning state is
+
+    .. math::
+
+        \alpha_p = \operatorname{atan2}(p_{y}^r - p_y,\ p_{x}^r - p_x), \qquad
+        p_p = p + \min(\delta, \lVert p_r - p \rVert_2)\,
+              \frac{p_r - p}{\lVert p_r - p \rVert_2},
+
+    with :math:`\delta` = ``max_step`` (0.08 in the paper, its "projection limit"). When
+    :math:`p = p_r` the heading is the target's, :math:`\alpha_r` (0 in the paper, which is
+    also what ``atan2(0, 0)`` gives).
+
+    A horizon of ``N`` steps repeats the planning from the previously planned point, so
+    ``refs[i]`` is ``i`` steps of at most ``δ`` along the straight segment to the target:
+
+    * ``refs[0] = [p_x, p_y, α_p]``: the current position with the planned heading. In
+      Problem 1 the stage-``k`` term has ``x_k`` fixed, so this row only adds a constant
+      to the cost; ``‖x_k - refs[0]‖`` is the heading misalignment.
+    * ``refs[1]`` is the paper's planning state :math:`x_p^k` (the reference of ``x_{k+1}``
+      in its one-step problem); ``refs[i]``, ``i >= 2``, plan on from ``refs[i - 1]`` and
+      equal ``[p_r, α_r]`` once the target is reached.
+
+    The planner ignores the car's heading ``α`` and the step index ``k``.
+
+    Parameters
+    ----------
+    target : array_like, shape ``(2,)`` or ``(3,)``
+        ``[p_x^r, p_y^r]`` or the target state ``[p_x^r, p_y^r, α_r]`` (``α_r`` defaults to 0).
+    max_step : float
+        ``δ > 0``, the largest planned displacement per step (m).
+    """
+
+    target: FloatArray
+    max_step: float = 0.08
+
+    def __init__(self, target: ArrayLike, max_step: float = 0.08) -> None:
+        t = as_vector("target", target)
+        if t.shape[0] == 2:
+            t = np.array([t[0], t[1], 0.0])
+        elif t.shape[0] != 3:
+            raise ValidationError(f"`target` has length {t.shape[0]}; expected 2 ([px, py]) or 3 ([px, py, alpha]).")
+        object.__setattr__(self, "target", readonly(t))
+        object.__setattr__(self, "max_step", check_positive_float("max_step", max_step))
+
+    def __repr__(self) -> str:
+        return f"DubinsPlanner(target={np.array2string(self.target, precision=4)}, max_step={self.max_step})"
+
+    @property
+    def state_dim(self) -> int:
+        """``n_x = 3``: ``[p_x, p_y, α]``."""
+        return 3
+
+    def _plan_one(self, p: FloatArray) -> tuple[FloatArray, float]:
+        """Next planned position and the heading towards the target from ``p``."""
+        delta = self.target[:2] - p
+        dist = float(np.hypot(delta[0], delta[1]))
+        # Exactly on the target the direction is undefined; the target's own heading is
+        # the natural reference there (and equals atan2(0, 0) = 0 for the paper's targets).
+        if dist == 0.0:
+            return p.copy(), float(self.target[2])
+        heading = float(np.arctan2(delta[1], delta[0]))
+        if dist <= self.max_step:
+            return self.target[:2].copy(), heading
+        return p + (self.max_step / dist) * delta, heading
+
+    def refs(self, k: int, x: ArrayLike, horizon: int = 1) -> FloatArray:
+        """The planned references ``r_k..r_{k+N}`` seen from the car state ``x``.
+
+        Parameters
+        ----------
+        k : int
+            Current step index (>= 0); the planner does not depend on it.
+        x : array_like, shape ``(3,)``
+            Current state ``[p_x, p_y, α]``.
+        horizon : int
+            ``N >= 1``.
+
+        Returns
+        -------
+        ndarray, shape ``(horizon + 1, 3)``
+            See the class docstring for the meaning of each row.
+        """
+        check_step_index(k)
+        state = as_vector("x", x, self.state_dim)
+        n = check_positive_int("horizon", horizon)
+        out = np.empty((n + 1, 3))
+        p = state[:2].copy()
+        for i in range(1, n + 1):
+            p_next, heading = self._plan_one(p)
+            out[i, :2] = p_next
+            out[i, 2] = heading
+            p = p_next
+        out[0, :2] = state[:2]
+        out[0, 2] = out[1, 2]
+        return readonly(out)
+
+
+@dataclass(frozen=True)
+class Planner:
+    """A task with its horizon fixed: the ``(k, x_k) -> refs`` callable of closed-loop simulation.
+
+    Parameters
+    ----------
+    task : ReferenceTask
+        e.g. :class:`PendulumReference` or :class:`DubinsPlanner`.
+    horizon : int
+        ``N >= 1``; each call returns ``horizon + 1`` rows.
+
+    Examples
+    --------
+    >>> plan = Planner(DubinsPlanner([0.5, 0.5]), horizon=2)
+    >>> plan(0, [0.0, 0.0, 0.0]).shape
+    (3, 3)
+    """
+
+    task: ReferenceTask
+    horizon: int = 1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.task, ReferenceTask):
+            raise TypeError(
+                f"`task` must provide `state_dim` and `refs(k, x, horizon)`; got {type(self.task).__name__}."
+            )
+        object.__setattr__(self, "horizon", check_positive_int("horizon", self.horizon))
+
+    @property
+    def state_dim(self) -> int:
+        """``n_x`` of the references."""
+        return self.task.state_dim
+
+    def __call__(self, k: int, x: ArrayLike) -> FloatArray:
+        """References ``r_k..r_{k+N}`` for the state ``x`` at step ``k``, shape ``(N + 1, n_x)``."""
+        return self.task.refs(k, x, self.horizon)
