@@ -195,15 +195,29 @@ _PAGES = sorted(
 )
 
 
+# Runs the python blocks of one Markdown file in order, in one namespace, naming the block that fails.
+_PAGE_RUNNER = """
+import re, sys, traceback
+path = sys.argv[1]
+text = open(path, encoding="utf-8").read()
+namespace = {"__name__": "__main__"}
+for i, block in enumerate(re.findall(sys.argv[2], text, re.S | re.M)):
+    exec(compile(block, f"{path} [python block {i}]", "exec"), namespace)
+"""
+
+
 @pytest.mark.parametrize("page", _PAGES, ids=[str(p.relative_to(ROOT)) for p in _PAGES])
-def test_page_code_blocks_run(page: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The ``python`` blocks of one page run in order in one namespace, as a reader would paste them."""
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("MPLBACKEND", "Agg")
-    namespace: dict[str, object] = {"__name__": "__docs__"}
-    for i, block in enumerate(_FENCE.findall(page.read_text(encoding="utf-8"))):
-        code = compile(block, f"{page.relative_to(ROOT)}[block {i}]", "exec")
-        exec(code, namespace)
+def test_page_code_blocks_run(page: Path, tmp_path: Path) -> None:
+    """The ``python`` blocks of one page run in order in a fresh interpreter, as a reader would paste them."""
+    result = subprocess.run(
+        [sys.executable, "-c", _PAGE_RUNNER, str(page), _FENCE.pattern],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env=_env(),
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-4000:]
 
 
 # ---------------------------------------------------------------------- tutorials
