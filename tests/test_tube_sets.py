@@ -175,6 +175,21 @@ class TestGeneralDisturbances:
         assert np.all(h >= h_inf - 1e-12)
         assert np.all(h <= h_inf + 1e-3 * np.abs(D).sum(axis=1) + 1e-12)
 
+    def test_relative_accuracy_for_a_small_disturbance(self) -> None:
+        W = Zonotope([0.0, 0.0], 1e-3 * B_PAPER)
+        r = mrpi_approximation(ACL_PAPER, W, epsilon=1e-2, relative=True)
+        r_n = disturbance_sum(ACL_PAPER, W, 2).interval_hull().radius.max()
+        assert r.epsilon == pytest.approx(1e-2 * r_n)
+        assert_invariant(ACL_PAPER, r.zonotope, W, tol=1e-12)
+        D = directions(2, 1000, seed=6)
+        h_inf = disturbance_sum(ACL_PAPER, W, 60).support(D)
+        h = r.zonotope.support(D)
+        assert np.all(h >= h_inf - 1e-15)
+        assert np.all(h <= h_inf + r.epsilon * np.abs(D).sum(axis=1) + 1e-15)
+        # an absolute epsilon of 1e-3 is larger than the set itself: nearly twice the area
+        loose = mrpi_outer(ACL_PAPER, W, epsilon=1e-3)
+        assert loose.volume() > 1.5 * r.zonotope.volume()
+
     def test_off_center_disturbance_shifts_the_set(self) -> None:
         W = Zonotope([0.5, -0.2], [[0.3, 0.1], [0.0, 0.2]])
         Z = mrpi_outer(ACL_PAPER, W, epsilon=1e-3)

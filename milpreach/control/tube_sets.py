@@ -131,7 +131,8 @@ class MRPIApproximation:
     alpha : float
         The :math:`\alpha` of :math:`A_{cl}^s W_0 \subseteq \alpha W_0`.
     epsilon : float
-        The requested accuracy (absolute, in the infinity norm).
+        The absolute accuracy guaranteed, in the infinity norm (for ``relative=True``, the
+        requested relative accuracy times the scale of ``W``'s minimal RPI set).
     inflation : float
         0 when ``W`` is full-dimensional. Otherwise ``W`` was widened by this much in the
         directions it does not span (see :func:`mrpi_approximation`).
@@ -227,7 +228,7 @@ def _complement(G: FloatArray) -> FloatArray:
 
 
 def mrpi_approximation(
-    Acl: ArrayLike, W: Zonotope | Box, epsilon: float = 1e-3, max_terms: int = 1000
+    Acl: ArrayLike, W: Zonotope | Box, epsilon: float = 1e-3, max_terms: int = 1000, *, relative: bool = False
 ) -> MRPIApproximation:
     r"""Invariant outer :math:`\varepsilon`-approximation of the minimal RPI set of ``x+ = Acl x + w``.
 
@@ -263,10 +264,16 @@ def mrpi_approximation(
     W : Zonotope or Box
         The disturbance set, dimension ``n``.
     epsilon : float
-        Accuracy :math:`\varepsilon > 0`, absolute, in the infinity norm. Scale it with
-        ``W``: a tiny ``W`` with ``epsilon = 1e-3`` gives a loose set.
+        Accuracy :math:`\varepsilon > 0` in the infinity norm: absolute, as in the paper,
+        unless ``relative``.
     max_terms : int
         Upper limit on ``s``.
+    relative : bool
+        Read ``epsilon`` relative to the size of the set: the absolute accuracy becomes
+        ``epsilon * r_n``, with ``r_n`` the infinity-norm radius of
+        :math:`F_n = \bigoplus_{i<n} A_{cl}^i W_0`, a lower bound on that of
+        :math:`F_\infty(W_0)`. Use it for small disturbance sets (the tube's ``dt B W``),
+        where an absolute ``1e-3`` can exceed the set itself.
 
     Returns
     -------
@@ -290,6 +297,12 @@ def mrpi_approximation(
     G = Wz.generators[:, np.abs(Wz.generators).sum(axis=0) > 0]
     if G.shape[1] == 0:  # W is a point: so is every F_s, exactly
         return MRPIApproximation(Zonotope._trusted(center, np.zeros((n, 0))), 0, 0.0, eps, 0.0, rho)
+    if relative:
+        radius, power = np.zeros(n), np.eye(n)
+        for _ in range(n):
+            radius += np.abs(power @ G).sum(axis=1)
+            power = A @ power
+        eps *= float(radius.max())
     N = _complement(G)
     inflation = 0.0
     target = eps
@@ -307,13 +320,13 @@ def mrpi_approximation(
 
 
 def mrpi_outer(
-    Acl: ArrayLike, W: Zonotope | Box, epsilon: float = 1e-3, max_terms: int = 1000
+    Acl: ArrayLike, W: Zonotope | Box, epsilon: float = 1e-3, max_terms: int = 1000, *, relative: bool = False
 ) -> Zonotope:
     r"""The zonotope of :func:`mrpi_approximation`: RPI, within :math:`\varepsilon` of the minimal RPI set.
 
     See :func:`mrpi_approximation` for the algorithm, the parameters and the errors.
     """
-    return mrpi_approximation(Acl, W, epsilon=epsilon, max_terms=max_terms).zonotope
+    return mrpi_approximation(Acl, W, epsilon=epsilon, max_terms=max_terms, relative=relative).zonotope
 
 
 def mrpi_alpha(Acl: ArrayLike, W: Zonotope | Box, s: int) -> float:
