@@ -384,9 +384,10 @@ class Zonotope:
         r"""The exact ``n``-dimensional volume (area in 2-D).
 
         Uses :math:`\operatorname{vol}(Z) = 2^n \sum_{S} |\det G_S|` over the ``n``-subsets
-        ``S`` of the generators (McMullen's zonotope volume formula). The cost is
-        :math:`O(m^2)` in 2-D, :math:`O(m^3)` in 3-D and :math:`\binom{m}{n}` determinants
-        in general. Zero when ``m < n`` or the generators do not span ``R^n``.
+        ``S`` of the generators (the classical volume formula of zonotopes). The cost is
+        :math:`O(m^3)` in 3-D and :math:`\binom{m}{n}` determinants
+        in general (in 2-D the pairs are summed in :math:`O(m \log m)` after sorting the
+        generators by angle). Zero when ``m < n`` or the generators do not span ``R^n``.
         """
         G = self.generators
         n, m = G.shape
@@ -395,9 +396,14 @@ class Zonotope:
         if n == 1:
             return float(2.0 * np.abs(G).sum())
         if n == 2:
-            cross = np.outer(G[0], G[1]) - np.outer(G[1], G[0])
-            # each unordered pair appears twice in the full matrix, the diagonal is zero
-            return float(4.0 * 0.5 * np.abs(cross).sum())
+            # With every generator turned into the upper half plane and sorted by angle,
+            # g_i x g_j >= 0 for i < j, so the sum of |det| telescopes into prefix sums.
+            flip = (G[1] < 0) | ((G[1] == 0) & (G[0] < 0))
+            H = np.where(flip, -G, G)
+            H = H[:, np.argsort(np.arctan2(H[1], H[0]), kind="stable")]
+            px = np.cumsum(H[0]) - H[0]  # sum of x_i over i < j
+            py = np.cumsum(H[1]) - H[1]
+            return float(4.0 * np.abs(np.sum(H[1] * px - H[0] * py)))
         if n == 3:
             g = G.T
             cross = np.cross(g[:, None, :], g[None, :, :])  # (m, m, 3): g_j x g_k

@@ -222,6 +222,11 @@ class TestZonotopeVolume:
         assert V.shape == (2 * zono2.n_generators, 2)
         assert zono2.volume() == pytest.approx(shoelace(V), rel=1e-12)
 
+    def test_area_is_the_sum_over_generator_pairs(self) -> None:
+        G = np.random.default_rng(12).normal(size=(2, 30))
+        pairs = sum(abs(np.linalg.det(G[:, [i, j]])) for i, j in itertools.combinations(range(30), 2))
+        assert Zonotope(np.zeros(2), G).volume() == pytest.approx(4.0 * pairs, rel=1e-12)
+
     def test_area_matches_monte_carlo(self, zono2: Zonotope) -> None:
         hull = zono2.interval_hull()
         X = hull.sample(200_000, rng=5)
