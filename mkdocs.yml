@@ -99,5 +99,7 @@ nav:
       - milpreach.sets: reference/sets.md
       - milpreach.bounds: reference/bounds.md
       - milpreach.graph: reference/graph.md
+      - milpreach.control: reference/control.md
+      - milpreach.systems: reference/systems.md
       - milpreach.errors: reference/errors.md
   - Benchmarks: benchmarks.md

@@ -20,11 +20,19 @@ from typing import Any
 import griffe
 
 _MATH_ROLE = re.compile(r":math:`([^`]+)`")
+# A paragraph ending in "::" introduces a reST literal block; Markdown renders the indented
+# block as code already, so only the marker goes (``text::`` -> ``text:``, a lone ``::`` line).
+_LITERAL_AFTER_TEXT = re.compile(r"(?<=\S)::[ \t]*$", re.M)
+_LITERAL_ALONE = re.compile(r"^[ \t]*::[ \t]*\n", re.M)
 _XREF_ROLE = re.compile(r":(?:class|func|meth|attr|data|mod|obj|exc):`(~?)([^`]+)`")
 # ".. math::" with an optional first line, then the lines indented deeper than the directive.
 _MATH_BLOCK = re.compile(
     r"^(?P<indent>[ \t]*)\.\. math::[ \t]*(?P<first>.*)\n(?P<body>(?:(?P=indent)[ \t]+.*\n|[ \t]*\n)*)", re.M
 )
+
+
+# Dunder methods that are implementation plumbing, not API: kept out of the reference.
+_PLUMBING = frozenset({"__post_init__", "__repr__", "__str__", "__hash__", "__eq__"})
 
 
 def _public(path: str) -> bool:
@@ -53,13 +61,18 @@ def _canonical(obj: griffe.Object | griffe.Alias) -> str:
 
 
 class RstToMarkdown(griffe.Extension):
-    """Rewrite reST roles and math blocks in every docstring of the loaded package."""
+    """Rewrite reST roles and math blocks in every docstring of the loaded package.
+
+    Also hides plumbing dunders (``__post_init__``, ``__repr__``, ...) from the reference.
+    """
 
     def on_package(self, *, pkg: griffe.Module, **kwargs: Any) -> None:
         """Walk the package once it is fully loaded, so every cross-reference can be resolved."""
         self._walk(pkg, pkg)
 
     def _walk(self, package: griffe.Module, obj: griffe.Object) -> None:
+        if obj.name in _PLUMBING:
+            obj.public = False
         if obj.docstring is not None:
             obj.docstring.value = self._convert(package, obj, obj.docstring.value)
         for member in obj.members.values():
@@ -75,9 +88,14 @@ class RstToMarkdown(griffe.Extension):
         candidates = [target] + [f"{scope}.{target}" for scope in scopes]
         for path in candidates:
             found = _lookup(package, path)
-            if found is not None:
-                canonical = _canonical(found)
-                return canonical if _public(canonical) else None
+            if found is None:
+                continue
+            # Link only to what the reference renders: public objects (``__all__`` counts),
+            # under their canonical path, or the public path they are re-exported under.
+            for link in (_canonical(found), found.path):
+                if _public(link) and _lookup(package, link) is not None and _lookup(package, link).is_public:
+                    return link
+            return None
         return None
 
     def _convert(self, package: griffe.Module, obj: griffe.Object, text: str) -> str:
@@ -104,5 +122,7 @@ class RstToMarkdown(griffe.Extension):
             return f"[`{shown}`][{resolved}]"
 
         text = _MATH_BLOCK.sub(block, text)
+        text = _LITERAL_AFTER_TEXT.sub(":", text)
+        text = _LITERAL_ALONE.sub("", text)
         text = _MATH_ROLE.sub(lambda m: f"${m.group(1)}$", text)
         return _XREF_ROLE.sub(xref, text)
