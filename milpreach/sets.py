@@ -58,7 +58,7 @@ class Box:
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
             raise ValidationError(
                 f"`lower` must be <= `upper`; at index {idx if len(idx) > 1 else idx[0]} "
-                f"lower = {lo[idx]!r} > upper = {hi[idx]!r}."
+                f"lower = {float(lo[idx])!r} > upper = {float(hi[idx])!r}."
             )
         object.__setattr__(self, "lower", readonly(np.ascontiguousarray(lo)))
         object.__setattr__(self, "upper", readonly(np.ascontiguousarray(hi)))
@@ -85,7 +85,7 @@ class Box:
         r = as_float_array("radius", radius)
         check_finite("radius", r)
         if (r < 0).any():
-            raise ValidationError(f"`radius` must be >= 0; got {r.min()!r}.")
+            raise ValidationError(f"`radius` must be >= 0; got {float(r.min())!r}.")
         r = np.broadcast_to(r, c.shape) if c.ndim else r
         return cls(c - r, c + r)
 
