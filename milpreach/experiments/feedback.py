@@ -7,6 +7,7 @@ paper's recursion (Theorem 1, Corollary 1) bounds it with the existing bounds AP
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +26,7 @@ __all__ = [
     "FeedbackReach",
     "closed_loop_reach",
     "closed_loop_step",
+    "common_lyapunov_gain",
     "feedback_experiment",
     "lqr_gain",
     "sample_closed_loop",
@@ -150,6 +152,58 @@ def _spectral_radius(M: FloatArray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M))))
 
 
+#: Contraction rates tried, fastest first, by :func:`common_lyapunov_gain`.
+_LMI_RATES = (0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
+
+
+def common_lyapunov_gain(systems: list[tuple[FloatArray, FloatArray]]) -> FloatArray | None:
+    r"""A gain ``G`` that makes every :math:`A_i + B_i G` Schur stable with one Lyapunov function.
+
+    Solves the LMI (with :math:`P = S^{-1}`, :math:`Y = G S`)
+
+    .. math::
+        egin{bmatrix} \lambda^2 S & (A_i S + B_i Y)^	op \ A_i S + B_i Y & S \end{bmatrix} \succeq 0,
+        \qquad S \succeq I,
+
+    for the fastest rate :math:`\lambda` in ``_LMI_RATES`` that is feasible (CLARABEL via
+    cvxpy); then :math:`
+ho(A_i + B_i G) \le \lambda < 1` for every ``i``.
+
+    Parameters
+    ----------
+    systems : list of (A, B)
+        Shapes ``(n_x, n_x)`` and ``(n_x, n_u)``.
+
+    Returns
+    -------
+    ndarray of shape ``(n_u, n_x)``, or None when no rate is feasible.
+    """
+    import cvxpy as cp
+
+    nx, nu = systems[0][1].shape
+    for rate in _LMI_RATES:
+        S = cp.Variable((nx, nx), symmetric=True)
+        Y = cp.Variable((nu, nx))
+        cons = [S >> np.eye(nx)]
+        for A, B in systems:
+            M = A @ S + B @ Y
+            block = cp.bmat([[rate**2 * S, M.T], [M, S]])
+            cons.append((block + block.T) / 2 >> 0)
+        prob = cp.Problem(cp.Minimize(cp.trace(S)), cons)
+        try:
+            with warnings.catch_warnings():
+                # "inaccurate" answers are re-checked below by their spectral radius.
+                warnings.simplefilter("ignore", UserWarning)
+                prob.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            continue
+        if prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and S.value is not None:
+            G = np.asarray(Y.value @ np.linalg.inv(S.value))
+            if max(_spectral_radius(A + B @ G) for A, B in systems) < 1.0:
+                return G
+    return None
+
+
 def _interval_affine(M: FloatArray, c: FloatArray, box: Box) -> Box:
     """The box of ``M x + c`` over ``box`` (interval arithmetic)."""
     mid = M @ box.center + c
@@ -178,8 +232,9 @@ def closed_loop_reach(
 
     over the current box :math:`R_k` and the control interval of the previous gain:
     :func:`lqr_gain` on the mean
-    :math:`(\tfrac12(\overline W_x + \underline W_x), \tfrac12(\overline W_u + \underline W_u))`,
-    and the spectral radii of both :math:`\overline W_x + \overline W_u G_k` and
+    :math:`(\tfrac12(\overline W_x + \underline W_x), \tfrac12(\overline W_u + \underline W_u))`;
+    when that leaves one of the two bound systems unstable, :func:`common_lyapunov_gain`
+    (an LMI) replaces it. The spectral radii of both :math:`\overline W_x + \overline W_u G_k` and
     :math:`\underline W_x + \underline W_u G_k` are recorded (the Remark asks both to be < 1).
 
     Parameters
@@ -229,6 +284,13 @@ def closed_loop_reach(
             Ax_lo, Au_lo = open_loop.lower_A[:, :nx], open_loop.lower_A[:, nx:]
             G = lqr_gain((Ax_up + Ax_lo) / 2, (Au_up + Au_lo) / 2, lqr_q, lqr_r)
             ru, rl = _spectral_radius(Ax_up + Au_up @ G), _spectral_radius(Ax_lo + Au_lo @ G)
+            if max(ru, rl) >= 1.0:
+                # LQR on the mean need not stabilise both bound systems; the Remark asks for
+                # both, which a common quadratic Lyapunov function certifies.
+                common = common_lyapunov_gain([(Ax_up, Au_up), (Ax_lo, Au_lo)])
+                if common is not None:
+                    G = common
+                    ru, rl = _spectral_radius(Ax_up + Au_up @ G), _spectral_radius(Ax_lo + Au_lo @ G)
             G_prev = G
         step = closed_loop_step(dyn, xh, uh, G)
         steps.append(step_bounds(step, R, W))
