@@ -199,7 +199,8 @@ def test_run_jobs_default_executor_serial():
 def test_run_jobs_validation():
     with pytest.raises(TypeError, match=re.escape("`executor` must be a concurrent.futures.Executor; got str.")):
         run_jobs([], "pool", progress=False)
-    with pytest.raises(ValidationError, match=re.escape("`workers` must be an integer >= 1 or None (all cores); got 0.")):
+    msg = "`workers` must be an integer >= 1 or None (all cores); got 0."
+    with pytest.raises(ValidationError, match=re.escape(msg)):
         run_jobs([], workers=0, progress=False)
 
 
@@ -352,7 +353,9 @@ def test_feedback_reach_is_sound_by_sampling(car_like):
     assert fb.feedback
     S = sample_closed_loop(fb, car_like, 3000, seed=2)
     scale = max(1.0, float(np.abs(fb.upper).max()))
-    assert np.all(S >= fb.lower - 1e-9 * scale) and np.all(S <= fb.upper + 1e-9 * scale)
+    tol = 1e-9 * scale
+    assert np.all(fb.lower - tol <= S)
+    assert np.all(fb.upper + tol >= S)
     assert np.all(fb.spectral_radius_upper < 1.0) and np.all(fb.spectral_radius_lower < 1.0)
 
 
