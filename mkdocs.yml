@@ -101,5 +101,6 @@ nav:
       - milpreach.graph: reference/graph.md
       - milpreach.control: reference/control.md
       - milpreach.systems: reference/systems.md
+      - milpreach.experiments: reference/experiments.md
       - milpreach.errors: reference/errors.md
   - Benchmarks: benchmarks.md

@@ -74,26 +74,28 @@ def _copy_docs(dest: Path) -> Path:
     return dest / "mkdocs.yml"
 
 
-def test_build_passes_without_benchmark_results(tmp_path: Path) -> None:
+def test_build_passes_in_the_other_benchmark_state(tmp_path: Path) -> None:
+    """The strict build also passes with ``benchmarks/results.md`` missing if it exists here, and vice versa.
+
+    The repository build above covers the state the checkout is in; this one builds a
+    copy of the docs in the other state, so both stay green.
+    """
     config = _copy_docs(tmp_path)
+    have_results = (ROOT / "benchmarks" / "results.md").is_file()
+    if not have_results:
+        (tmp_path / "benchmarks").mkdir()
+        (tmp_path / "benchmarks" / "results.md").write_text(
+            "# Benchmark results\n\n## CROWN speed\n\n| method | boxes/s |\n| --- | --- |\n| crown | 75000 |\n",
+            encoding="utf-8",
+        )
     result = _mkdocs_build(config, tmp_path / "site")
     assert result.returncode == 0, result.stderr + result.stdout
     page = (tmp_path / "site" / "benchmarks" / "index.html").read_text(encoding="utf-8")
-    assert "python -m benchmarks" in page
-
-
-def test_build_includes_benchmark_results(tmp_path: Path) -> None:
-    config = _copy_docs(tmp_path)
-    (tmp_path / "benchmarks").mkdir()
-    (tmp_path / "benchmarks" / "results.md").write_text(
-        "# Benchmark results\n\n## CROWN speed\n\n| method | boxes/s |\n| --- | --- |\n| crown | 75000 |\n",
-        encoding="utf-8",
-    )
-    result = _mkdocs_build(config, tmp_path / "site")
-    assert result.returncode == 0, result.stderr + result.stdout
-    page = (tmp_path / "site" / "benchmarks" / "index.html").read_text(encoding="utf-8")
-    assert "<td>75000</td>" in page
-    assert re.search(r"<h2[^>]*>CROWN speed", page), "the results' headings nest under the page title"
+    if have_results:
+        assert "python -m benchmarks" in page, "the page says how to produce the missing results"
+    else:
+        assert "<td>75000</td>" in page
+        assert re.search(r"<h2[^>]*>CROWN speed", page), "the results' sections are the page's sections"
 
 
 # ---------------------------------------------------------------------- hooks
