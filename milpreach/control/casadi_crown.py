@@ -1,0 +1,330 @@
+"""The paper's reachable sets as CasADi expressions of the nominal controls.
+
+CROWN (``bounds/crown.py``), the one-step bound (``bounds/reach.step_bounds``) and the
+recursion of Theorem 1 + Corollary 1 (``bounds/reach.recursion_bounds``), rebuilt with
+CasADi ``SX`` so IPOPT differentiates the reachable sets ``R_i(x_k, û)`` (Problem 3).
+
+The math is the numpy math line for line; neuron stability becomes ``if_else`` so one
+expression graph serves every point, and ``tests/test_casadi_crown.py`` checks that the
+CasADi boxes equal ``reach(..., method="recursion")`` to 1e-9.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, as_float_array, check_positive_int
+from milpreach.errors import ShapeError, ValidationError
+from milpreach.network import ReLUNetwork
+from milpreach.nndm import NNDM
+
+__all__ = [
+    "SXBounds",
+    "crown_sx",
+    "network_sx",
+    "nominal_rollout_sx",
+    "reach_function",
+    "recursion_boxes_sx",
+    "relu_relaxation_sx",
+    "step_bounds_sx",
+]
+
+SX = ca.SX
+
+
+@dataclass(frozen=True)
+class SXBounds:
+    """Symbolic linear bounds ``A_lo z + b_lo <= g(z) <= A_up z + b_up`` (CasADi SX).
+
+    Attributes
+    ----------
+    lower_A, upper_A : casadi.SX, shape ``(m, n)``
+    lower_b, upper_b : casadi.SX, shape ``(m, 1)``
+    """
+
+    lower_A: Any
+    lower_b: Any
+    upper_A: Any
+    upper_b: Any
+
+
+def _dm(a: FloatArray) -> ca.DM:
+    return ca.DM(np.ascontiguousarray(a, dtype=np.float64))
+
+
+def network_sx(net: ReLUNetwork, z: Any) -> Any:
+    """``net(z)`` as a CasADi expression (ReLU as ``fmax(., 0)``), ``z`` of shape ``(n_in, 1)``."""
+    last = net.n_layers - 1
+    for i, (W, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+        z = ca.mtimes(_dm(W), z) + _dm(b)
+        if i < last:
+            z = ca.fmax(z, 0.0)
+    return z
+
+
+def nominal_rollout_sx(dyn: NNDM, x: Any, us: list[Any]) -> list[Any]:
+    r"""Nominal states :math:`\hat x_0 = x, \hat x_{i+1} = \hat x_i + dt\, f(\hat x_i, \hat u_i)`."""
+    states = [x]
+    for u in us:
+        states.append(states[-1] + dyn.dt * network_sx(dyn.net, ca.vertcat(states[-1], u)))
+    return states
+
+
+def relu_relaxation_sx(lo: Any, hi: Any) -> tuple[Any, Any, Any]:
+    r"""The CROWN relaxation of ``relu`` on ``[lo, hi]`` as SX: ``(upper slope, upper intercept, lower slope)``.
+
+    Same cases as :func:`milpreach.bounds.crown.relu_relaxation`: unstable
+    (:math:`l < 0 < u`) takes the upper line :math:`\frac{u}{u-l}(h - l)` and the adaptive
+    lower slope (1 iff :math:`u > -l`); active (:math:`l \ge 0`) the identity; inactive zero.
+    ``if_else`` keeps one graph for every stability pattern; its derivative is that of the
+    selected branch, so IPOPT sees the gradient of the relaxation actually in force.
+    """
+    unstable = ca.logic_and(lo < 0.0, hi > 0.0)
+    active = ca.if_else(lo >= 0.0, 1.0, 0.0)
+    # A safe denominator, as in numpy: the unstable branch is only selected when hi > lo.
+    denom = ca.if_else(unstable, hi - lo, 1.0)
+    su = ca.if_else(unstable, hi / denom, active)
+    tu = ca.if_else(unstable, -hi * lo / denom, 0.0)
+    sl = ca.if_else(unstable, ca.if_else(hi > -lo, 1.0, 0.0), active)
+    return su, tu, sl
+
+
+def _relax_rows(lam: Any, relax: tuple[Any, Any, Any], numeric: bool) -> tuple[Any, Any]:
+    """Push rows of upper-bound coefficients through one ReLU relaxation.
+
+    Positive coefficients take the upper line (slope ``su``, intercept ``tu``), negative
+    ones the lower line (slope ``sl``). Returns the new coefficients and the intercept
+    they pick up. With numeric ``lam`` the sign split is known, one product per entry.
+    """
+    su, tu, sl = relax
+    if numeric:
+        pos, neg = np.maximum(lam, 0.0), np.minimum(lam, 0.0)
+        return ca.mtimes(_dm(pos), ca.diag(su)) + ca.mtimes(_dm(neg), ca.diag(sl)), ca.mtimes(_dm(pos), tu)
+    pos = ca.fmax(lam, 0.0)
+    return ca.mtimes(lam, ca.diag(sl)) + ca.mtimes(pos, ca.diag(su - sl)), ca.mtimes(pos, tu)
+
+
+def _backward_to_first(net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]]) -> tuple[Any, Any]:
+    """Rows ``[W_j; -W_j]`` (upper bounds of layer ``j``'s output and of its negation) pushed
+    back through every hidden layer, stopping before the first affine layer.
+
+    Returns ``(lam, bias)``: layer ``j``'s output is bounded by ``lam z_1 + bias``
+    row-wise in the first layer's pre-activation ``z_1 = W_0 z + b_0``
+    (``crown._backward`` without its last multiplication by ``W_0``).
+    """
+    W = net.weights[j]
+    lam: Any = np.concatenate([W, -W])
+    bias: Any = SX(_dm(np.concatenate([net.biases[j], -net.biases[j]])))
+    numeric = True
+    for i in range(j - 1, -1, -1):
+        lam, t = _relax_rows(lam, relax[i], numeric)
+        bias = bias + t
+        if i > 0:
+            bias = bias + ca.mtimes(lam, _dm(net.biases[i]))
+            lam = ca.mtimes(lam, _dm(net.weights[i]))
+        numeric = False
+    return lam, bias
+
+
+def _backward(net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]]) -> SXBounds:
+    """Bounds of affine layer ``j``'s output in the network input (``crown._backward``).
+
+    A lower bound is minus an upper bound of the negation: the rows ``[W; -W]`` run one
+    upper pass, positive coefficients taking the upper line and negative ones the lower.
+    """
+    m = net.weights[j].shape[0]
+    lam, bias = _backward_to_first(net, j, relax)
+    bias = bias + ca.mtimes(lam, _dm(net.biases[0]))
+    lam = ca.mtimes(lam, _dm(net.weights[0]))
+    return SXBounds(-lam[m:, :], -bias[m:], lam[:m, :], bias[:m])
+
+
+def _concretize(A: Any, b: Any, c: Any, r: Any, upper: bool) -> Any:
+    mid = ca.mtimes(A, c) + b
+    spread = ca.mtimes(ca.fabs(A), r)
+    return mid + spread if upper else mid - spread
+
+
+def _preactivation_box(
+    net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]], z1: Any, radius: Any
+) -> tuple[Any, Any]:
+    r"""CROWN bounds of hidden layer ``j``'s pre-activation over the input box.
+
+    Equal to concretizing :func:`_backward` (:math:`A c \pm |A| r + b` with
+    :math:`A = \Lambda W_0`, :math:`b = eta + \Lambda b_0`), but arranged as
+    :math:`\Lambda (W_0 c + b_0) + eta \pm |\Lambda W_0| r` so the center term is a
+    matrix-vector product and :math:`\Lambda W_0` is formed only for the input columns
+    whose radius is not a structural zero (the state columns of the first step).
+    """
+    W = net.weights[j]
+    m = W.shape[0]
+    cols = [k for k in range(net.n_in) if not radius[k].is_zero()]
+    W0c = _dm(net.weights[0][:, cols])
+    if j == 1:
+        # One relaxation between layer 0 and j, and its sign split is known: apply the
+        # slopes to the vectors (z_1 and the needed columns of W_0) instead of to [W; -W].
+        rows = np.concatenate([W, -W])
+        su, tu, sl = relax[0]
+        pos, neg = _dm(np.maximum(rows, 0.0)), _dm(np.minimum(rows, 0.0))
+        bias = _dm(np.concatenate([net.biases[j], -net.biases[j]]))
+        mid = ca.mtimes(pos, tu + su * z1) + ca.mtimes(neg, sl * z1) + bias
+        A = ca.mtimes(pos, ca.mtimes(ca.diag(su), W0c)) + ca.mtimes(neg, ca.mtimes(ca.diag(sl), W0c))
+    else:
+        lam, bias = _backward_to_first(net, j, relax)
+        mid = ca.mtimes(lam, z1) + bias
+        A = ca.mtimes(lam, W0c)
+    spread = ca.mtimes(ca.fabs(A), radius[cols]) if cols else SX.zeros(2 * m, 1)
+    val = mid + spread
+    return -val[m:], val[:m]
+
+
+def crown_sx(net: ReLUNetwork, center: Any, radius: Any) -> SXBounds:
+    r"""CROWN bounds of ``net`` over the box ``center ± radius`` (SX column vectors).
+
+    Intermediate bounds of every hidden layer come from CROWN on the prefix network, the
+    first layer from interval arithmetic (exact for an affine map), exactly as
+    :func:`milpreach.bounds.crown.crown_preactivations`.
+    """
+    relax: list[tuple[Any, Any, Any]] = []
+    W0, b0 = _dm(net.weights[0]), _dm(net.biases[0])
+    z1 = ca.mtimes(W0, center) + b0
+    for j in range(net.n_layers - 1):
+        if j == 0:
+            rad = ca.mtimes(ca.fabs(W0), radius)
+            lo, hi = z1 - rad, z1 + rad
+        else:
+            lo, hi = _preactivation_box(net, j, relax, z1, radius)
+        relax.append(relu_relaxation_sx(lo, hi))
+    return _backward(net, net.n_layers - 1, relax)
+
+
+def step_bounds_sx(dyn: NNDM, center: Any, radius: Any) -> SXBounds:
+    r"""Bounds of :math:`x^+ = x + dt\, f(x, u)` in :math:`(x, u)` over a box (``reach.step_bounds``).
+
+    ``center``/``radius`` have ``n_x + n_u`` rows, state first. The skip connection is
+    exact: :math:`A = [I\;0] + dt\,A_f`, :math:`b = dt\,b_f`.
+    """
+    f = crown_sx(dyn.net, center, radius)
+    nx, dt = dyn.state_dim, dyn.dt
+    eye = np.zeros((nx, dyn.net.n_in))
+    eye[:, :nx] = np.eye(nx)
+    E = _dm(eye)
+    return SXBounds(E + dt * f.lower_A, dt * f.lower_b, E + dt * f.upper_A, dt * f.upper_b)
+
+
+def _substitute(stacked: list[Any], nx: int) -> Any:
+    """Theorem 1 on stacked one-step bounds ``[[A_up, b_up], [A_lo, b_lo]]`` (``reach._substitute``).
+
+    Returns ``[[W_up, b_up], [-W_lo, -b_lo]]`` with columns ``[x_0 | u_0 .. u_{k-1} | 1]``.
+    """
+    last = stacked[-1]
+    M = ca.vertcat(last[:nx, :], -last[nx:, :])
+    for S in reversed(stacked[:-1]):
+        Mx = M[:, :nx]
+        new = ca.mtimes(ca.horzcat(ca.fmax(Mx, 0.0), ca.fmin(Mx, 0.0)), S)
+        ncol = M.shape[1]
+        M = ca.horzcat(new[:, :-1], M[:, nx : ncol - 1], M[:, ncol - 1] + new[:, -1])
+    return M
+
+
+def recursion_boxes_sx(dyn: NNDM, x: Any, us: list[Any], eps: FloatArray) -> list[tuple[Any, Any]]:
+    r"""The boxes ``R_1..R_N`` of the recursion (Theorem 1 + Corollary 1) as SX expressions.
+
+    Parameters
+    ----------
+    dyn : NNDM
+    x : casadi.SX, shape ``(n_x, 1)``
+        The initial state (a point: the box ``R_0 = {x}``).
+    us : list of casadi.SX, each ``(n_u, 1)``
+        Nominal controls; step ``i`` takes any input in ``[û_i - eps, û_i + eps]``.
+    eps : ndarray, shape ``(n_u,)``
+        Perturbation radius per control.
+
+    Returns
+    -------
+    list of (lower, upper)
+        SX column vectors ``(n_x, 1)``: ``R_i = [lower_i, upper_i]`` for ``i = 1..N``.
+
+    Notes
+    -----
+    Step ``j``'s one-step CROWN bound is taken over ``R_j × [û_j ± eps]`` (the box of the
+    previous step), the linear bounds are substituted back to ``(x, û_0..û_j)`` without
+    wrapping, then concretized over ``{x} × Π [û_i ± eps]``, as
+    :func:`milpreach.bounds.reach.reach` with ``method="recursion"`` does.
+    """
+    nx = dyn.state_dim
+    e = _dm(eps)
+    c_state, r_state = x, SX.zeros(nx, 1)
+    centers: list[Any] = [x]
+    radii: list[Any] = [SX.zeros(nx, 1)]
+    stacked: list[Any] = []
+    boxes: list[tuple[Any, Any]] = []
+    for u in us:
+        # numpy takes the center and radius of [u - eps, u + eps]; u and eps are the same
+        # numbers up to rounding, and a constant radius keeps the graph small
+        c_u, r_u = u, SX(e)
+        S = step_bounds_sx(dyn, ca.vertcat(c_state, c_u), ca.vertcat(r_state, r_u))
+        stacked.append(
+            ca.vertcat(ca.horzcat(S.upper_A, S.upper_b), ca.horzcat(S.lower_A, S.lower_b))
+        )
+        centers.append(c_u)
+        radii.append(r_u)
+        M = _substitute(stacked, nx)
+        c, r = ca.vertcat(*centers), ca.vertcat(*radii)
+        W_up, b_up = M[:nx, :-1], M[:nx, -1]
+        W_lo, b_lo = -M[nx:, :-1], -M[nx:, -1]
+        lo = _concretize(W_lo, b_lo, c, r, upper=False)
+        hi = _concretize(W_up, b_up, c, r, upper=True)
+        # As LinearBounds.box(): rounding can leave lo a hair above hi for exact bounds.
+        lo, hi = ca.fmin(lo, hi), ca.fmax(lo, hi)
+        boxes.append((lo, hi))
+        c_state, r_state = (lo + hi) / 2.0, (hi - lo) / 2.0
+    return boxes
+
+
+def _eps_vector(dyn: NNDM, eps: ArrayLike) -> FloatArray:
+    E = as_float_array("eps", eps)
+    nu = dyn.control_dim
+    if E.ndim == 0:
+        E = np.full(nu, float(E))
+    if E.shape != (nu,):
+        raise ShapeError(f"`eps` has shape {E.shape}; expected a scalar or ({nu},), one radius per control.")
+    if not np.all(np.isfinite(E)) or np.any(E < 0):
+        raise ValidationError(f"`eps` must be a finite number >= 0; got {E.tolist()}.")
+    return E
+
+
+def reach_function(dyn: NNDM, horizon: int, eps: ArrayLike) -> ca.Function:
+    r"""One CasADi function ``reach(x, u) -> (lower, upper)`` for the recursion boxes.
+
+    Parameters
+    ----------
+    dyn : NNDM
+    horizon : int
+        ``N``, the number of steps.
+    eps : float or array_like, shape ``(n_u,)``
+        Perturbation radius per control (baked into the function).
+
+    Returns
+    -------
+    casadi.Function
+        Inputs ``x`` (``(n_x, 1)``) and ``u`` (``(N n_u, 1)``, step-major: ``û_0`` first);
+        outputs ``lower`` and ``upper`` of shape ``(n_x, N)``, column ``i`` bounding
+        ``x_{i+1}``. Call it on numbers, or on SX/MX symbols to embed it in an NLP.
+    """
+    if not isinstance(dyn, NNDM):
+        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
+    N = check_positive_int("horizon", horizon)
+    e = _eps_vector(dyn, eps)
+    nx, nu = dyn.state_dim, dyn.control_dim
+    x = SX.sym("x", nx)
+    u = SX.sym("u", N * nu)
+    boxes = recursion_boxes_sx(dyn, x, [u[i * nu : (i + 1) * nu] for i in range(N)], e)
+    lower = ca.horzcat(*[b[0] for b in boxes])
+    upper = ca.horzcat(*[b[1] for b in boxes])
+    return ca.Function("reach", [x, u], [lower, upper], ["x", "u"], ["lower", "upper"])

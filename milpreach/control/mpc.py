@@ -1,0 +1,658 @@
+"""Robust tracking MPC: the controller, the formulation registry and the IPOPT formulations.
+
+``MPC(prob, formulation, solver)`` looks up one implementation per (formulation, solver)
+pair; a new pair is one class decorated with :func:`register` in any module.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, check_positive_float, check_positive_int
+from milpreach.bounds.reach import reach
+from milpreach.control.problem import (
+    RobustTracking,
+    box_in_polytope_violation,
+    reach_linear_bounds,
+    reach_linear_constraints,
+    state_constraint_blocks,
+)
+from milpreach.control.results import StepResult, StepStatus
+from milpreach.errors import ValidationError
+from milpreach.sets import Box
+
+__all__ = [
+    "FORMULATIONS",
+    "MPC",
+    "Check",
+    "IpoptStep",
+    "NaiveIpopt",
+    "PreparedStep",
+    "ReachIpopt",
+    "ReachLinearIpopt",
+    "StepContext",
+    "StepSolver",
+    "available_formulations",
+    "bounds_violation",
+    "fallback_controls",
+    "register",
+    "shift_controls",
+    "state_violation",
+]
+
+# ====================================================================== registry
+#: (formulation, solver) -> implementation class. Filled by :func:`register`.
+FORMULATIONS: dict[tuple[str, str], type[StepSolver]] = {}
+
+# Modules that register more pairs when imported; a missing one (not written yet, or an
+# optional backend) is skipped, any other import error is raised.
+_PLUGIN_MODULES = ("milpreach.control.tube", "milpreach.control.highs_steps")
+_loaded_plugins: set[str] = set()
+
+
+def register(formulation: str, solver: str) -> Callable[[type[StepSolver]], type[StepSolver]]:
+    """Class decorator: make ``cls`` the implementation of ``(formulation, solver)``.
+
+    ``cls`` must subclass :class:`StepSolver`. Registering a taken pair is an error
+    (re-registering the same class, as on a module reload, is allowed).
+    """
+
+    def deco(cls: type[StepSolver]) -> type[StepSolver]:
+        if not (isinstance(cls, type) and issubclass(cls, StepSolver)):
+            raise TypeError(f"@register({formulation!r}, {solver!r}) expects a StepSolver subclass; got {cls!r}.")
+        key = (formulation, solver)
+        old = FORMULATIONS.get(key)
+        if old is not None and old.__qualname__ != cls.__qualname__:
+            raise ValidationError(
+                f"{key} is already registered to {old.__qualname__}; cannot register {cls.__qualname__}."
+            )
+        cls.formulation, cls.solver = formulation, solver
+        FORMULATIONS[key] = cls
+        return cls
+
+    return deco
+
+
+def _load_plugins() -> None:
+    for name in _PLUGIN_MODULES:
+        if name in _loaded_plugins:
+            continue
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+        _loaded_plugins.add(name)
+
+
+def available_formulations() -> list[tuple[str, str]]:
+    """Every registered ``(formulation, solver)`` pair, sorted."""
+    _load_plugins()
+    return sorted(FORMULATIONS)
+
+
+# ====================================================================== step interface
+@dataclass(frozen=True)
+class StepContext:
+    """What the controller remembers between steps, handed to every step solver.
+
+    Attributes
+    ----------
+    k : int
+        Number of steps solved since the last reset.
+    previous : ndarray, shape ``(N, n_u)``, or None
+        The previous step's nominal controls (None on the first step).
+    guess : ndarray, shape ``(N, n_u)``, or None
+        The warm start: ``previous`` shifted by one step (None on the first step or when
+        warm starting is off).
+    u_prev : ndarray, shape ``(n_u,)``
+        The control applied at the previous step (zeros on the first step); the tube
+        formulation linearizes at ``(x_k, u_prev)``.
+    """
+
+    k: int
+    previous: FloatArray | None
+    guess: FloatArray | None
+    u_prev: FloatArray
+
+
+def shift_controls(u_nominal: FloatArray) -> FloatArray:
+    """``[û_1, ..., û_{N-1}, û_{N-1}]``: a nominal sequence moved on by one step, shape ``(N, n_u)``."""
+    return np.concatenate([u_nominal[1:], u_nominal[-1:]], axis=0)
+
+
+def fallback_controls(
+    prob: RobustTracking, previous: FloatArray | None, box: Box | None = None
+) -> tuple[str, FloatArray]:
+    """The documented fallback sequence for a step without a usable solution.
+
+    * ``"shifted"``: the previous step's nominal controls shifted by one step
+      (:func:`shift_controls`), clipped to ``box``;
+    * ``"zero"`` (first step, nothing to shift): the zero control clipped to ``box``.
+
+    ``box`` defaults to ``U ⊖ W``, or ``U`` when ``U ⊖ W`` is empty, so ``u + w`` stays in
+    ``U`` whenever that is possible at all.
+
+    Returns
+    -------
+    name : str
+    controls : ndarray, shape ``(N, n_u)``
+    """
+    if box is None:
+        box = prob.tightened_controls() or prob.U
+    if previous is not None:
+        return "shifted", np.clip(shift_controls(previous), box.lower, box.upper)
+    zero = np.zeros((prob.horizon, prob.control_dim))
+    return "zero", np.clip(zero, box.lower, box.upper)
+
+
+class StepSolver(ABC):
+    """One (formulation, solver) implementation: solves the step problem at ``x_k``.
+
+    Subclasses are built once per controller (``__init__(prob, **options)``; unknown
+    options are errors) and called once per step. Register them with :func:`register`.
+    """
+
+    formulation: ClassVar[str] = ""
+    solver: ClassVar[str] = ""
+
+    def __init__(self, prob: RobustTracking, **options: Any) -> None:
+        self.prob = prob
+
+    @abstractmethod
+    def solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
+        """Solve at state ``x`` ``(n_x,)`` with references ``refs`` ``(N + 1, n_x)`` (both validated)."""
+
+    def reset(self) -> None:  # noqa: B027 - a hook, most solvers keep no state
+        """Forget any state kept between steps (solver multipliers, ...)."""
+
+
+# ====================================================================== the controller
+class MPC:
+    r"""A receding-horizon robust tracking controller.
+
+    Parameters
+    ----------
+    prob : RobustTracking
+    formulation : str
+        ``"reach"`` (the paper's Problem 3), ``"reach-linear"``, ``"naive"``, ``"tube"``
+        (Problem 2), or ``"exact"``; see :func:`available_formulations` for the pairs.
+    solver : str
+        ``"ipopt"`` or ``"highs"``.
+    **options
+        Passed to the implementation; unknown options are errors. IPOPT formulations:
+        see :class:`IpoptStep`.
+
+    Notes
+    -----
+    The controller keeps the previous nominal controls (the warm start and the fallback)
+    and the previous applied control (the tube linearization point); :meth:`reset`
+    forgets them. ``solve`` never raises for an infeasible step: it returns a
+    :class:`StepResult` with status ``INFEASIBLE`` or ``FALLBACK`` and the fallback
+    (:func:`fallback_controls`) applied.
+    """
+
+    def __init__(self, prob: RobustTracking, formulation: str = "reach", solver: str = "ipopt", **options: Any) -> None:
+        if not isinstance(prob, RobustTracking):
+            raise TypeError(f"`prob` must be a RobustTracking; got {type(prob).__name__}.")
+        key = (formulation, solver)
+        if key not in FORMULATIONS:
+            _load_plugins()
+        if key not in FORMULATIONS:
+            pairs = ", ".join(f"({f!r}, {s!r})" for f, s in sorted(FORMULATIONS))
+            raise ValidationError(
+                f"no implementation of formulation={formulation!r} with solver={solver!r}; "
+                f"the allowed (formulation, solver) pairs are: {pairs}."
+            )
+        self._prob = prob
+        self._impl = FORMULATIONS[key](prob, **options)
+        self.reset()
+
+    @property
+    def prob(self) -> RobustTracking:
+        """The problem being controlled."""
+        return self._prob
+
+    @property
+    def formulation(self) -> str:
+        """The formulation name."""
+        return self._impl.formulation
+
+    @property
+    def solver(self) -> str:
+        """The solver name."""
+        return self._impl.solver
+
+    @property
+    def implementation(self) -> StepSolver:
+        """The registered step solver doing the work."""
+        return self._impl
+
+    def __repr__(self) -> str:
+        return f"MPC(formulation={self.formulation!r}, solver={self.solver!r}, prob={self._prob!r})"
+
+    def reset(self) -> None:
+        """Forget the warm start, the previous nominal controls and the previous applied control."""
+        self._k = 0
+        self._previous: FloatArray | None = None
+        self._u_prev = np.zeros(self._prob.control_dim)
+        self._impl.reset()
+
+    def solve(self, x: ArrayLike, refs: ArrayLike) -> StepResult:
+        """Solve one step and remember its solution for the next.
+
+        Parameters
+        ----------
+        x : array_like, shape ``(n_x,)``
+            The current state ``x_k``.
+        refs : array_like, shape ``(N + 1, n_x)``
+            The references ``r_k..r_{k+N}``.
+
+        Returns
+        -------
+        StepResult
+        """
+        xv = self._prob.check_state(x)
+        rv = self._prob.check_refs(refs)
+        guess = None if self._previous is None else shift_controls(self._previous)
+        ctx = StepContext(self._k, self._previous, guess, self._u_prev.copy())
+        result = self._impl.solve(xv, rv, ctx)
+        self._k += 1
+        self._previous = np.array(result.u_nominal)
+        self._u_prev = np.array(result.u)
+        return result
+
+
+# ====================================================================== IPOPT
+# IPOPT return statuses (CasADi's ``stats()["return_status"]``) that mean "converged".
+_IPOPT_CONVERGED = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
+_IPOPT_INFEASIBLE = frozenset({"Infeasible_Problem_Detected"})
+
+_IPOPT_DEFAULTS: dict[str, Any] = {
+    "print_level": 0,
+    "sb": "yes",
+    # the re-check is at 1e-7; leave IPOPT's own feasibility far below it
+    "constr_viol_tol": 1e-9,
+    "tol": 1e-8,
+}
+
+
+@dataclass
+class PreparedStep:
+    """The numbers one IPOPT step needs beyond ``x`` and ``refs`` (built by a formulation).
+
+    Attributes
+    ----------
+    controls : Box or None
+        Bounds on every nominal control ``û_i``; None when the set is empty.
+    ubg : ndarray, shape ``(m,)``
+        Upper bounds of the constraint expressions (lower bounds are ``-inf``).
+    q : ndarray
+        Values of the formulation's extra parameters (empty for most).
+    set_time : float
+        Seconds spent computing sets for this step.
+    infeasible : str or None
+        Why the step is infeasible before solving (status INFEASIBLE, fallback applied).
+    failed : str or None
+        Why the step problem could not be formed (status FALLBACK, fallback applied),
+        e.g. no stabilizing tube gain.
+    data : dict
+        Formulation-specific values (the tube's K and Z_k, ...).
+    """
+
+    controls: Box | None
+    ubg: FloatArray
+    q: FloatArray
+    set_time: float = 0.0
+    infeasible: str | None = None
+    failed: str | None = None
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Check:
+    """A numpy re-check of a candidate ``û``: worst violation (``<= tol`` passes), sets, details."""
+
+    violation: float
+    sets: tuple[Any, ...]
+    info: dict[str, Any]
+    set_time: float = 0.0
+
+
+class IpoptStep(StepSolver):
+    r"""Base of the IPOPT formulations: one CasADi ``nlpsol`` per controller.
+
+    Decision variables are the stacked nominal controls ``û`` (``N n_u``); the nominal
+    states are the NNDM rolled out from ``x_k`` (single shooting, ReLU as ``fmax``); the
+    parameters are ``x_k``, the references and the formulation's extra data, so the NLP
+    is built once and re-solved every step with new numbers.
+
+    Options
+    -------
+    hessian : {"limited-memory", "exact"}
+        IPOPT's Hessian: L-BFGS (default, fastest here) or CasADi's exact Hessian.
+    max_iter : int
+        IPOPT iteration limit (default 100).
+    warm_start : bool
+        Start from the previous solution shifted by one step (default True).
+    check_tol : float
+        Tolerance of the numpy re-check of the constraints (default 1e-7).
+    ipopt : dict
+        More IPOPT options by name (``{"mu_init": 1e-3}``); unknown names are errors.
+    """
+
+    def __init__(
+        self,
+        prob: RobustTracking,
+        *,
+        hessian: str = "limited-memory",
+        max_iter: int = 100,
+        warm_start: bool = True,
+        check_tol: float = 1e-7,
+        ipopt: dict[str, Any] | None = None,
+    ) -> None:
+        import casadi as ca
+
+        super().__init__(prob)
+        if hessian not in ("limited-memory", "exact"):
+            raise ValidationError(f"`hessian` must be 'limited-memory' or 'exact'; got {hessian!r}.")
+        if not isinstance(warm_start, bool):
+            raise ValidationError(f"`warm_start` must be True or False; got {warm_start!r}.")
+        if ipopt is not None and not isinstance(ipopt, dict):
+            raise TypeError(f"`ipopt` must be a dict of IPOPT options; got {type(ipopt).__name__}.")
+        self.hessian = hessian
+        self.max_iter = check_positive_int("max_iter", max_iter)
+        self.warm_start = warm_start
+        self.check_tol = check_positive_float("check_tol", check_tol)
+        N, nx, nu = prob.horizon, prob.state_dim, prob.control_dim
+        SX = ca.SX
+        u = SX.sym("u", N * nu)
+        x = SX.sym("x", nx)
+        r = SX.sym("r", (N + 1) * nx)
+        q = SX.sym("q", self._n_extra())
+        us = [u[i * nu : (i + 1) * nu] for i in range(N)]
+        refs = [r[i * nx : (i + 1) * nx] for i in range(N + 1)]
+        from milpreach.control.casadi_crown import nominal_rollout_sx
+
+        xs = nominal_rollout_sx(prob.dyn, x, us)
+        Q, R, Qf = (ca.DM(np.array(M)) for M in (prob.Q, prob.R, prob.Qf))
+        cost = 0
+        for i in range(N):
+            e = xs[i] - refs[i]
+            cost += ca.bilin(Q, e, e) + ca.bilin(R, us[i], us[i])
+        e = xs[N] - refs[N]
+        cost += ca.bilin(Qf, e, e)
+        g = self._constraints(x, us, xs, q)
+        opts: dict[str, Any] = {"print_time": False}
+        ipopt_opts = {**_IPOPT_DEFAULTS, "max_iter": self.max_iter}
+        if hessian == "limited-memory":
+            ipopt_opts["hessian_approximation"] = "limited-memory"
+        ipopt_opts.update(ipopt or {})
+        opts.update({f"ipopt.{k}": v for k, v in ipopt_opts.items()})
+        nlp = {"x": u, "p": ca.vertcat(x, r, q), "f": cost, "g": g}
+        try:
+            self._nlp = ca.nlpsol(f"{type(self).__name__}", "ipopt", nlp, opts)
+        except RuntimeError as exc:
+            msg = str(exc).strip().splitlines()[-1]
+            raise ValidationError(f"IPOPT rejected the options {sorted(ipopt or {})}: {msg}") from None
+        self._n_g = int(g.shape[0])
+        self._lam_x: FloatArray | None = None
+        self._lam_g: FloatArray | None = None
+
+    # ------------------------------------------------------------------ formulation hooks
+    def _n_extra(self) -> int:
+        """Number of extra parameters ``q`` (per-step numbers in the constraints)."""
+        return 0
+
+    @abstractmethod
+    def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
+        """The constraint expressions ``g`` (SX column), imposed as ``g <= ubg``."""
+
+    @abstractmethod
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
+        """Per-step numbers: control bounds, ``ubg``, ``q`` and any sets."""
+
+    @abstractmethod
+    def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
+        """Re-check candidate controls ``u`` ``(N, n_u)`` in numpy against the formulation."""
+
+    def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: PreparedStep) -> FloatArray:
+        """The control applied at ``x`` given the nominal solution (default: ``û_0``)."""
+        return np.array(u[0])
+
+    # ------------------------------------------------------------------ one step
+    def reset(self) -> None:
+        self._lam_x = None
+        self._lam_g = None
+
+    def solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
+        prob = self.prob
+        N, nu = prob.horizon, prob.control_dim
+        prep = self._prepare(x, refs, context)
+        if prep.failed is not None:
+            return self._fallback(x, refs, context, prep, StepStatus.FALLBACK, {"reason": prep.failed}, 0.0)
+        if prep.controls is None or prep.infeasible is not None:
+            reason = prep.infeasible or "the control constraint set is empty"
+            return self._fallback(x, refs, context, prep, StepStatus.INFEASIBLE, {"reason": reason}, 0.0)
+        box = prep.controls
+        lbx, ubx = np.tile(box.lower, N), np.tile(box.upper, N)
+        guess = context.guess if (self.warm_start and context.guess is not None) else np.zeros((N, nu))
+        x0 = np.clip(guess.reshape(-1), lbx, ubx)
+        p = np.concatenate([x, refs.reshape(-1), prep.q])
+        args: dict[str, Any] = {"x0": x0, "p": p, "lbx": lbx, "ubx": ubx, "ubg": prep.ubg, "lbg": -np.inf}
+        t0 = time.perf_counter()
+        try:
+            sol = self._nlp(**args)
+        except RuntimeError as exc:  # an evaluation error inside CasADi
+            solve_time = time.perf_counter() - t0
+            failure = {"reason": f"CasADi/IPOPT raised: {exc}", "return_status": "exception"}
+            return self._fallback(x, refs, context, prep, StepStatus.FALLBACK, failure, solve_time)
+        solve_time = time.perf_counter() - t0
+        stats = self._nlp.stats()
+        ret = str(stats.get("return_status", "unknown"))
+        u = np.asarray(sol["x"], dtype=np.float64).reshape(N, nu)
+        info: dict[str, Any] = {
+            "return_status": ret,
+            "iterations": int(stats.get("iter_count", -1)),
+            "objective_ipopt": float(sol["f"]),
+            "initial_guess": x0.reshape(N, nu).copy(),
+        }
+        check = self._check(x, u, prep)
+        info.update(check.info)
+        info["violation"] = check.violation
+        info["verified"] = bool(check.violation <= self.check_tol)
+        if not info["verified"]:
+            status = StepStatus.INFEASIBLE if ret in _IPOPT_INFEASIBLE else StepStatus.FALLBACK
+            info["reason"] = (
+                f"IPOPT returned {ret} with constraint violation {check.violation:.3g} "
+                f"(re-check tolerance {self.check_tol:g})"
+            )
+            info["rejected_u_nominal"] = u
+            return self._fallback(x, refs, context, prep, status, info, solve_time)
+        self._lam_x = np.asarray(sol["lam_x"]).reshape(-1)
+        self._lam_g = np.asarray(sol["lam_g"]).reshape(-1)
+        status = StepStatus.LOCAL if ret in _IPOPT_CONVERGED else StepStatus.FEASIBLE
+        xs = prob.dyn.rollout(x, u)
+        return StepResult(
+            u=self._applied(x, u, xs, prep),
+            u_nominal=u,
+            x_nominal=xs,
+            cost=prob.objective(xs, u, refs),
+            status=status,
+            sets=check.sets,
+            set_time=prep.set_time + check.set_time,
+            solve_time=solve_time,
+            formulation=self.formulation,
+            solver=self.solver,
+            info=info,
+        )
+
+    def _fallback(
+        self,
+        x: FloatArray,
+        refs: FloatArray,
+        context: StepContext,
+        prep: PreparedStep,
+        status: StepStatus,
+        info: dict[str, Any],
+        solve_time: float,
+    ) -> StepResult:
+        """Apply :func:`fallback_controls` and report it, re-checked like any solution."""
+        prob = self.prob
+        name, u = fallback_controls(prob, context.previous, prep.controls)
+        check = self._check(x, u, prep)
+        info = {**info, "fallback_violation": check.violation, **{f"fallback_{k}": v for k, v in check.info.items()}}
+        xs = prob.dyn.rollout(x, u)
+        return StepResult(
+            u=self._applied(x, u, xs, prep),
+            u_nominal=u,
+            x_nominal=xs,
+            cost=prob.objective(xs, u, refs),
+            status=status,
+            sets=check.sets,
+            set_time=prep.set_time + check.set_time,
+            solve_time=solve_time,
+            formulation=self.formulation,
+            solver=self.solver,
+            fallback=name,
+            info=info,
+        )
+
+
+def _n_state_rows(prob: RobustTracking) -> int:
+    return sum(P.n_constraints for P, _ in state_constraint_blocks(prob))
+
+
+def state_violation(prob: RobustTracking, xs: FloatArray, shrink: list[FloatArray] | None = None) -> float:
+    """Worst ``H x̂_i - (h - shrink)`` over :func:`state_constraint_blocks` (``<= 0`` inside)."""
+    worst = -np.inf
+    for b, (P, i) in enumerate(state_constraint_blocks(prob)):
+        h = P.h if shrink is None else P.h - shrink[b]
+        worst = max(worst, float(np.max(P.H @ xs[i] - h)))
+    return worst
+
+
+def bounds_violation(u: FloatArray, box: Box | None) -> float:
+    """Worst excursion of the rows of ``u`` ``(N, n_u)`` outside ``box`` (``<= 0`` inside; inf for no box)."""
+    if box is None:
+        return np.inf
+    return float(max(np.max(box.lower - u), np.max(u - box.upper)))
+
+
+@register("reach", "ipopt")
+class ReachIpopt(IpoptStep):
+    r"""The paper's Problem 3 by IPOPT: :math:`R_i(x_k, \hat u) \subseteq X`, :math:`\hat u_i \in U \ominus W`.
+
+    .. math::
+        \min_{\hat u}\ \text{(Problem 3 cost on } \hat x = \text{NNDM rollout)}
+        \quad\text{s.t.}\quad H_+ \overline R_i + H_- \underline R_i \le h\ (i = 1..N),
+        \quad \hat u_i \in U \ominus W
+
+    with ``R_i`` the recursion boxes (Theorem 1 + Corollary 1) over ``[û ± eps]`` built as
+    CasADi expressions (:mod:`milpreach.control.casadi_crown`); ``X_f`` adds its rows at
+    ``i = N``. After each solve the boxes are recomputed with numpy ``reach`` at the
+    solution: ``info["casadi_numpy_gap"]`` (expected <= 1e-9) and ``info["violation"]``
+    (the worst ``H_+ \overline R + H_- \underline R - h``) are recorded, and a solution
+    whose violation exceeds ``check_tol`` is not applied.
+    """
+
+    def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
+        import casadi as ca
+
+        from milpreach.control.casadi_crown import reach_function
+
+        prob = self.prob
+        self._reach_fn = reach_function(prob.dyn, prob.horizon, prob.eps)
+        lower, upper = self._reach_fn(x, ca.vertcat(*us))
+        rows = []
+        for P, i in state_constraint_blocks(prob):
+            Hp, Hn = ca.DM(np.maximum(P.H, 0.0)), ca.DM(np.minimum(P.H, 0.0))
+            rows.append(ca.mtimes(Hp, upper[:, i - 1]) + ca.mtimes(Hn, lower[:, i - 1]))
+        return ca.vertcat(*rows)
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
+        ubg = np.concatenate([P.h for P, _ in state_constraint_blocks(self.prob)])
+        return PreparedStep(self.prob.tightened_controls(), ubg, np.zeros(0))
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
+        prob = self.prob
+        t0 = time.perf_counter()
+        boxes = reach(prob.dyn, x, u, prob.eps, method="recursion").boxes
+        set_time = time.perf_counter() - t0
+        lo = np.stack([b.lower for b in boxes])
+        hi = np.stack([b.upper for b in boxes])
+        c_lo, c_hi = self._reach_fn(x, u.reshape(-1))
+        gap = float(max(np.abs(c_lo.full().T - lo).max(), np.abs(c_hi.full().T - hi).max()))
+        worst = bounds_violation(u, prep.controls)
+        for P, i in state_constraint_blocks(prob):
+            worst = max(worst, float(box_in_polytope_violation(P, lo[i - 1], hi[i - 1]).max()))
+        return Check(worst, tuple(boxes), {"casadi_numpy_gap": gap}, set_time)
+
+
+@register("reach-linear", "ipopt")
+class ReachLinearIpopt(IpoptStep):
+    r"""``reach-linear`` by IPOPT: the affine constraints ``G û <= g`` of :func:`reach_linear_constraints`.
+
+    The recursion's relaxations are fixed over the whole control range ``U`` at ``x_k``, so
+    ``R_i`` is affine in ``û`` (:func:`milpreach.control.problem.reach_linear_bounds`);
+    ``G`` enters the NLP as a parameter, so one ``nlpsol`` serves every step. The cost
+    is Problem 3's on the NNDM rollout; ``û_i ∈ U ⊖ W``.
+    """
+
+    def _n_extra(self) -> int:
+        return _n_state_rows(self.prob) * self.prob.horizon * self.prob.control_dim
+
+    def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
+        import casadi as ca
+
+        m, n = _n_state_rows(self.prob), self.prob.horizon * self.prob.control_dim
+        # q holds G row-major; CasADi reshapes column-major, hence the transpose
+        G = ca.reshape(q, n, m).T
+        return ca.mtimes(G, ca.vertcat(*us))
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
+        t0 = time.perf_counter()
+        G, g = reach_linear_constraints(self.prob, x)
+        lin = reach_linear_bounds(self.prob, x)
+        set_time = time.perf_counter() - t0
+        data = {"G": G, "g": g, "lin": lin}
+        return PreparedStep(self.prob.tightened_controls(), g, G.reshape(-1), set_time, data=data)
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
+        G, g, lin = prep.data["G"], prep.data["g"], prep.data["lin"]
+        lo, hi = lin.boxes(u)
+        worst = max(float(np.max(G @ u.reshape(-1) - g)), bounds_violation(u, prep.controls))
+        boxes = tuple(Box._trusted(np.minimum(lo[i], hi[i]), np.maximum(lo[i], hi[i])) for i in range(lo.shape[0]))
+        return Check(worst, boxes, {})
+
+
+@register("naive", "ipopt")
+class NaiveIpopt(IpoptStep):
+    r"""The disturbance ignored: :math:`\hat x_i \in X` (``i = 1..N``, ``X_f`` at ``N``), :math:`\hat u_i \in U`.
+
+    The baseline of the paper's Table 3: it tracks aggressively and, near the
+    constraints, the perturbed state leaves ``X``.
+    """
+
+    def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
+        import casadi as ca
+
+        return ca.vertcat(*[ca.mtimes(ca.DM(np.array(P.H)), xs[i]) for P, i in state_constraint_blocks(self.prob)])
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
+        ubg = np.concatenate([P.h for P, _ in state_constraint_blocks(self.prob)])
+        return PreparedStep(self.prob.U, ubg, np.zeros(0))
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
+        xs = self.prob.dyn.rollout(x, u)
+        worst = max(state_violation(self.prob, xs), bounds_violation(u, prep.controls))
+        return Check(worst, (), {})
+

@@ -1,0 +1,232 @@
+"""Tube MPC, the paper's baseline (Problem 2): the tube sets at each step and the IPOPT formulation.
+
+:func:`tube_sets_at` linearizes the NNDM, computes the LQR gain and the outer mRPI set
+``Z_k`` and tightens the constraints; any solver's tube formulation can use it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, as_vector, check_positive_float, check_positive_int, readonly
+from milpreach.control.mpc import (
+    Check,
+    IpoptStep,
+    PreparedStep,
+    StepContext,
+    bounds_violation,
+    register,
+    state_violation,
+)
+from milpreach.control.problem import RobustTracking, state_constraint_blocks
+from milpreach.control.tube_sets import dlqr, mrpi_approximation
+from milpreach.errors import SolverError, ValidationError
+from milpreach.sets import Box, Zonotope, pontryagin_difference
+
+__all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at"]
+
+
+def linearize(prob: RobustTracking, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    r"""The linearization of the paper's tube MPC at ``(x, u)``.
+
+    :math:`A = I + dt\, \partial f/\partial x` and :math:`B = dt\, \partial f/\partial u`.
+
+    Uses :meth:`ReLUNetwork.jacobian` (a ReLU at its kink counts as inactive).
+
+    Returns
+    -------
+    A : ndarray, shape ``(n_x, n_x)``
+    B : ndarray, shape ``(n_x, n_u)``
+    """
+    nx = prob.state_dim
+    xv = as_vector("x", x, nx)
+    uv = as_vector("u", u, prob.control_dim)
+    J = prob.dyn.net.jacobian(np.concatenate([xv, uv]))
+    dt = prob.dyn.dt
+    return readonly(np.eye(nx) + dt * J[:, :nx]), readonly(dt * J[:, nx:])
+
+
+@dataclass(frozen=True, eq=False)
+class TubeSets:
+    r"""The tube of one step: gain, invariant set and tightened constraints.
+
+    Attributes
+    ----------
+    A, B : ndarray, shapes ``(n_x, n_x)``, ``(n_x, n_u)``
+        The linearization (:func:`linearize`).
+    K : ndarray, shape ``(n_u, n_x)``
+        LQR gain with ``u = û + K (x - x̂)`` (``A + B K`` Schur stable).
+    Z : Zonotope
+        Outer approximation of the minimal RPI set of ``e+ = (A + B K) e + B w``, ``w ∈ W``.
+    state_shrink : tuple of ndarray
+        Per block of :func:`~milpreach.control.problem.state_constraint_blocks`, the
+        support :math:`h_Z(H_j)` of every row: ``x̂_i ∈ X ⊖ Z`` is ``H x̂_i <= h - shrink``.
+    controls : Box or None
+        ``U ⊖ K Z ⊖ W``; None when it is empty.
+    state_empty : bool
+        True when some ``X ⊖ Z`` (or ``X_f ⊖ Z``) is empty.
+    set_time : float
+        Seconds for the linearization, the gain and ``Z``.
+    info : dict
+        ``mrpi_terms`` (``s``), ``mrpi_alpha``, ``spectral_radius`` of ``A + B K``.
+    """
+
+    A: FloatArray
+    B: FloatArray
+    K: FloatArray
+    Z: Zonotope
+    state_shrink: tuple[FloatArray, ...]
+    controls: Box | None
+    state_empty: bool
+    set_time: float
+    info: dict[str, Any]
+
+
+def tube_sets_at(
+    prob: RobustTracking,
+    x: ArrayLike,
+    u: ArrayLike,
+    *,
+    epsilon: float = 1e-2,
+    relative: bool = True,
+    max_terms: int = 1000,
+) -> TubeSets:
+    r"""Problem 2's sets at ``x_k``, linearizing at ``(x_k, u_{k-1})``.
+
+    1. :math:`A, B` from :func:`linearize`;
+    2. :math:`K` = ``dlqr(A, B, Q, R)`` (``u = K x`` convention);
+    3. :math:`Z_k` = outer mRPI set of :math:`A + BK` with disturbance :math:`B W`
+       (Raković et al. 2005, :func:`milpreach.control.tube_sets.mrpi_approximation`),
+       a zonotope;
+    4. :math:`X \ominus Z_k` by support functions (one :math:`h_{Z}(H_j)` per row of
+       ``X``), :math:`U \ominus K Z_k \ominus W` as a box.
+
+    Parameters
+    ----------
+    prob : RobustTracking
+    x : array_like, shape ``(n_x,)``
+    u : array_like, shape ``(n_u,)``
+        The linearization control (the previous applied control).
+    epsilon, relative, max_terms
+        Accuracy of the mRPI approximation (see ``mrpi_approximation``); by default 1%
+        of the size of the set.
+
+    Raises
+    ------
+    ValidationError
+        When LQR finds no stabilizing gain (e.g. the model ignores ``u`` at this point,
+        or ``R`` is singular).
+    SolverError
+        When the mRPI accuracy is not reached within ``max_terms``.
+    """
+    t0 = time.perf_counter()
+    A, B = linearize(prob, x, u)
+    K, _ = dlqr(A, B, prob.Q, prob.R)
+    approx = mrpi_approximation(
+        A + B @ K, Zonotope.from_box(prob.W).linear_map(B), epsilon=epsilon, max_terms=max_terms, relative=relative
+    )
+    Z = approx.zonotope
+    set_time = time.perf_counter() - t0
+    shrink = tuple(readonly(np.atleast_1d(Z.support(P.H))) for P, _ in state_constraint_blocks(prob))
+    empty = any(pontryagin_difference(P, Z) is None for P, _ in state_constraint_blocks(prob))
+    U1 = pontryagin_difference(prob.U, Z.linear_map(K))
+    controls = None if U1 is None else pontryagin_difference(U1, prob.W)
+    assert controls is None or isinstance(controls, Box)
+    info = {"mrpi_terms": approx.s, "mrpi_alpha": approx.alpha, "spectral_radius": approx.spectral_radius}
+    return TubeSets(A, B, K, Z, shrink, controls, empty, set_time, info)
+
+
+@register("tube", "ipopt")
+class TubeIpopt(IpoptStep):
+    r"""The tube baseline (Problem 2) by IPOPT.
+
+    .. math::
+        \min_{\hat u}\ \text{(Problem 2 cost)} \quad\text{s.t.}\quad
+        \hat x_{i+1} = \hat x_i + dt\, f(\hat x_i, \hat u_i),\ \hat x_0 = x_k,\quad
+        \hat x_i \in X \ominus Z_k\ (i = 1..N),\quad
+        \hat u_i \in U \ominus K Z_k \ominus W
+
+    with the nominal dynamics the NNDM itself and :math:`K, Z_k` from
+    :func:`tube_sets_at`. The applied control is :math:`u = \hat u_0 + K(x_k - \hat x_0)`,
+    which is :math:`\hat u_0` since :math:`\hat x_0 = x_k`. ``sets`` is ``(Z_k,)``.
+
+    Options
+    -------
+    mrpi_epsilon : float
+        Accuracy of ``Z_k`` (default 1e-2).
+    mrpi_relative : bool
+        Read ``mrpi_epsilon`` relative to the size of the set (default True).
+    mrpi_max_terms : int
+        Limit on the number of Minkowski terms (default 1000).
+    **options
+        Those of :class:`~milpreach.control.mpc.IpoptStep`.
+
+    Notes
+    -----
+    No stabilizing gain or no mRPI set: status FALLBACK. An empty ``X ⊖ Z_k`` or
+    ``U ⊖ K Z_k ⊖ W``: status INFEASIBLE. Both apply the documented fallback.
+    """
+
+    def __init__(
+        self,
+        prob: RobustTracking,
+        *,
+        mrpi_epsilon: float = 1e-2,
+        mrpi_relative: bool = True,
+        mrpi_max_terms: int = 1000,
+        **options: Any,
+    ) -> None:
+        self.mrpi_epsilon = check_positive_float("mrpi_epsilon", mrpi_epsilon)
+        if not isinstance(mrpi_relative, bool):
+            raise ValidationError(f"`mrpi_relative` must be True or False; got {mrpi_relative!r}.")
+        self.mrpi_relative = mrpi_relative
+        self.mrpi_max_terms = check_positive_int("mrpi_max_terms", mrpi_max_terms)
+        super().__init__(prob, **options)
+
+    def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
+        import casadi as ca
+
+        return ca.vertcat(*[ca.mtimes(ca.DM(np.array(P.H)), xs[i]) for P, i in state_constraint_blocks(self.prob)])
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
+        t0 = time.perf_counter()
+        try:
+            tube = tube_sets_at(
+                self.prob,
+                x,
+                context.u_prev,
+                epsilon=self.mrpi_epsilon,
+                relative=self.mrpi_relative,
+                max_terms=self.mrpi_max_terms,
+            )
+        except (ValidationError, SolverError) as exc:
+            return PreparedStep(None, np.zeros(0), np.zeros(0), time.perf_counter() - t0, failed=f"tube sets: {exc}")
+        blocks = state_constraint_blocks(self.prob)
+        ubg = np.concatenate([P.h - s for (P, _), s in zip(blocks, tube.state_shrink, strict=True)])
+        infeasible = None
+        if tube.state_empty:
+            infeasible = "X ⊖ Z_k is empty"
+        elif tube.controls is None:
+            infeasible = "U ⊖ K Z_k ⊖ W is empty"
+        return PreparedStep(tube.controls, ubg, np.zeros(0), tube.set_time, infeasible, data={"tube": tube})
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
+        tube: TubeSets | None = prep.data.get("tube")
+        xs = self.prob.dyn.rollout(x, u)
+        if tube is None:  # no tube this step: report the nominal states against X itself
+            return Check(state_violation(self.prob, xs), (), {})
+        worst = max(state_violation(self.prob, xs, list(tube.state_shrink)), bounds_violation(u, prep.controls))
+        info = {"K": tube.K, **tube.info}
+        return Check(worst, (tube.Z,), info)
+
+    def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: PreparedStep) -> FloatArray:
+        tube: TubeSets | None = prep.data.get("tube")
+        if tube is None:
+            return np.array(u[0])
+        # u = û_0 + K (x_k - x̂_0); x̂_0 = x_k, written out so the feedback law is explicit
+        return np.asarray(u[0] + tube.K @ (x - xs[0]), dtype=np.float64)
