@@ -138,6 +138,9 @@ def _backward(net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]]) -> SX
     upper pass, positive coefficients taking the upper line and negative ones the lower.
     """
     m = net.weights[j].shape[0]
+    if j == 0:  # an affine network: its own linear bounds, exactly
+        W, b = _dm(net.weights[0]), _dm(net.biases[0])
+        return SXBounds(SX(W), SX(b), SX(W), SX(b))
     lam, bias = _backward_to_first(net, j, relax)
     bias = bias + ca.mtimes(lam, _dm(net.biases[0]))
     lam = ca.mtimes(lam, _dm(net.weights[0]))
@@ -289,13 +292,14 @@ def recursion_boxes_sx(dyn: NNDM, x: Any, us: list[Any], eps: FloatArray) -> lis
 
 def _eps_vector(dyn: NNDM, eps: ArrayLike) -> FloatArray:
     E = as_float_array("eps", eps)
+    if not np.all(np.isfinite(E)) or np.any(E < 0):
+        shown = E.item() if E.ndim == 0 else E.tolist()
+        raise ValidationError(f"`eps` must be a finite number >= 0; got {shown}.")
     nu = dyn.control_dim
     if E.ndim == 0:
         E = np.full(nu, float(E))
     if E.shape != (nu,):
         raise ShapeError(f"`eps` has shape {E.shape}; expected a scalar or ({nu},), one radius per control.")
-    if not np.all(np.isfinite(E)) or np.any(E < 0):
-        raise ValidationError(f"`eps` must be a finite number >= 0; got {E.tolist()}.")
     return E
 
 

@@ -349,6 +349,9 @@ class IpoptStep(StepSolver):
         More IPOPT options by name (``{"mu_init": 1e-3}``); unknown names are errors.
     """
 
+    #: Names of the options the class accepts (subclasses extend it).
+    options: ClassVar[tuple[str, ...]] = ("check_tol", "hessian", "ipopt", "max_iter", "warm_start")
+
     def __init__(
         self,
         prob: RobustTracking,
@@ -358,9 +361,15 @@ class IpoptStep(StepSolver):
         warm_start: bool = True,
         check_tol: float = 1e-7,
         ipopt: dict[str, Any] | None = None,
+        **unknown: Any,
     ) -> None:
         import casadi as ca
 
+        if unknown:
+            raise TypeError(
+                f"the ({self.formulation!r}, {self.solver!r}) formulation got unexpected option(s) "
+                f"{', '.join(sorted(unknown))}; its options are {', '.join(self.options)}."
+            )
         super().__init__(prob)
         if hessian not in ("limited-memory", "exact"):
             raise ValidationError(f"`hessian` must be 'limited-memory' or 'exact'; got {hessian!r}.")

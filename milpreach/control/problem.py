@@ -69,7 +69,8 @@ def _sym_psd(name: str, value: ArrayLike, n: int, what: str, scalar_ok: bool) ->
     if asym.max() > 1e-10 * scale:
         i, j = (int(k) for k in np.unravel_index(np.argmax(asym), asym.shape))
         raise ValidationError(
-            f"`{name}` must be symmetric; {name}[{i}, {j}] = {M[i, j]!r} but {name}[{j}, {i}] = {M[j, i]!r}."
+            f"`{name}` must be symmetric; {name}[{i}, {j}] = {float(M[i, j])!r} "
+            f"but {name}[{j}, {i}] = {float(M[j, i])!r}."
         )
     M = (M + M.T) / 2.0
     low = float(np.linalg.eigvalsh(M).min())
@@ -98,14 +99,15 @@ def _check_origin_interior(name: str, S: StateSet) -> None:
             i = int(bad[0])
             raise ValidationError(
                 f"`{name}` must contain the origin in its interior; coordinate {i} spans "
-                f"[{S.lower[i]!r}, {S.upper[i]!r}]."
+                f"[{float(S.lower[i])!r}, {float(S.upper[i])!r}]."
             )
     else:
         bad = np.flatnonzero(S.h <= 0.0)
         if bad.size:
             i = int(bad[0])
             raise ValidationError(
-                f"`{name}` must contain the origin in its interior; row {i} of `H x <= h` has h[{i}] = {S.h[i]!r} <= 0."
+                f"`{name}` must contain the origin in its interior; row {i} of `H x <= h` "
+                f"has h[{i}] = {float(S.h[i])!r} <= 0."
             )
 
 

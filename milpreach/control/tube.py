@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -171,6 +171,8 @@ class TubeIpopt(IpoptStep):
     No stabilizing gain or no mRPI set: status FALLBACK. An empty ``X ⊖ Z_k`` or
     ``U ⊖ K Z_k ⊖ W``: status INFEASIBLE. Both apply the documented fallback.
     """
+
+    options: ClassVar[tuple[str, ...]] = (*IpoptStep.options, "mrpi_epsilon", "mrpi_max_terms", "mrpi_relative")
 
     def __init__(
         self,

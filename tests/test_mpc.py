@@ -1,0 +1,561 @@
+"""Robust tracking MPC: the problem, the registry and the IPOPT formulations on models with known answers."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+import pytest
+
+from milpreach.bounds.reach import reach
+from milpreach.control import mpc as mpc_module
+from milpreach.control.mpc import (
+    FORMULATIONS,
+    MPC,
+    StepContext,
+    StepSolver,
+    available_formulations,
+    fallback_controls,
+    register,
+    shift_controls,
+)
+from milpreach.control.problem import (
+    RobustTracking,
+    as_hpolytope,
+    box_in_polytope_violation,
+    reach_linear_bounds,
+    reach_linear_constraints,
+    state_constraint_blocks,
+)
+from milpreach.control.results import StepResult, StepStatus, set_area
+from milpreach.control.tube import linearize, tube_sets_at
+from milpreach.errors import ShapeError, ValidationError
+from milpreach.network import ReLUNetwork
+from milpreach.nndm import NNDM
+from milpreach.sets import Box, HPolytope, Zonotope
+
+DT = 0.1
+
+
+# ---------------------------------------------------------------------- handmade models
+def affine_relu_pairs(M: np.ndarray, c: np.ndarray) -> ReLUNetwork:
+    """f(z) = M z + c, exactly, for every z.
+
+    z --[M; -M], [c; -c]--> relu --[I, -I], 0--> f     (relu(a) - relu(-a) = a)
+    """
+    n = M.shape[0]
+    return ReLUNetwork([np.vstack([M, -M]), np.hstack([np.eye(n), -np.eye(n)])], [np.concatenate([c, -c]), np.zeros(n)])
+
+
+def affine_all_active(M: np.ndarray, c: np.ndarray, offset: float = 50.0) -> ReLUNetwork:
+    """f(z) = M z + c wherever M z + c + offset > 0 (every neuron active, so CROWN is exact).
+
+    z --M, c + offset--> relu --I, -offset--> f
+    """
+    n = M.shape[0]
+    return ReLUNetwork([M, np.eye(n)], [c + offset, np.full(n, -offset)])
+
+
+# double integrator p' = v, v' = u: f(p, v, u) = (v, u)
+DOUBLE_INTEGRATOR = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def double_integrator(all_active: bool = True) -> NNDM:
+    build = affine_all_active if all_active else affine_relu_pairs
+    return NNDM(build(DOUBLE_INTEGRATOR, np.zeros(2)), 2, DT)
+
+
+def near_bound_problem(X: Box | HPolytope | None = None, eps: float = 0.5, U: Box | None = None) -> RobustTracking:
+    return RobustTracking(
+        double_integrator(),
+        Q=np.eye(2),
+        R=0.01,
+        X=X if X is not None else Box([-1, -2], [1, 2]),
+        U=U if U is not None else Box([-5], [5]),
+        eps=eps,
+    )
+
+
+# x = (0, 1.9), r_1 = (0.5, 3): the unconstrained optimum is u = 5.5 (see test_near_bound_answers)
+X_NEAR = np.array([0.0, 1.9])
+REFS_NEAR = np.array([[0.0, 0.0], [0.5, 3.0]])
+
+
+def random_nndm(rng: np.random.Generator, nx: int, nu: int, hidden: list[int]) -> NNDM:
+    widths = [nx + nu, *hidden, nx]
+    Ws = [rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(len(widths) - 1)]
+    bs = [0.3 * rng.normal(size=widths[i + 1]) for i in range(len(widths) - 1)]
+    return NNDM(ReLUNetwork(Ws, bs), nx, DT)
+
+
+def lqr_least_squares(
+    prob: RobustTracking, M: np.ndarray, c: np.ndarray, x: np.ndarray, refs: np.ndarray
+) -> np.ndarray:
+    """The minimizer of the Problem 3 cost for the affine model x+ = A x + B u + d (no constraints)."""
+    nx, nu, N = prob.state_dim, prob.control_dim, prob.horizon
+    A = np.eye(nx) + DT * M[:, :nx]
+    B = DT * M[:, nx:]
+    d = DT * c
+    # x_i = F_i + G_i u with u the stacked controls
+    F, G = [x], [np.zeros((nx, N * nu))]
+    for i in range(N):
+        Gi = A @ G[-1]
+        Gi[:, i * nu : (i + 1) * nu] += B
+        F.append(A @ F[-1] + d)
+        G.append(Gi)
+    H = np.kron(np.eye(N), prob.R)
+    g = np.zeros(N * nu)
+    for i in range(N + 1):
+        W = prob.Qf if i == N else prob.Q
+        H = H + G[i].T @ W @ G[i]
+        g = g + G[i].T @ W @ (F[i] - refs[i])
+    return np.linalg.solve(H, -g).reshape(N, nu)
+
+
+# ====================================================================== the problem
+def good_problem_args() -> dict[str, Any]:
+    return {"dyn": double_integrator(), "Q": np.eye(2), "R": 0.01, "X": Box([-1, -2], [1, 2]), "U": Box([-5], [5])}
+
+
+def test_problem_defaults_and_helpers() -> None:
+    prob = RobustTracking(**good_problem_args(), eps=0.5, horizon=2)
+    assert prob.state_dim == 2 and prob.control_dim == 1 and prob.horizon == 2
+    np.testing.assert_array_equal(prob.Qf, prob.Q)
+    np.testing.assert_array_equal(prob.R, [[0.01]])
+    np.testing.assert_array_equal(prob.eps, [0.5])
+    np.testing.assert_array_equal(prob.W.lower, [-0.5])
+    tight = prob.tightened_controls()
+    assert tight is not None
+    np.testing.assert_array_equal(tight.lower, [-4.5])
+    np.testing.assert_array_equal(tight.upper, [4.5])
+    assert RobustTracking(**good_problem_args(), eps=5.5).tightened_controls() is None
+    assert not prob.Q.flags.writeable and not prob.eps.flags.writeable
+    x, u, r = np.array([1.0, 2.0]), np.array([3.0]), np.array([0.5, 0.0])
+    assert prob.stage_cost(x, u, r) == pytest.approx(0.25 + 4.0 + 0.09)
+    np.testing.assert_allclose(prob.stage_cost(np.stack([x, x]), np.stack([u, u]), r), [4.34, 4.34])
+    xs = np.array([[1.0, 2.0], [0.0, 1.0], [1.0, 1.0]])
+    us = np.array([[1.0], [2.0]])
+    refs = np.zeros((3, 2))
+    assert prob.objective(xs, us, refs) == pytest.approx(5.0 + 1.0 + 2.0 + 0.01 * 5)
+    P = as_hpolytope(prob.X)
+    np.testing.assert_array_equal(P.h, [1, 2, 1, 2])
+    assert as_hpolytope(P) is P
+    blocks = state_constraint_blocks(RobustTracking(**good_problem_args(), horizon=2, Xf=Box([-0.5, -0.5], [0.5, 0.5])))
+    assert [i for _, i in blocks] == [1, 2, 2]
+
+
+def test_problem_accepts_per_control_eps_and_matrix_R() -> None:
+    rng = np.random.default_rng(0)
+    dyn = random_nndm(rng, 3, 2, [4])
+    prob = RobustTracking(dyn, Q=np.eye(3), R=0.01 * np.eye(2), X=Box.linf(np.zeros(3), 1.0),
+                          U=Box.linf(np.zeros(2), 5.0), eps=[0.1, 0.2], Qf=2 * np.eye(3))
+    np.testing.assert_array_equal(prob.eps, [0.1, 0.2])
+    np.testing.assert_array_equal(prob.Qf, 2 * np.eye(3))
+
+
+BAD_PROBLEMS = [
+    ({"dyn": "pendulum"}, TypeError, "`dyn` must be an NNDM; got str."),
+    ({"Q": np.eye(3)}, ShapeError, "`Q` has shape (3, 3); expected (2, 2) to match the NNDM's 2 states."),
+    ({"Q": [[1.0, 1.0], [0.0, 1.0]]}, ValidationError, "`Q` must be symmetric; Q[0, 1] = 1.0 but Q[1, 0] = 0.0."),
+    ({"Q": -np.eye(2)}, ValidationError, "`Q` must be positive semidefinite; its smallest eigenvalue is -1."),
+    ({"Q": [[np.nan, 0.0], [0.0, 1.0]]}, ValidationError, "`Q` must be finite; `Q[0, 0]` is nan."),
+    ({"Q": 1.0}, ShapeError, "`Q` is a scalar; expected a (2, 2) matrix for the 2 states"),
+    ({"R": np.eye(2)}, ShapeError, "`R` has shape (2, 2); expected (1, 1) to match the NNDM's 1 controls."),
+    ({"R": -1.0}, ValidationError, "`R` must be positive semidefinite; its smallest eigenvalue is -1."),
+    ({"Qf": np.eye(1)}, ShapeError, "`Qf` has shape (1, 1); expected (2, 2) to match the NNDM's 2 states."),
+    ({"X": None}, ValidationError, "`X` is required: pass the state constraint set as a Box or an HPolytope."),
+    ({"X": [[-1, 1]]}, TypeError, "`X` must be a Box or an HPolytope; got list."),
+    ({"X": Box([-1], [1])}, ShapeError, "`X` has dimension 1; expected 2 to match the NNDM's 2 states."),
+    ({"X": Box([[-1, -1], [-2, -2]], [[1, 1], [2, 2]])}, ShapeError,
+     "`X` must be a single Box; got a batch of 2 boxes."),
+    ({"X": Box([0, -1], [1, 1])}, ValidationError,
+     "`X` must contain the origin in its interior; coordinate 0 spans [0.0, 1.0]."),
+    ({"X": HPolytope([[1, 0], [-1, 0], [0, 1]], [1, 0, 1])}, ValidationError,
+     "`X` must contain the origin in its interior; row 1 of `H x <= h` has h[1] = 0.0 <= 0."),
+    ({"U": None}, ValidationError, "`U` is required: pass the control constraint set as a Box."),
+    ({"U": HPolytope([[1.0]], [1.0])}, TypeError, "`U` must be a Box; got HPolytope."),
+    ({"U": Box([-1, -1], [1, 1])}, ShapeError, "`U` has dimension 2; expected 1 to match the NNDM's 1 controls."),
+    ({"U": Box([-1], [0])}, ValidationError,
+     "`U` must contain the origin in its interior; coordinate 0 spans [-1.0, 0.0]."),
+    ({"eps": -0.1}, ValidationError, "`eps` must be a finite number >= 0; got -0.1."),
+    ({"eps": np.inf}, ValidationError, "`eps` must be a finite number >= 0; got inf."),
+    ({"eps": [0.1, 0.2]}, ShapeError, "`eps` has shape (2,); expected a scalar or (1,), one radius per control."),
+    ({"horizon": 0}, ValidationError, "`horizon` must be an integer >= 1; got 0."),
+    ({"horizon": 1.5}, ValidationError, "`horizon` must be an integer >= 1; got 1.5."),
+    ({"Xf": Box([-1], [1])}, ShapeError, "`Xf` has dimension 1; expected 2 to match the NNDM's 2 states."),
+]
+
+
+@pytest.mark.parametrize(("change", "error", "message"), BAD_PROBLEMS)
+def test_problem_rejects_bad_input(change: dict[str, Any], error: type[Exception], message: str) -> None:
+    args = {**good_problem_args(), **change}
+    with pytest.raises(error, match=re.escape(message)):
+        RobustTracking(**args)
+
+
+def test_scalar_R_needs_one_control() -> None:
+    rng = np.random.default_rng(0)
+    dyn = random_nndm(rng, 2, 2, [3])
+    with pytest.raises(ShapeError, match=re.escape(
+        "`R` is a scalar; expected a (2, 2) matrix for the 2 controls "
+        "(a scalar is accepted only when there is one control)."
+    )):
+        RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box.linf(np.zeros(2), 1.0), U=Box.linf(np.zeros(2), 1.0))
+
+
+def test_step_inputs_are_validated() -> None:
+    ctl = MPC(near_bound_problem(), "naive")
+    with pytest.raises(ShapeError, match=re.escape(
+        "`refs` has shape (2,); expected (2, 2): the reference states r_k..r_(k+N) for horizon N = 1."
+    )):
+        ctl.solve(X_NEAR, [0.5, 3.0])
+    with pytest.raises(ValidationError, match=re.escape("`refs` must be finite; `refs[1, 0]` is nan.")):
+        ctl.solve(X_NEAR, [[0.0, 0.0], [np.nan, 0.0]])
+    with pytest.raises(ShapeError, match=re.escape("`x` has length 3; expected 2.")):
+        ctl.solve([0.0, 1.0, 2.0], REFS_NEAR)
+
+
+# ====================================================================== registry
+def test_unknown_pair_lists_the_allowed_pairs() -> None:
+    prob = near_bound_problem()
+    with pytest.raises(ValidationError) as info:
+        MPC(prob, "bogus", "ipopt")
+    msg = str(info.value)
+    assert msg.startswith(
+        "no implementation of formulation='bogus' with solver='ipopt'; the allowed (formulation, solver) pairs are: "
+    )
+    for pair in [("naive", "ipopt"), ("reach", "ipopt"), ("reach-linear", "ipopt"), ("tube", "ipopt")]:
+        assert f"{pair!r}" in msg
+        assert pair in available_formulations()
+    msg = "no implementation of formulation='reach' with solver='cplex';"
+    with pytest.raises(ValidationError, match=re.escape(msg)):
+        MPC(prob, "reach", "cplex")
+    with pytest.raises(TypeError, match=re.escape("`prob` must be a RobustTracking; got dict.")):
+        MPC({}, "reach")  # type: ignore[arg-type]
+
+
+def test_options_are_validated() -> None:
+    prob = near_bound_problem()
+    with pytest.raises(TypeError, match=re.escape(
+        "the ('reach', 'ipopt') formulation got unexpected option(s) foo; its options are "
+        "check_tol, hessian, ipopt, max_iter, warm_start."
+    )):
+        MPC(prob, "reach", "ipopt", foo=1)
+    with pytest.raises(ValidationError, match=re.escape("`hessian` must be 'limited-memory' or 'exact'; got 'bfgs'.")):
+        MPC(prob, "naive", hessian="bfgs")
+    with pytest.raises(ValidationError, match=re.escape("`max_iter` must be an integer >= 1; got 0.")):
+        MPC(prob, "naive", max_iter=0)
+    with pytest.raises(ValidationError, match=re.escape("`warm_start` must be True or False; got 1.")):
+        MPC(prob, "naive", warm_start=1)
+    with pytest.raises(ValidationError, match=re.escape("No such IPOPT option: foo_bar")):
+        MPC(prob, "naive", ipopt={"foo_bar": 1})
+    with pytest.raises(TypeError, match=re.escape("`ipopt` must be a dict of IPOPT options; got list.")):
+        MPC(prob, "naive", ipopt=["tol"])
+    with pytest.raises(ValidationError, match=re.escape("`mrpi_epsilon` must be a finite number > 0; got 0.")):
+        MPC(prob, "tube", mrpi_epsilon=0)
+
+
+def test_register_adds_a_pair_and_refuses_conflicts() -> None:
+    class HoldStep(StepSolver):
+        """Applies the zero control: enough to show a new pair plugs into MPC."""
+
+        def solve(self, x: np.ndarray, refs: np.ndarray, context: StepContext) -> StepResult:
+            u = np.zeros((self.prob.horizon, self.prob.control_dim))
+            xs = self.prob.dyn.rollout(x, u)
+            return StepResult(u[0], u, xs, self.prob.objective(xs, u, refs), StepStatus.FEASIBLE, (), 0.0, 0.0,
+                              self.formulation, self.solver)
+
+    try:
+        register("hold-test", "none")(HoldStep)
+        ctl = MPC(near_bound_problem(), "hold-test", "none")
+        step = ctl.solve(X_NEAR, REFS_NEAR)
+        assert (step.formulation, step.solver) == ("hold-test", "none")
+        np.testing.assert_array_equal(step.u, [0.0])
+        with pytest.raises(ValidationError, match=re.escape("('reach', 'ipopt') is already registered to ReachIpopt")):
+            register("reach", "ipopt")(HoldStep)
+    finally:
+        FORMULATIONS.pop(("hold-test", "none"), None)
+    with pytest.raises(TypeError, match=re.escape("@register('x', 'y') expects a StepSolver subclass")):
+        register("x", "y")(dict)  # type: ignore[arg-type]
+
+
+def test_missing_plugin_module_is_skipped_but_broken_ones_raise(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(mpc_module, "_PLUGIN_MODULES", ("milpreach.control.no_such_plugin",))
+    monkeypatch.setattr(mpc_module, "_loaded_plugins", set())
+    assert ("reach", "ipopt") in available_formulations()
+    monkeypatch.setattr(mpc_module, "_PLUGIN_MODULES", ("milpreach.control.no_such_plugin_either_xyz.sub",))
+    monkeypatch.setattr(mpc_module, "_loaded_plugins", set())
+    with pytest.raises(ModuleNotFoundError):
+        available_formulations()
+
+
+# ====================================================================== known answers
+@pytest.mark.parametrize("formulation", ["reach", "reach-linear", "naive"])
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_unconstrained_step_is_the_least_squares_answer(formulation: str, horizon: int) -> None:
+    # An affine model with X and U far away: every formulation is the LQR/least-squares problem.
+    rng = np.random.default_rng(horizon)
+    M = np.array([[0.0, 1.0, 0.0], [-0.5, -0.2, 1.0]])
+    c = np.array([0.1, -0.2])
+    dyn = NNDM(affine_relu_pairs(M, c), 2, DT)
+    prob = RobustTracking(dyn, Q=np.diag([1.0, 0.5]), R=0.05, Qf=np.diag([2.0, 1.0]), X=Box.linf(np.zeros(2), 1e3),
+                          U=Box([-1e3], [1e3]), eps=0.01, horizon=horizon)
+    x = rng.normal(size=2)
+    refs = rng.normal(size=(horizon + 1, 2))
+    step = MPC(prob, formulation).solve(x, refs)
+    expected = lqr_least_squares(prob, M, c, x, refs)
+    assert step.status is StepStatus.LOCAL
+    np.testing.assert_allclose(step.u_nominal, expected, atol=1e-5)
+    np.testing.assert_allclose(step.u, expected[0], atol=1e-5)
+    np.testing.assert_allclose(step.x_nominal, dyn.rollout(x, step.u_nominal))
+    assert step.cost == pytest.approx(prob.objective(step.x_nominal, step.u_nominal, refs))
+    assert step.lower_bound is None and step.upper_bound is None and step.fallback is None
+
+
+def test_near_bound_answers() -> None:
+    # x = (0, 1.9), v+ = v + 0.1 u, r_1 = (0.5, 3), R = 0.01: the cost alone wants u = 5.5.
+    # naive: v+ <= 2 gives u <= 1. reach: v+ + 0.1 eps <= 2 gives u <= 0.5 (eps = 0.5).
+    prob = near_bound_problem()
+    reach_step = MPC(prob, "reach").solve(X_NEAR, REFS_NEAR)
+    naive_step = MPC(prob, "naive").solve(X_NEAR, REFS_NEAR)
+    linear_step = MPC(prob, "reach-linear").solve(X_NEAR, REFS_NEAR)
+    np.testing.assert_allclose(reach_step.u, [0.5], atol=1e-6)
+    np.testing.assert_allclose(linear_step.u, [0.5], atol=1e-6)
+    np.testing.assert_allclose(naive_step.u, [1.0], atol=1e-6)
+    (R1,) = reach_step.sets
+    np.testing.assert_allclose(R1.upper, [0.19, 2.0], atol=1e-6)  # the constraint is active
+    np.testing.assert_allclose(R1.lower, [0.19, 1.9], atol=1e-6)
+    assert reach_step.info["verified"] and reach_step.info["violation"] <= 1e-7
+    assert reach_step.info["casadi_numpy_gap"] <= 1e-9
+    assert naive_step.sets == ()
+    # the HPolytope of the same box gives the same answer; a cut p + v <= 2.05 moves it to u = -0.9
+    as_polytope = MPC(near_bound_problem(as_hpolytope(prob.X)), "reach").solve(X_NEAR, REFS_NEAR)
+    np.testing.assert_allclose(as_polytope.u, [0.5], atol=1e-6)
+    H = np.vstack([np.eye(2), -np.eye(2), [[1.0, 1.0]]])
+    cut = near_bound_problem(HPolytope(H, [1, 2, 1, 2, 2.05]))
+    step = MPC(cut, "reach").solve(X_NEAR, REFS_NEAR)
+    np.testing.assert_allclose(step.u, [-0.9], atol=1e-6)
+    (R1,) = step.sets
+    assert box_in_polytope_violation(cut.state_polytope(), R1.lower, R1.upper).max() <= 1e-7
+
+
+def test_reach_solution_is_rechecked_by_numpy_on_a_nonlinear_model() -> None:
+    rng = np.random.default_rng(4)
+    dyn = random_nndm(rng, 2, 1, [16, 16])
+    X = Box([-1.0, -1.0], [1.0, 1.0])
+    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=X, U=Box([-3], [3]), eps=0.2, horizon=3,
+                          Xf=Box([-0.9, -0.9], [0.9, 0.9]))
+    x = np.array([0.3, -0.2])
+    refs = np.tile([1.5, 1.5], (4, 1))  # outside X: the constraints bind
+    step = MPC(prob, "reach").solve(x, refs)
+    assert step.status in (StepStatus.LOCAL, StepStatus.FEASIBLE)
+    assert step.info["verified"] and step.info["casadi_numpy_gap"] <= 1e-9
+    boxes = reach(dyn, x, step.u_nominal, prob.eps, method="recursion").boxes
+    for got, want in zip(step.sets, boxes, strict=True):
+        np.testing.assert_allclose(got.lower, want.lower, atol=1e-12)
+        assert X.contains_box(got, tol=1e-7)
+    assert Box([-0.9, -0.9], [0.9, 0.9]).contains_box(step.sets[-1], tol=1e-7)
+    tight = prob.tightened_controls()
+    assert tight is not None
+    assert np.all(step.u_nominal >= tight.lower - 1e-9) and np.all(step.u_nominal <= tight.upper + 1e-9)
+    # soundness at the solution: sampled perturbed trajectories stay in the boxes, hence in X
+    ws = rng.uniform(-0.2, 0.2, size=(500, 3, 1))
+    traj = dyn.rollout(x, np.broadcast_to(step.u_nominal, ws.shape), ws)
+    assert np.all(np.abs(traj[:, 1:]) <= 1.0 + 1e-9)
+
+
+def test_exact_hessian_gives_the_same_answer() -> None:
+    prob = near_bound_problem()
+    step = MPC(prob, "reach", hessian="exact").solve(X_NEAR, REFS_NEAR)
+    np.testing.assert_allclose(step.u, [0.5], atol=1e-6)
+
+
+# ====================================================================== reach-linear
+def test_reach_linear_constraints_are_sound_and_consistent() -> None:
+    rng = np.random.default_rng(8)
+    dyn = random_nndm(rng, 2, 1, [8, 8])
+    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1.5, -1.5], [1.5, 1.5]), U=Box([-2], [2]), eps=0.3,
+                          horizon=3, Xf=HPolytope([[1.0, 1.0]], [2.0]))
+    x = np.array([0.2, 0.1])
+    lin = reach_linear_bounds(prob, x)
+    G, g = reach_linear_constraints(prob, x)
+    assert G.shape == (4 * 3 + 1, 3) and g.shape == (13,)
+    tight = prob.tightened_controls()
+    assert tight is not None
+    for _ in range(10):
+        u = rng.uniform(tight.lower, tight.upper, size=(3, 1))
+        lo, hi = lin.boxes(u)
+        ws = rng.uniform(-0.3, 0.3, size=(300, 3, 1))
+        traj = dyn.rollout(x, np.broadcast_to(u, ws.shape), ws)[:, 1:]
+        assert np.all(traj >= lo - 1e-9) and np.all(traj <= hi + 1e-9)
+        # G u <= g row by row is the box-in-polytope test of each R_i
+        rows = [box_in_polytope_violation(P, lo[i - 1], hi[i - 1]) for P, i in state_constraint_blocks(prob)]
+        np.testing.assert_allclose(G @ u.reshape(-1) - g, np.concatenate(rows), atol=1e-12)
+
+
+def test_reach_linear_equals_reach_when_every_neuron_is_stable() -> None:
+    prob = near_bound_problem()
+    lin = reach_linear_bounds(prob, X_NEAR)
+    u = np.array([[0.3]])
+    lo, hi = lin.boxes(u)
+    (R1,) = reach(prob.dyn, X_NEAR, u, prob.eps).boxes
+    np.testing.assert_allclose(lo[0], R1.lower, atol=1e-12)
+    np.testing.assert_allclose(hi[0], R1.upper, atol=1e-12)
+    with pytest.raises(TypeError, match=re.escape("`prob` must be a RobustTracking; got NNDM.")):
+        reach_linear_bounds(prob.dyn, X_NEAR)  # type: ignore[arg-type]
+
+
+# ====================================================================== tube
+def test_tube_pieces_on_the_linear_model() -> None:
+    prob = near_bound_problem(eps=0.2)
+    A, B = linearize(prob, X_NEAR, [0.3])
+    np.testing.assert_allclose(A, np.eye(2) + DT * DOUBLE_INTEGRATOR[:, :2])
+    np.testing.assert_allclose(B, DT * DOUBLE_INTEGRATOR[:, 2:])
+    tube = tube_sets_at(prob, X_NEAR, [0.3])
+    Acl = A + B @ tube.K
+    assert np.abs(np.linalg.eigvals(Acl)).max() < 1.0
+    # Z is robust positively invariant: (A + B K) Z ⊕ B W ⊆ Z, checked by support functions
+    Z = tube.Z
+    D = np.random.default_rng(0).normal(size=(64, 2))
+    image = Z.linear_map(Acl).minkowski_sum(Zonotope.from_box(prob.W).linear_map(B))
+    assert np.all(image.support(D) <= Z.support(D) + 1e-9)
+    # the tightened sets are the Pontryagin differences, by support functions
+    (P, _), = state_constraint_blocks(prob)
+    np.testing.assert_allclose(tube.state_shrink[0], Z.support(P.H))
+    KZ = Z.linear_map(tube.K).interval_hull()
+    assert tube.controls is not None
+    np.testing.assert_allclose(tube.controls.upper, prob.U.upper - KZ.upper - prob.eps)
+    np.testing.assert_allclose(tube.controls.lower, prob.U.lower - KZ.lower + prob.eps)
+    assert tube.set_time > 0 and tube.info["mrpi_terms"] >= 1
+
+
+def test_tube_step_solves_problem_2() -> None:
+    prob = near_bound_problem(eps=0.2)
+    ctl = MPC(prob, "tube")
+    step = ctl.solve(X_NEAR, REFS_NEAR)
+    tube = tube_sets_at(prob, X_NEAR, [0.0])  # the first step linearizes at u_{-1} = 0
+    # v+ = 1.9 + 0.1 u <= 2 - h_Z(e_v), u in U ⊖ K Z ⊖ W, and the cost pushes u up: u* is the smallest bound
+    assert tube.controls is not None
+    expected = min((2.0 - tube.state_shrink[0][1] - 1.9) / DT, tube.controls.upper[0], 5.5)
+    assert step.status is StepStatus.LOCAL
+    np.testing.assert_allclose(step.u, [expected], atol=1e-6)
+    (Z,) = step.sets
+    assert isinstance(Z, Zonotope)
+    np.testing.assert_allclose(Z.generators, tube.Z.generators)
+    assert step.set_area == pytest.approx(Z.volume())
+    np.testing.assert_allclose(step.info["K"], tube.K)
+    # the second step linearizes at the control just applied
+    x1 = prob.dyn.step(X_NEAR, step.u)
+    step2 = ctl.solve(x1, REFS_NEAR)
+    assert step2.status in (StepStatus.LOCAL, StepStatus.FEASIBLE)
+
+
+def test_tube_with_singular_R_falls_back() -> None:
+    args = good_problem_args()
+    args["R"] = 0.0  # PSD is a valid problem, but LQR needs R > 0
+    prob = RobustTracking(**args, eps=0.2)
+    step = MPC(prob, "tube").solve(X_NEAR, REFS_NEAR)
+    assert step.status is StepStatus.FALLBACK and step.fallback == "zero"
+    assert step.info["reason"].startswith("tube sets: `R` must be positive definite")
+    np.testing.assert_array_equal(step.u, [0.0])
+
+
+# ====================================================================== infeasible steps and fallbacks
+def test_fallback_controls_rule() -> None:
+    prob = RobustTracking(**{**good_problem_args(), "U": Box([-1], [1])}, eps=0.25, horizon=3)
+    name, u = fallback_controls(prob, None)
+    assert name == "zero"
+    np.testing.assert_array_equal(u, np.zeros((3, 1)))
+    name, u = fallback_controls(prob, np.array([[0.9], [0.5], [-2.0]]))
+    assert name == "shifted"
+    np.testing.assert_array_equal(u, [[0.5], [-0.75], [-0.75]])  # shifted, clipped to U ⊖ W = [-0.75, 0.75]
+    np.testing.assert_array_equal(shift_controls(np.array([[1.0], [2.0]])), [[2.0], [2.0]])
+    empty = RobustTracking(**{**good_problem_args(), "U": Box([-1], [1])}, eps=2.0)
+    _, u = fallback_controls(empty, np.array([[3.0]]))
+    np.testing.assert_array_equal(u, [[1.0]])  # U ⊖ W is empty: clipped to U
+
+
+@pytest.mark.parametrize("formulation", ["reach", "reach-linear", "tube"])
+def test_infeasible_step_applies_the_documented_fallback(formulation: str) -> None:
+    # v = 2 on the boundary, |u| <= 1, eps = 0.6: no admissible u keeps v+ = 2 + 0.1 (u + w) <= 2
+    prob = near_bound_problem(U=Box([-1], [1]), eps=0.6)
+    ctl = MPC(prob, formulation)
+    x = np.array([0.0, 2.0])
+    first = ctl.solve(x, REFS_NEAR)
+    assert first.status is StepStatus.INFEASIBLE
+    assert first.fallback == "zero" and not first.ok and not first.status.solved
+    np.testing.assert_array_equal(first.u, [0.0])
+    assert first.info["reason"]
+    assert first.info["fallback_violation"] > 0  # the fallback is reported, not claimed robust
+    second = ctl.solve(x, REFS_NEAR)
+    assert second.fallback == "shifted"
+    np.testing.assert_array_equal(second.u, np.clip(first.u_nominal[0], -0.4, 0.4))
+
+
+def test_empty_tightened_controls_is_infeasible() -> None:
+    prob = near_bound_problem(U=Box([-1], [1]), eps=1.5)
+    step = MPC(prob, "reach").solve(X_NEAR, REFS_NEAR)
+    assert step.status is StepStatus.INFEASIBLE
+    assert step.info["reason"] == "the control constraint set is empty"
+    np.testing.assert_array_equal(step.u, [0.0])
+
+
+def test_iteration_limit_is_not_reported_as_converged() -> None:
+    prob = near_bound_problem()
+    step = MPC(prob, "reach", max_iter=1).solve(X_NEAR, REFS_NEAR)
+    assert step.info["return_status"] == "Maximum_Iterations_Exceeded"
+    assert step.status is (StepStatus.FEASIBLE if step.info["verified"] else StepStatus.FALLBACK)
+
+
+# ====================================================================== warm start and state
+def test_warm_start_uses_the_shifted_previous_solution() -> None:
+    prob = RobustTracking(**good_problem_args(), eps=0.1, horizon=3)
+    refs = np.array([[0, 0], [0.2, 0.5], [0.4, 1.0], [0.6, 1.5]])
+    ctl = MPC(prob, "reach")
+    first = ctl.solve([0.0, 0.0], refs)
+    np.testing.assert_array_equal(first.info["initial_guess"], np.zeros((3, 1)))
+    second = ctl.solve(first.x_nominal[1], refs)
+    np.testing.assert_allclose(second.info["initial_guess"], shift_controls(first.u_nominal))
+    ctl.reset()
+    np.testing.assert_array_equal(ctl.solve([0.0, 0.0], refs).info["initial_guess"], np.zeros((3, 1)))
+    cold = MPC(prob, "reach", warm_start=False)
+    cold.solve([0.0, 0.0], refs)
+    np.testing.assert_array_equal(cold.solve(first.x_nominal[1], refs).info["initial_guess"], np.zeros((3, 1)))
+    # the warm and the cold start find the same optimum
+    np.testing.assert_allclose(second.u_nominal, cold.solve(first.x_nominal[1], refs).u_nominal, atol=1e-6)
+
+
+def test_ipopt_prints_nothing(capfd: pytest.CaptureFixture[str]) -> None:
+    for formulation in ("reach", "reach-linear", "naive", "tube"):
+        MPC(near_bound_problem(), formulation).solve(X_NEAR, REFS_NEAR)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_results_are_frozen_and_read_only() -> None:
+    step = MPC(near_bound_problem(), "reach").solve(X_NEAR, REFS_NEAR)
+    with pytest.raises(AttributeError):
+        step.u = np.zeros(1)  # type: ignore[misc]
+    with pytest.raises(ValueError, match="read-only"):
+        step.u_nominal[0, 0] = 1.0
+    assert "reach/ipopt" in repr(step) and str(StepStatus.LOCAL) == "local"
+    assert set_area(Box([0, 0], [2, 3])) == 6.0
+    assert set_area(Box([0], [2])) == 2.0
+    with pytest.raises(TypeError, match=re.escape("`S` must be a Box or a Zonotope; got list.")):
+        set_area([1, 2])  # type: ignore[arg-type]
+
+
+# ====================================================================== the shipped pendulum
+def test_pendulum_reach_step_is_verified_and_tighter_than_the_tube() -> None:
+    systems = pytest.importorskip("milpreach.systems")
+    pend = systems.pendulum()
+    prob = RobustTracking(pend.dyn, Q=pend.Q, R=pend.R, X=pend.X, U=pend.U, eps=0.1)
+    x = np.array([0.5, 0.0])
+    refs = pend.reference(0, x, horizon=1)
+    reach_step = MPC(prob, "reach").solve(x, refs)
+    tube_step = MPC(prob, "tube").solve(x, refs)
+    assert reach_step.status is StepStatus.LOCAL and reach_step.info["casadi_numpy_gap"] <= 1e-9
+    assert tube_step.status is StepStatus.LOCAL
+    # the paper's Fig. 3: the reachable box is far smaller than the tube cross-section
+    assert reach_step.set_area < tube_step.set_area
