@@ -90,6 +90,7 @@ nav:
       - Networks and NNDMs: guide/networks.md
       - Sets: guide/sets.md
       - Relaxed bounds: guide/bounds.md
+      - CLI: guide/cli.md
   - Tutorials:
       - tutorials/index.md
   - API reference:
@@ -99,6 +100,7 @@ nav:
       - milpreach.sets: reference/sets.md
       - milpreach.bounds: reference/bounds.md
       - milpreach.graph: reference/graph.md
+      - milpreach.verify: reference/verify.md
       - milpreach.control: reference/control.md
       - milpreach.systems: reference/systems.md
       - milpreach.experiments: reference/experiments.md

@@ -14,6 +14,7 @@ import importlib
 import inspect
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -222,6 +223,36 @@ def test_page_code_blocks_run(page: Path, tmp_path: Path) -> None:
         timeout=600,
     )
     assert result.returncode == 0, result.stderr[-4000:]
+
+
+# ---------------------------------------------------------------------- command lines
+_BASH = re.compile(r"^```bash[^\n]*\n(.*?)^```", re.S | re.M)
+_DOC_FILES = sorted(DOCS.rglob("*.md")) + [p for p in (ROOT / "README.md", ROOT / "CONTRIBUTING.md") if p.is_file()]
+
+
+def _cli_lines() -> list[tuple[str, list[str]]]:
+    out = []
+    for page in _DOC_FILES:
+        for block in _BASH.findall(page.read_text(encoding="utf-8")):
+            for line in block.splitlines():
+                for command in line.split("&&"):
+                    argv = shlex.split(command, comments=True)
+                    if argv and argv[0] == "milpreach":
+                        out.append((f"{page.relative_to(ROOT)}: {command.strip()}", argv[1:]))
+    return out
+
+
+def test_documented_command_lines_parse() -> None:
+    """Every ``milpreach ...`` command in a bash block of the docs is accepted by the CLI's parser."""
+    from milpreach.cli import build_parser
+
+    lines = _cli_lines()
+    assert lines, "no milpreach command found in the docs"
+    for where, argv in lines:
+        try:
+            build_parser().parse_args(argv)
+        except SystemExit as exc:
+            raise AssertionError(f"{where}: rejected by the milpreach parser") from exc
 
 
 # ---------------------------------------------------------------------- tutorials
