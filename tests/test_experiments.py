@@ -400,3 +400,85 @@ def test_common_lyapunov_gain_stabilises_two_systems():
     assert max(np.abs(np.linalg.eigvals(A + B @ G)).max() for A, B in ((A1, B1), (A2, B2))) < 1.0
     # (A, 0) with an unstable A cannot be stabilised by any gain
     assert common_lyapunov_gain([(A1, np.zeros((2, 1)))]) is None
+
+
+# ---------------------------------------------------------------------- the real controllers, tiny
+def tiny_config() -> ReproductionConfig:
+    return ReproductionConfig(
+        "tiny",
+        (
+            SweepConfig("table1-pendulum", "pendulum", episodes=1, steps=2, eps=(0.1,), methods=(TUBE, REACH), seed=1),
+            SweepConfig(
+                "table3", "dubins", episodes=1, steps=2, eps=(0.1,), methods=(NAIVE, REACH),
+                tasks="near-constraint", seed=3,
+            ),
+            SweepConfig(
+                "mismatch-dubins", "dubins", episodes=1, steps=2, eps=(0.1,), methods=(REACH,),
+                plants=("nndm", "true"), seed=2,
+            ),
+        ),
+        feedback=FeedbackConfig(steps=6),
+    )
+
+
+def _episode_numbers(result):
+    return [(e.job, e.states.tolist(), e.controls.tolist(), e.stage_cost.tolist(), e.status) for e in result.episodes]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from milpreach.experiments import run_all
+
+    out = tmp_path_factory.mktemp("repro")
+    return run_all(out, workers=1, progress=False, config=tiny_config())
+
+
+def test_run_all_writes_every_file_with_the_right_columns(tiny_run):
+    out = tiny_run.out_dir
+    for name in ("table1", "table2", "table3", "horizon", "mismatch"):
+        with (out / f"{name}.csv").open() as fh:
+            header = next(csv.reader(fh))
+        assert header[: len(BASE_COLUMNS)] == list(BASE_COLUMNS), name
+        assert (out / f"{name}.md").read_text().startswith("# ")
+    with (out / "table1.csv").open() as fh:
+        t1 = list(csv.DictReader(fh))
+    assert [(r["method"], r["eps"]) for r in t1] == [("tube", "0.1"), ("reach", "0.1")]
+    assert float(t1[1]["paper_cost"]) == 0.13
+    runs = json.loads((out / "runs.json").read_text())
+    assert {"config", "machine", "episodes", "rows", "checks", "feedback"} <= set(runs)
+    assert {"milpreach", "numpy", "casadi", "highspy", "torch"} <= set(runs["machine"]["versions"])
+    ep = runs["episodes"][0]
+    assert len(ep["per_step"]["stage_cost"]) == 2 and len(ep["per_step"]["states"]) == 3
+    assert (out / "feedback_reach.png").stat().st_size > 0
+    assert (out / "set_areas.png").stat().st_size > 0
+    assert all(p.exists() for p in tiny_run.files)
+    assert tiny_run.failed_episodes == 0
+    plants = {(r.sweep, r.plant) for r in tiny_run.rows}
+    assert ("mismatch-dubins", "true") in plants and ("mismatch-dubins", "nndm") in plants
+
+
+def test_run_all_summary_lists_cells_and_claims(tiny_run):
+    text = tiny_run.summary()
+    assert "table1-pendulum" in text and "paper's qualitative claims" in text
+    assert len(tiny_run.checks) >= 4
+
+
+def test_same_numbers_with_threads_and_processes(tiny_run, tmp_path):
+    from milpreach.experiments import run_all
+
+    with ThreadPoolExecutor(2) as pool:
+        threads = run_all(tmp_path / "threads", executor=pool, progress=False, config=tiny_config())
+    assert _episode_numbers(threads) == _episode_numbers(tiny_run)
+    procs = run_all(tmp_path / "procs", workers=2, progress=False, config=tiny_config())
+    assert _episode_numbers(procs) == _episode_numbers(tiny_run)
+
+
+@pytest.mark.slow
+def test_same_numbers_with_a_dask_client(tiny_run, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    from milpreach.experiments import run_all
+
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as c:
+        with distributed.Client(c) as client:
+            got = run_all(tmp_path / "dask", executor=client.get_executor(), progress=False, config=tiny_config())
+    assert _episode_numbers(got) == _episode_numbers(tiny_run)

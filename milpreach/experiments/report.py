@@ -125,7 +125,8 @@ _MD_COLUMNS: dict[str, tuple[tuple[str, str, int], ...]] = {
         ("env", "env", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
         ("episodes", "episodes", 0), ("cost", "cost", 3), ("paper_cost", "paper cost", 2), ("error", "error", 3),
         ("paper_error", "paper error", 2), ("violations", "violations", 0),
-        ("infeasible_steps", "infeasible steps", 0), ("set_area", "mean set area", 4),
+        ("infeasible_steps", "infeasible steps", 0), ("fallback_steps", "fallback steps", 0),
+        ("set_area", "mean set area", 4),
     ),
     "table2": (
         ("env", "env", 0), ("method", "method", 0), ("solver", "solver", 0),
@@ -139,17 +140,19 @@ _MD_COLUMNS: dict[str, tuple[tuple[str, str, int], ...]] = {
         ("cost", "cost", 3), ("paper_cost", "paper cost", 3), ("error", "error", 3),
         ("paper_error", "paper error", 2), ("violations", "violations", 0),
         ("violating_episodes", "episodes with violations", 0), ("infeasible_steps", "infeasible steps", 0),
+        ("fallback_steps", "fallback steps", 0),
     ),
     "horizon": (
         ("env", "env", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
         ("horizon", "N", 0), ("episodes", "episodes", 0), ("cost", "cost", 3), ("error", "error", 3),
         ("violations", "violations", 0), ("infeasible_steps", "infeasible steps", 0),
-        ("solve_time", "solve time (s)", 4),
+        ("fallback_steps", "fallback steps", 0), ("solve_time", "solve time (s)", 4),
     ),
     "mismatch": (
         ("env", "env", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
         ("plant", "plant", 0), ("episodes", "episodes", 0), ("cost", "cost", 3), ("error", "error", 3),
         ("violations", "violations", 0), ("infeasible_steps", "infeasible steps", 0),
+        ("fallback_steps", "fallback steps", 0),
     ),
 }
 
@@ -162,7 +165,11 @@ _TITLES = {
 }
 
 _NOTES = {
-    "table1": "Averages over episodes of each episode's per-step average; the paper's numbers beside ours.",
+    "table1": (
+        "Averages over episodes of each episode's per-step average; the paper's numbers beside ours. "
+        "Fallback steps applied the controller's documented fallback control (the solver gave no checked "
+        "solution); infeasible steps are the subset proven infeasible."
+    ),
     "table2": (
         "Seconds per step on this machine (Python, CasADi/IPOPT, HiGHS); the paper's times are from its Julia "
         "implementation. Tube set time: linearization, LQR gain and the mRPI set; reach set time: one evaluation "
@@ -240,13 +247,29 @@ def _valid(r: Row | None) -> bool:
     return r is not None and r.episodes > r.failed_episodes
 
 
+#: Relative tolerance of "<=" between two methods: closer numbers are a tie (the same
+#: controls up to the solvers' tolerances), which the paper's "<=" claims include.
+TIE_RTOL = 1e-6
+
+
+def _describe(r: Row, attr: str, label: str) -> str:
+    value = getattr(r, attr)
+    text = f"{label} {value:.4g}"
+    if r.fallback_steps:
+        text += f" ({r.fallback_steps}/{r.steps} steps fell back)"
+    return text
+
+
 def _compare(name: str, ours: Row | None, base: Row | None, attr: str, ours_label: str, base_label: str) -> Check:
     if not (_valid(ours) and _valid(base)):
         return Check(name, False, f"missing result: {ours_label}={ours is not None}, {base_label}={base is not None}")
     assert ours is not None and base is not None
-    a, b = getattr(ours, attr), getattr(base, attr)
-    passed = bool(np.isfinite(a) and np.isfinite(b) and a <= b)
-    return Check(name, passed, f"{ours_label} {a:.4g} vs {base_label} {b:.4g}")
+    a, b = float(getattr(ours, attr)), float(getattr(base, attr))
+    detail = f"{_describe(ours, attr, ours_label)} vs {_describe(base, attr, base_label)}"
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return Check(name, False, detail + " (no value to compare)")
+    tie = math.isclose(a, b, rel_tol=TIE_RTOL, abs_tol=1e-12)
+    return Check(name, bool(a <= b or tie), detail + (" (tie)" if tie else ""))
 
 
 def growth_acceleration(areas: np.ndarray) -> float:
@@ -366,14 +389,14 @@ def summary_table(rows: Sequence[Row], checks: Sequence[Check] = ()) -> str:
     """A plain-text table of every cell, then the claim checks (for the CLI)."""
     head = (
         f"{'sweep':<18} {'env':<9} {'eps':>6} {'method':<13} {'N':>2} {'plant':<5} {'ep':>3} {'cost':>8} "
-        f"{'error':>7} {'viol':>5} {'infeas':>6} {'set s':>8} {'solve s':>8}"
+        f"{'error':>7} {'viol':>5} {'infeas':>6} {'fallbk':>6} {'set s':>8} {'solve s':>8}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
             f"{r.sweep:<18} {r.env:<9} {r.eps:>6g} {r.label:<13} {r.horizon:>2} {r.plant:<5} {r.episodes:>3} "
             f"{_fmt(r.cost, 3):>8} {_fmt(r.error, 3):>7} {r.violations:>5} {r.infeasible_steps:>6} "
-            f"{_fmt(r.set_time, 4):>8} {_fmt(r.solve_time, 4):>8}"
+            f"{r.fallback_steps:>6} {_fmt(r.set_time, 4):>8} {_fmt(r.solve_time, 4):>8}"
             + (f"  ({r.failed_episodes} failed)" if r.failed_episodes else "")
         )
     if checks:
@@ -601,7 +624,8 @@ def figure_sets(
                 if np.all(np.isfinite(lo[:2])):
                     ax.add_patch(Rectangle(lo[:2], *(hi[:2] - lo[:2]), fill=False, ec=color, lw=0.6, alpha=0.7))
         ax.set_title(f"{sweep}, eps = {eps:g}")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
         ax.autoscale_view()
     if not drawn:
         return None

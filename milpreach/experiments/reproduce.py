@@ -98,7 +98,8 @@ def exact_available() -> str | None:
     """None when ``MPC(prob, "exact", "highs")`` constructs on the pendulum; otherwise why not."""
     try:
         from milpreach import systems
-        from milpreach.control import MPC, RobustTracking
+        from milpreach.control.mpc import MPC
+        from milpreach.control.problem import RobustTracking
 
         pend = systems.pendulum()
         prob = RobustTracking(pend.dyn, Q=pend.Q, R=pend.R, Qf=pend.Qf, X=pend.X, U=pend.U, eps=0.1, horizon=1)

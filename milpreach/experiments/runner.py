@@ -245,7 +245,9 @@ def run_episode(job: Job) -> EpisodeResult:
     message in ``error`` (and no steps), so one failing episode is reported, not fatal.
     Infeasible steps are counted from the trajectory, never dropped.
     """
-    from milpreach.control import MPC, RobustTracking, simulate
+    from milpreach.control.mpc import MPC
+    from milpreach.control.problem import RobustTracking
+    from milpreach.control.simulate import simulate
 
     start = time.perf_counter()
     system = _load_system(job.env)
