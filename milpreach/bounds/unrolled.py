@@ -7,6 +7,7 @@ any node to the graph inputs; its pre-activation bounds double as the MILP's big
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -99,13 +100,37 @@ def _prepare(graph: Any, input_boxes: Any) -> tuple[_Centers, int, bool]:
     return centers, batch, batch == 1 and not any(input_boxes[p].is_batch for p in graph.inputs)
 
 
+@dataclass(frozen=True, eq=False)
+class _Plan:
+    """The graph flattened into plain dicts once, so the backward passes do no graph lookups."""
+
+    graph: HorizonGraph
+    position: dict[Node, int]
+    op: dict[Node, str]
+    bias: dict[Node, FloatArray]
+    edges: dict[Node, list[tuple[Node, FloatArray]]]
+    relu_input: dict[Node, Node]
+
+    @classmethod
+    def of(cls, graph: HorizonGraph) -> _Plan:
+        op = {n: graph.op(n) for n in graph.order}
+        return cls(
+            graph,
+            {n: i for i, n in enumerate(graph.order)},
+            op,
+            {n: graph.bias(n) for n in graph.order if op[n] == "affine"},
+            {n: list(graph.in_edges(n)) for n in graph.order if op[n] == "affine"},
+            {n: graph.relu_input(n) for n in graph.order if op[n] == "relu"},
+        )
+
+
 def _accumulate(store: _Coeffs, node: Node, M: FloatArray) -> None:
     # Never ``+=``: the first matrix stored may be a broadcast (read-only) view.
     store[node] = store[node] + M if node in store else M
 
 
 def _backward(
-    graph: HorizonGraph, target: Node, relax: Mapping[Node, Relaxation], batch: int
+    plan: _Plan, target: Node, relax: Mapping[Node, Relaxation], batch: int
 ) -> tuple[_Coeffs, FloatArray, _Coeffs, FloatArray]:
     r"""Back-substitute the identity at ``target`` down to the graph inputs.
 
@@ -114,44 +139,53 @@ def _backward(
     both ``z_{i,0}`` and the skip connection of ``x_{i+1}``). ``relax`` maps each
     pre-activation node ``("z", i, l)`` to its ReLU relaxation. Returns the coefficients
     of every input node, each ``(batch, m, dim)``, and the biases ``(batch, m)``.
+
+    The lower and the upper bound travel stacked in one array ``(2, batch, m, dim)``
+    (index 0 lower, 1 upper) so that each affine edge is a single matrix product.
     """
+    graph = plan.graph
     m = graph.dim(target)
-    eye = np.broadcast_to(np.eye(m), (batch, m, m))
-    lam_lo: _Coeffs = {target: eye}
-    lam_up: _Coeffs = {target: eye}
-    b_lo = np.zeros((batch, m))
-    b_up = np.zeros((batch, m))
-    stop = graph.order.index(target)
-    out_lo: _Coeffs = {}
-    out_up: _Coeffs = {}
-    for node in reversed(graph.order[: stop + 1]):
-        if node not in lam_up:
+    lam: _Coeffs = {target: np.broadcast_to(np.eye(m), (2, batch, m, m))}
+    bias = np.zeros((2, batch, m))
+    out: _Coeffs = {}
+    for node in reversed(graph.order[: plan.position[target] + 1]):
+        if node not in lam:
             continue
-        L_lo, L_up = lam_lo.pop(node), lam_up.pop(node)
-        op = graph.op(node)
+        L = lam.pop(node)
+        op = plan.op[node]
         if op == "input":
-            out_lo[node], out_up[node] = L_lo, L_up
+            out[node] = L
         elif op == "affine":
-            bias = graph.bias(node)
-            b_lo = b_lo + L_lo @ bias
-            b_up = b_up + L_up @ bias
-            for p, W in graph.in_edges(node):
-                _accumulate(lam_lo, p, L_lo @ W)
-                _accumulate(lam_up, p, L_up @ W)
-        else:  # relu: the upper bound takes the upper line where its coefficient is >= 0
-            z = graph.relu_input(node)
-            su, tu, sl = (a[:, None, :] for a in relax[z])
-            pos_u, neg_u = np.maximum(L_up, 0.0), np.minimum(L_up, 0.0)
-            pos_l, neg_l = np.maximum(L_lo, 0.0), np.minimum(L_lo, 0.0)
-            b_up = b_up + (pos_u * tu).sum(axis=2)
-            b_lo = b_lo + (neg_l * tu).sum(axis=2)
-            _accumulate(lam_up, z, pos_u * su + neg_u * sl)
-            _accumulate(lam_lo, z, pos_l * sl + neg_l * su)
+            # Broadcast matmul, not one flattened GEMM: numpy runs the small per-box products
+            # itself, which is faster than multi-threaded BLAS on a busy machine.
+            bias = bias + L @ plan.bias[node]
+            for p, W in plan.edges[node]:
+                _accumulate(lam, p, L @ W)
+        else:
+            z = plan.relu_input[node]
+            su, tu, sl = relax[z]
+            # Slope for a positive / a negative coefficient: the upper bound (index 1) takes
+            # the upper line where its coefficient is >= 0 and the lower line elsewhere; the
+            # lower bound (index 0) the other way round.
+            s_pos = np.stack([sl, su])[:, :, None, :]
+            s_neg = np.stack([su, sl])[:, :, None, :]
+            pos = np.maximum(L, 0.0)
+            # the upper line's intercept enters where that line is used: the negative part of
+            # the lower bound's coefficient, the positive part of the upper bound's
+            bias = bias + np.stack(
+                [np.einsum("bmd,bd->bm", L[0] - pos[0], tu), np.einsum("bmd,bd->bm", pos[1], tu)]
+            )
+            # pos * s_pos + neg * s_neg == L * s_neg + pos * (s_pos - s_neg), in place
+            new = L * s_neg
+            pos *= s_pos - s_neg
+            new += pos
+            _accumulate(lam, z, new)
+    A_lo: _Coeffs = {}
+    A_up: _Coeffs = {}
     for p in graph.inputs:
-        if p not in out_lo:
-            zero = np.zeros((batch, m, graph.dim(p)))
-            out_lo[p], out_up[p] = zero, zero
-    return out_lo, b_lo, out_up, b_up
+        C = out[p] if p in out else np.zeros((2, batch, m, graph.dim(p)))
+        A_lo[p], A_up[p] = C[0], C[1]
+    return A_lo, bias[0], A_up, bias[1]
 
 
 def _concretize(
@@ -166,7 +200,7 @@ def _concretize(
 
 
 def _preactivations(
-    graph: HorizonGraph, centers: _Centers, batch: int
+    plan: _Plan, centers: _Centers, batch: int
 ) -> tuple[dict[Node, tuple[FloatArray, FloatArray]], dict[Node, Relaxation]]:
     """CROWN bounds of every pre-activation node, in topological order, and their relaxations.
 
@@ -176,9 +210,9 @@ def _preactivations(
     """
     pre: dict[Node, tuple[FloatArray, FloatArray]] = {}
     relax: dict[Node, Relaxation] = {}
-    for node in graph.relu_nodes:
-        z = graph.relu_input(node)
-        lo, hi = _concretize(centers, *_backward(graph, z, relax, batch))
+    for node in plan.graph.relu_nodes:
+        z = plan.relu_input[node]
+        lo, hi = _concretize(centers, *_backward(plan, z, relax, batch))
         # Rounding can leave lo a hair above hi when the bound is (near) exact.
         lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
         pre[z] = (lo, hi)
@@ -239,7 +273,7 @@ def graph_crown_preactivations(graph: HorizonGraph, input_boxes: Mapping[Node, B
     other method's bound.
     """
     centers, batch, single = _prepare(graph, input_boxes)
-    pre, _ = _preactivations(graph, centers, batch)
+    pre, _ = _preactivations(_Plan.of(graph), centers, batch)
     return _boxes_of(pre, single)
 
 
@@ -284,11 +318,12 @@ def graph_crown(
     centers, batch, single = _prepare(graph, input_boxes)
     if target not in graph.graph:
         raise ValidationError(f"`target` {target!r} is not a node of the graph (horizon {graph.horizon}).")
+    plan = _Plan.of(graph)
     if preactivations is None:
-        _, relax = _preactivations(graph, centers, batch)
+        _, relax = _preactivations(plan, centers, batch)
     else:
         relax = _relaxations_from(graph, preactivations, batch)
-    A_lo, b_lo, A_up, b_up = _backward(graph, target, relax, batch)
+    A_lo, b_lo, A_up, b_up = _backward(plan, target, relax, batch)
     return GraphBounds(
         {p: _unbatch(A, single) for p, A in A_lo.items()},
         _unbatch(b_lo, single),
@@ -401,7 +436,8 @@ def reach_unrolled(dyn: NNDM, x0: Box, controls: list[Box], *, mode: str = "guar
     graph = build_graph(dyn, N)
     inputs = graph.input_boxes(x0, list(controls))
     centers, batch, single = _prepare(graph, inputs)
-    pre, relax = _preactivations(graph, centers, batch)
+    plan = _Plan.of(graph)
+    pre, relax = _preactivations(plan, centers, batch)
     guarded = mode == "guarded"
     others = {m: _stepwise_relaxations(dyn, x0, list(controls), m, batch) for m in GUARD_METHODS} if guarded else {}
     cols = [("x", 0)]
@@ -411,13 +447,13 @@ def reach_unrolled(dyn: NNDM, x0: Box, controls: list[Box], *, mode: str = "guar
     rows_from: list[dict[str, tuple[int, int]]] = []
     for k in range(1, N + 1):
         cols.append(("u", k - 1))
-        A_lo, b_lo, A_up, b_up = _backward(graph, graph.state(k), relax, batch)
+        A_lo, b_lo, A_up, b_up = _backward(plan, graph.state(k), relax, batch)
         lo, hi = _concretize(centers, A_lo, b_lo, A_up, b_up)
         if guarded:
             oneshot_boxes.append(Box._trusted(_unbatch(lo, single), _unbatch(np.maximum(lo, hi), single)))
             taken: dict[str, tuple[int, int]] = {}
             for name, (_, other) in others.items():
-                C_lo, Cb_lo, C_up, Cb_up = _backward(graph, graph.state(k), other, batch)
+                C_lo, Cb_lo, C_up, Cb_up = _backward(plan, graph.state(k), other, batch)
                 c_lo, c_hi = _concretize(centers, C_lo, Cb_lo, C_up, Cb_up)
                 # (batch, n_x): rows where this candidate is tighter beyond rounding noise
                 take_lo = c_lo > lo + _NOISE * np.maximum(1.0, np.abs(lo))
