@@ -478,7 +478,20 @@ def test_same_numbers_with_a_dask_client(tiny_run, tmp_path):
     distributed = pytest.importorskip("distributed")
     from milpreach.experiments import run_all
 
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as c:
-        with distributed.Client(c) as client:
-            got = run_all(tmp_path / "dask", executor=client.get_executor(), progress=False, config=tiny_config())
+    cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None)
+    with cluster, distributed.Client(cluster) as client:
+        got = run_all(tmp_path / "dask", executor=client.get_executor(), progress=False, config=tiny_config())
     assert _episode_numbers(got) == _episode_numbers(tiny_run)
+
+
+def test_ties_pass_and_missing_sets_fail_with_the_reason():
+    rows = [
+        synthetic_row(method="tube", cost=0.5, error=0.4, set_area=float("nan"), fallback_steps=10),
+        synthetic_row(method="reach", cost=0.5 * (1 + 1e-9), error=0.4, set_area=0.01),
+    ]
+    claims = _claims(rows)
+    cost = claims["table1/pendulum/eps=0.1: reach cost <= tube cost"]
+    assert cost.passed and cost.detail.endswith("(tie)")
+    area = claims["table1/pendulum/eps=0.1: reach set area <= tube set area"]
+    assert not area.passed
+    assert area.detail == "reach 0.01 vs tube nan (10/10 steps fell back) (no value to compare)"
