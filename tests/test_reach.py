@@ -506,3 +506,9 @@ def test_graph_crown_bad_inputs(small_dyn):
         graph_crown(graph, inputs, ("x", 2), {("z", 0, 0): pre["z", 0, 0]})
     with pytest.raises(ShapeError, match=re.escape("`preactivations[('z', 0, 0)]` must be a Box of dimension 4; got")):
         graph_crown(graph, inputs, ("x", 2), pre | {("z", 0, 0): Box([0.0], [1.0])})
+    with pytest.raises(TypeError, match=re.escape("`preactivations` must be a mapping from node to Box; got list.")):
+        graph_crown(graph, inputs, ("x", 2), [pre["z", 0, 0]])
+    batch_pre = pre | {("z", 0, 0): Box(np.zeros((3, 4)), np.ones((3, 4)))}
+    msg = "`preactivations[('z', 0, 0)]` has batch size 3; expected 1 like the input boxes."
+    with pytest.raises(ShapeError, match=re.escape(msg)):
+        graph_crown(graph, inputs, ("x", 2), batch_pre)
