@@ -463,12 +463,18 @@ def test_run_all_summary_lists_cells_and_claims(tiny_run):
     assert len(tiny_run.checks) >= 4
 
 
-def test_same_numbers_with_threads_and_processes(tiny_run, tmp_path):
+def test_same_numbers_with_a_thread_pool(tiny_run, tmp_path):
     from milpreach.experiments import run_all
 
     with ThreadPoolExecutor(2) as pool:
         threads = run_all(tmp_path / "threads", executor=pool, progress=False, config=tiny_config())
     assert _episode_numbers(threads) == _episode_numbers(tiny_run)
+
+
+@pytest.mark.slow
+def test_same_numbers_with_the_default_process_pool(tiny_run, tmp_path):
+    from milpreach.experiments import run_all
+
     procs = run_all(tmp_path / "procs", workers=2, progress=False, config=tiny_config())
     assert _episode_numbers(procs) == _episode_numbers(tiny_run)
 

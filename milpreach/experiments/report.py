@@ -439,6 +439,7 @@ def episode_record(r: EpisodeResult) -> dict[str, Any]:
         "infeasible_steps": r.infeasible_steps,
         "fallback_steps": r.fallback_steps,
         "wall_time": r.wall_time,
+        "cpu_time": r.cpu_time,
         "per_step": {
             "states": r.states,
             "controls": r.controls,

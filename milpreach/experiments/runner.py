@@ -125,6 +125,8 @@ class EpisodeResult:
         The exception that ended the episode (its traceback's last line), or None.
     wall_time : float
         Seconds for the whole episode, controller construction included.
+    cpu_time : float
+        CPU seconds of the thread that ran the episode (unaffected by other load on the machine).
     """
 
     job: Job
@@ -144,6 +146,7 @@ class EpisodeResult:
     status: tuple[str, ...]
     error: str | None
     wall_time: float
+    cpu_time: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -249,7 +252,7 @@ def run_episode(job: Job) -> EpisodeResult:
     from milpreach.control.problem import RobustTracking
     from milpreach.control.simulate import simulate
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.thread_time()
     system = _load_system(job.env)
     nx, nu = system.state_dim, system.control_dim
     try:
@@ -268,11 +271,12 @@ def run_episode(job: Job) -> EpisodeResult:
             violations=0, infeasible_steps=0, fallback_steps=0, set_time=readonly(empty), solve_time=readonly(empty),
             set_area=readonly(empty), set_lower=readonly(np.zeros((0, nx))), set_upper=readonly(np.zeros((0, nx))),
             status=(), error=_last_line(exc), wall_time=time.perf_counter() - start,
+            cpu_time=time.thread_time() - cpu,
         )
-    return _from_trajectory(job, traj, nx, time.perf_counter() - start)
+    return _from_trajectory(job, traj, nx, time.perf_counter() - start, time.thread_time() - cpu)
 
 
-def _from_trajectory(job: Job, traj: Any, nx: int, wall: float) -> EpisodeResult:
+def _from_trajectory(job: Job, traj: Any, nx: int, wall: float, cpu: float) -> EpisodeResult:
     steps = traj.steps
     hulls = [_set_hull(s, nx) for s in steps]
     lows = np.array([h[0] for h in hulls]).reshape(len(steps), nx)
@@ -299,6 +303,7 @@ def _from_trajectory(job: Job, traj: Any, nx: int, wall: float) -> EpisodeResult
         status=tuple(str(s.status) for s in steps),
         error=None,
         wall_time=wall,
+        cpu_time=cpu,
     )
 
 
