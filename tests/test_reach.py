@@ -459,7 +459,6 @@ def test_reach_boxes_bad_controls(small_dyn):
         control_boxes(small_dyn.net, [[0.0]], 0.1)
 
 
-@pytest.mark.xfail(strict=True, reason="reach() reads dyn.state_dim before checking the type of dyn (reported)")
 def test_reach_rejects_a_network_in_place_of_an_nndm(small_dyn):
     with pytest.raises(TypeError, match=re.escape("`dyn` must be an NNDM; got ReLUNetwork.")):
         reach(small_dyn.net, Box([0.0, 0.0], [0.1, 0.1]), [[0.0]], 0.1)

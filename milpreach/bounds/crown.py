@@ -87,10 +87,14 @@ def crown_preactivations(
         starts = range(0, batch, _CHUNK)
         parts = [crown_preactivations(net, lower[i : i + _CHUNK], upper[i : i + _CHUNK]) for i in starts]
         n_hidden = net.n_layers - 1
-        pre = [tuple(np.concatenate([p[0][h][s] for p in parts]) for s in range(2)) for h in range(n_hidden)]
-        relax = [tuple(np.concatenate([p[1][h][s] for p in parts]) for s in range(3)) for h in range(n_hidden)]
-        out = tuple(np.concatenate([p[2][s] for p in parts]) for s in range(4))
-        return pre, relax, out  # type: ignore[return-value]
+        cat = np.concatenate
+        pre_c = [(cat([p[0][h][0] for p in parts]), cat([p[0][h][1] for p in parts])) for h in range(n_hidden)]
+        relax_c = [
+            (cat([p[1][h][0] for p in parts]), cat([p[1][h][1] for p in parts]), cat([p[1][h][2] for p in parts]))
+            for h in range(n_hidden)
+        ]
+        out_c = tuple(cat([p[2][s] for p in parts]) for s in range(4))
+        return pre_c, relax_c, out_c
     c = (lower + upper) / 2.0
     r = (upper - lower) / 2.0
     pre: list[tuple[FloatArray, FloatArray]] = []

@@ -74,7 +74,13 @@ class ReachResult:
 
 
 # ---------------------------------------------------------------------- validation
+def _check_dyn(dyn: Any) -> None:
+    if not isinstance(dyn, NNDM):
+        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
+
+
 def _x0_box(dyn: NNDM, x0: Any) -> Box:
+    _check_dyn(dyn)
     box = x0 if isinstance(x0, Box) else Box.point(as_float_array("x0", x0))
     if box.dim != dyn.state_dim:
         raise ShapeError(f"`x0` has dimension {box.dim}; expected {dyn.state_dim} (the NNDM's state_dim).")
@@ -89,8 +95,7 @@ def control_boxes(dyn: NNDM, us: ArrayLike, eps: ArrayLike) -> list[Box]:
     us : array_like, shape ``(k, n_u)`` (``(k,)`` when ``n_u == 1``)
     eps : float or array_like, shape ``(n_u,)`` or ``(k, n_u)``; every entry finite and >= 0.
     """
-    if not isinstance(dyn, NNDM):
-        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
+    _check_dyn(dyn)
     U = as_float_array("us", us)
     nu = dyn.control_dim
     if U.ndim == 1 and nu == 1:
@@ -325,7 +330,8 @@ def reach(
     Cheng, Hu, Liu, "Robust Tracking Control with Neural Network Dynamic Models under
     Input Perturbations", Theorem 1 and Corollary 1.
     """
-    return reach_boxes(dyn, _x0_box(dyn, x0), control_boxes(dyn, us, eps), method, **options)
+    box = _x0_box(dyn, x0)
+    return reach_boxes(dyn, box, control_boxes(dyn, us, eps), method, **options)
 
 
 def stack_boxes(boxes: Sequence[Box]) -> tuple[FloatArray, FloatArray]:
