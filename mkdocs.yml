@@ -53,6 +53,9 @@ markdown_extensions:
       base_path: [docs]
       check_paths: true
 
+extra_css:
+  - assets/extra.css
+
 extra_javascript:
   - assets/mathjax.js
   - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
@@ -93,6 +96,7 @@ nav:
       - CLI: guide/cli.md
   - Tutorials:
       - tutorials/index.md
+      - 5. Reproduce the paper: tutorials/05_reproduce_the_paper.md
   - API reference:
       - reference/index.md
       - milpreach.network: reference/network.md

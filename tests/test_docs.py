@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import ast
 import importlib
 import inspect
 import os
@@ -195,18 +196,21 @@ def test_reference_directives_name_real_objects() -> None:
 
 # ---------------------------------------------------------------------- code in the pages
 _PAGES = sorted(
-    [p for p in DOCS.rglob("*.md") if _FENCE.search(p.read_text(encoding="utf-8"))]
+    [p for p in DOCS.rglob("*.md") if any(not b.startswith("--8<--") for b in _FENCE.findall(p.read_text("utf-8")))]
     + [p for p in (ROOT / "README.md", ROOT / "CONTRIBUTING.md") if p.is_file()]
 )
 
 
-# Runs the python blocks of one Markdown file in order, in one namespace, naming the block that fails.
+# Runs the python blocks of one Markdown file in order, in one namespace, naming the block that
+# fails. Blocks that include a tutorial script (pymdownx.snippets) are left out: the tutorial
+# tests run those scripts.
 _PAGE_RUNNER = """
 import re, sys, traceback
 path = sys.argv[1]
 text = open(path, encoding="utf-8").read()
 namespace = {"__name__": "__main__"}
-for i, block in enumerate(re.findall(sys.argv[2], text, re.S | re.M)):
+blocks = [b for b in re.findall(sys.argv[2], text, re.S | re.M) if not b.startswith("--8<--")]
+for i, block in enumerate(blocks):
     exec(compile(block, f"{path} [python block {i}]", "exec"), namespace)
 """
 
@@ -283,10 +287,32 @@ def test_tutorial_runs_and_writes_its_figures(script: Path, tmp_path: Path) -> N
         assert (TUTORIALS / "figures" / name).is_file(), f"docs/tutorials/figures/{name} is not committed"
 
 
-def test_every_tutorial_has_a_page_that_includes_it() -> None:
+_SECTION = re.compile(r"^# --8<-- \[(start|end):(\w+)\]\s*$", re.M)
+
+
+def test_every_tutorial_page_shows_its_whole_script() -> None:
+    """Each tutorial has a page that includes it with pymdownx.snippets, every section of it.
+
+    A script is either included whole or cut into ``# --8<-- [start:name]`` ...
+    ``[end:name]`` sections shown between prose; then every section must be included
+    and every line of code must lie in a section, so the page hides none of it.
+    """
     for script in _SCRIPTS:
         page = script.with_suffix(".md")
         assert page.is_file(), f"{script.name} has no page {page.name}"
-        assert f'--8<-- "tutorials/{script.name}"' in page.read_text(encoding="utf-8"), (
-            f"{page.name} does not include {script.name} with pymdownx.snippets"
-        )
+        text = page.read_text(encoding="utf-8")
+        source = script.read_text(encoding="utf-8")
+        sections = [name for kind, name in _SECTION.findall(source) if kind == "start"]
+        if not sections:
+            assert f'--8<-- "tutorials/{script.name}"' in text, f"{page.name} does not include {script.name}"
+            continue
+        for name in sections:
+            assert f'--8<-- "tutorials/{script.name}:{name}"' in text, f"{page.name} leaves out section {name!r}"
+        module = ast.parse(source)
+        body = module.body[1:] if ast.get_docstring(module) is not None else module.body
+        inside = set()
+        for start, end in zip(*(iter(m.start() for m in _SECTION.finditer(source)),) * 2, strict=True):
+            first, last = source.count("\n", 0, start), source.count("\n", 0, end)
+            inside.update(range(first + 1, last + 2))
+        outside = [node.lineno for node in body if node.lineno not in inside]
+        assert not outside, f"{script.name}: code outside every section at lines {outside}"
