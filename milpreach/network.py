@@ -46,7 +46,9 @@ class ReLUNetwork:
         if len(ws) == 0:
             raise ValidationError("`weights` must hold at least one layer; got an empty sequence.")
         if len(ws) != len(bs):
-            raise ShapeError(f"`weights` has {len(ws)} layers but `biases` has {len(bs)}; expected the same number.")
+            raise ShapeError(
+                f"`weights` has {len(ws)} layer(s) but `biases` has {len(bs)}; expected one bias per weight matrix."
+            )
         cw: list[FloatArray] = []
         cb: list[FloatArray] = []
         for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
@@ -219,7 +221,7 @@ class ReLUNetwork:
         weights: list[FloatArray] = []
         biases: list[FloatArray] = []
         pending: tuple[FloatArray, FloatArray] | None = None
-        for kind, W, b in ops:
+        for position, (kind, W, b) in enumerate(ops):
             if kind == "linear":
                 assert W is not None and b is not None
                 if pending is None:
@@ -234,13 +236,17 @@ class ReLUNetwork:
                     pending = (W @ W0, W @ b0 + b)
             else:
                 if pending is None:
+                    where = "starts the network" if position == 0 else "follows another ReLU"
                     raise UnsupportedLayerError(
-                        f"{source}: a ReLU must follow a Linear layer; found ReLU at the start or twice in a row."
+                        f"{source}: a ReLU must follow a Linear layer; the ReLU at position {position} "
+                        f"(counting Linear and ReLU layers from 0) {where}."
                     )
                 weights.append(pending[0])
                 biases.append(pending[1])
                 pending = None
         if pending is None:
+            if not any(kind == "linear" for kind, _, _ in ops):
+                raise UnsupportedLayerError(f"{source}: has no Linear layer; expected at least one.")
             raise UnsupportedLayerError(f"{source}: the network must end with a Linear layer (no output ReLU).")
         weights.append(pending[0])
         biases.append(pending[1])

@@ -96,12 +96,14 @@ def test_to_torch_round_trip(make_net):
         (
             lambda: nn.Sequential(nn.ReLU(), nn.Linear(3, 1)),
             UnsupportedLayerError,
-            "torch module: a ReLU must follow a Linear layer; found ReLU at the start or twice in a row.",
+            "torch module: a ReLU must follow a Linear layer; the ReLU at position 0 "
+            "(counting Linear and ReLU layers from 0) starts the network.",
         ),
         (
             lambda: nn.Sequential(nn.Linear(2, 3), nn.ReLU(), nn.ReLU(), nn.Linear(3, 1)),
             UnsupportedLayerError,
-            "torch module: a ReLU must follow a Linear layer; found ReLU at the start or twice in a row.",
+            "torch module: a ReLU must follow a Linear layer; the ReLU at position 2 "
+            "(counting Linear and ReLU layers from 0) follows another ReLU.",
         ),
         (
             lambda: nn.Sequential(nn.Linear(3, 1), nn.ReLU()),
@@ -148,7 +150,12 @@ def test_from_torch_nan_weight():
     ("weights", "biases", "error", "msg"),
     [
         ([], [], ValidationError, "`weights` must hold at least one layer; got an empty sequence."),
-        ([np.ones((4, 2))], [], ShapeError, "`weights` has 1 layers but `biases` has 0; expected the same number."),
+        (
+            [np.ones((4, 2))],
+            [],
+            ShapeError,
+            "`weights` has 1 layer(s) but `biases` has 0; expected one bias per weight matrix.",
+        ),
         ([np.ones(4)], [np.zeros(4)], ShapeError, "`W[0]` must be 2-D (n_out, n_in); got shape (4,)."),
         (
             [np.ones((4, 2)), np.ones((1, 3))],
