@@ -1,0 +1,17 @@
+"""Solvers for the exact encodings: HiGHS (MILP, LP, QP; MIQP by outer approximation),
+scipy.optimize.milp, cvxpy and optional SCIP, all returning one :class:`MILPResult`.
+"""
+
+from milpreach.solvers.highs import HighsSolver, solve_milp, solve_miqp, solve_miqp_oa, solve_qp
+from milpreach.solvers.result import MILPResult
+from milpreach.solvers.status import SolveStatus
+
+__all__ = [
+    "HighsSolver",
+    "MILPResult",
+    "SolveStatus",
+    "solve_milp",
+    "solve_miqp",
+    "solve_miqp_oa",
+    "solve_qp",
+]
