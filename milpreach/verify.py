@@ -416,3 +416,273 @@ def check_soundness(
         hull=hull,
         results=results,
     )
+
+
+# ======================================================================================
+# Exact-encoding invariants (DESIGN.md, invariants 1, 4 and 5)
+#
+# Owned by the encoders/solvers side; self-contained (its own imports are local, so
+# importing milpreach.verify does not import the MILP machinery).
+# ======================================================================================
+
+
+@dataclass(frozen=True, eq=False)
+class InvariantCheck:
+    """The outcome of one invariant check.
+
+    Attributes
+    ----------
+    name : str
+        ``"exact_hull"``, ``"recheck_solution"`` or ``"miqp"``.
+    passed : bool
+    detail : str
+        One sentence with the numbers the verdict rests on.
+    data : dict
+        The measured values and the results they came from, for inspection.
+    """
+
+    name: str
+    passed: bool
+    detail: str
+    data: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @property
+    def ok(self) -> bool:
+        """Alias of :attr:`passed`."""
+        return self.passed
+
+
+def _box_excess(inner: Box, outer: Box) -> float:
+    """How far ``inner`` sticks out of ``outer`` (0 when contained)."""
+    return float(max(np.max(outer.lower - inner.lower), np.max(inner.upper - outer.upper), 0.0))
+
+
+def check_exact_hull(
+    dyn: NNDM,
+    x0: Box | ArrayLike,
+    us: ArrayLike,
+    eps: ArrayLike,
+    *,
+    methods: Sequence[str] = ("ibp", "per-step", "recursion", "unrolled"),
+    samples: int = 2_000,
+    seed: int = 0,
+    rtol: float = 1e-6,
+    exact_options: Mapping[str, Any] | None = None,
+) -> InvariantCheck:
+    r"""Invariant 1: the exact reach hull lies in every relaxed box; samples lie in the hull.
+
+    Runs ``reach(method="exact")``, then for every relaxed method and step checks
+    :math:`R^{exact}_k \subseteq R^{m}_k`, and rolls out ``samples`` random trajectories
+    (``x_0`` uniform in its box, ``w_i`` uniform in :math:`[-\varepsilon, \varepsilon]`)
+    plus corner trajectories, each of which must lie in :math:`R^{exact}_k`.
+
+    Parameters
+    ----------
+    dyn, x0, us, eps
+        As in :func:`~milpreach.bounds.reach.reach`.
+    methods : sequence of str
+        Relaxed reach methods to compare with.
+    samples : int
+        Random trajectories (>= 1); up to ``samples`` corner trajectories are added.
+    seed : int
+    rtol : float
+        Containment tolerance, scaled by ``max(1, max |R_k|)``; the exact boxes carry the
+        MILP tolerances (about 1e-6).
+    exact_options : mapping, optional
+        Keyword options of :func:`~milpreach.encoders.exact.reach_exact`.
+
+    Returns
+    -------
+    InvariantCheck
+        ``data``: ``"exact"`` (ReachResult), ``"relaxed"`` (method -> ReachResult),
+        ``"box_excess"`` (method -> largest excess over steps), ``"sample_excess"``,
+        ``"tol"``.
+    """
+    if not isinstance(dyn, NNDM):
+        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
+    box = _x0_box(dyn, x0)
+    controls = control_boxes(dyn, us, eps)
+    n = check_positive_int("samples", samples)
+    tol_r = check_nonneg_float("rtol", rtol)
+    names, _ = _check_methods(methods, None)
+    if "exact" in names:
+        raise ValidationError("`methods` lists the relaxed methods to compare with; 'exact' is always run.")
+    _require_exact()
+    exact = reach_boxes(dyn, box, controls, method="exact", **dict(exact_options or {}))
+    scale = max(1.0, max(float(np.abs(np.concatenate([b.lower, b.upper])).max()) for b in exact.boxes))
+    tol = tol_r * scale
+    relaxed: dict[str, ReachResult] = {}
+    excess: dict[str, float] = {}
+    for m in names:
+        res = reach_boxes(dyn, box, controls, method=m)
+        relaxed[m] = res
+        excess[m] = max(_box_excess(e, r) for e, r in zip(exact.boxes, res.boxes, strict=True))
+    rng = np.random.default_rng(int(seed))
+    X0 = box.sample(n, rng)
+    U = np.stack([c.sample(n, rng) for c in controls], axis=1)
+    # corners: x0 and every u_i + w_i at random vertices of their boxes
+    m_corner = n
+    lo = np.concatenate([box.lower, *[c.lower for c in controls]])
+    hi = np.concatenate([box.upper, *[c.upper for c in controls]])
+    P = np.where(rng.random((m_corner, lo.size)) < 0.5, lo, hi)
+    X0 = np.concatenate([X0, P[:, : dyn.state_dim]])
+    U = np.concatenate([U, P[:, dyn.state_dim :].reshape(m_corner, len(controls), dyn.control_dim)])
+    traj = dyn.rollout(X0, U)
+    sample_excess = 0.0
+    for k, R in enumerate(exact.boxes, start=1):
+        sample_excess = max(sample_excess, float(_violation(R.lower, R.upper, traj[:, k]).max()))
+    bad = [m for m, e in excess.items() if e > tol]
+    passed = not bad and sample_excess <= tol
+    if passed:
+        detail = (
+            f"exact hull inside every relaxed box ({', '.join(names)}; largest excess "
+            f"{max(excess.values(), default=0.0):.2e} <= tol {tol:.1e}) and all {2 * n} sampled trajectories "
+            f"inside the hull (largest excess {sample_excess:.2e})."
+        )
+    else:
+        parts = [f"{m} is smaller than the exact hull by {excess[m]:.3g}" for m in bad]
+        if sample_excess > tol:
+            parts.append(f"a sampled trajectory leaves the exact hull by {sample_excess:.3g}")
+        detail = "; ".join(parts) + f" (tol {tol:.1e})."
+    return InvariantCheck(
+        "exact_hull",
+        passed,
+        detail,
+        {"exact": exact, "relaxed": relaxed, "box_excess": excess, "sample_excess": sample_excess, "tol": tol},
+    )
+
+
+def recheck_solution(enc: Any, result: Any, *, upto: int | None = None, tol: float = 1e-6) -> InvariantCheck:
+    r"""Invariant 4: a MILP solution, re-evaluated by ``net.forward``, matches its encoded states.
+
+    The solution's inputs :math:`(x_0, u_i, w_i)` are re-simulated with
+    :meth:`NNDM.rollout` (``net.forward`` step by step) and compared with the encoded
+    :math:`x_0..x_{upto}`; the encoded pre-activations of every hidden layer are compared
+    with :meth:`ReLUNetwork.pre_activations` at the encoded states and inputs.
+
+    Parameters
+    ----------
+    enc : Encoding
+    result : MILPResult or array_like, shape ``(n_cols,)``
+    upto : int, optional
+        Last step compared (all steps when None; pass ``k`` when the binaries after
+        step ``k`` were relaxed).
+    tol : float
+        Largest allowed difference, scaled by ``max(1, |x|)``.
+
+    Returns
+    -------
+    InvariantCheck
+        ``data``: ``"state_error"``, ``"preactivation_error"``, ``"encoded"`` and
+        ``"simulated"`` states ``(upto + 1, n_x)``.
+    """
+    from milpreach.encoders.encoding import Encoding
+
+    if not isinstance(enc, Encoding):
+        raise TypeError(f"`enc` must be an Encoding; got {type(enc).__name__}.")
+    tol = check_nonneg_float("tol", tol)
+    x = getattr(result, "x", result)
+    if x is None:
+        return InvariantCheck("recheck_solution", False, "the result has no solution to re-check.", {})
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape != (enc.model.n_cols,):
+        raise ShapeError(f"the solution has shape {x.shape}; expected ({enc.model.n_cols},) (the encoding's columns).")
+    last = enc.horizon if upto is None else int(upto)
+    if not 0 <= last <= enc.horizon:
+        raise ValidationError(f"`upto` must be an integer in [0, {enc.horizon}]; got {upto!r}.")
+    encoded = enc.states(x)[: last + 1]
+    simulated = enc.simulate(x)[: last + 1]
+    scale = max(1.0, float(np.abs(simulated).max()))
+    state_err = float(np.abs(encoded - simulated).max()) / scale
+    _, us, ws = enc.inputs(x)
+    pre_err = 0.0
+    net = enc.dyn.net
+    for i in range(last):
+        z = np.concatenate([encoded[i], us[i] + ws[i]])
+        for layer, pre in enumerate(net.pre_activations(z[None, :])):
+            got = enc.map.value(x, "pre", i, layer)
+            pre_err = max(pre_err, float(np.abs(got - pre[0]).max()) / max(1.0, float(np.abs(pre).max())))
+    passed = state_err <= tol and pre_err <= tol
+    detail = (
+        f"states x_0..x_{last} re-simulated by NNDM.rollout differ from the encoded ones by {state_err:.2e} "
+        f"and hidden pre-activations by {pre_err:.2e} (scaled; tol {tol:.1e})."
+    )
+    return InvariantCheck(
+        "recheck_solution",
+        passed,
+        detail,
+        {"state_error": state_err, "preactivation_error": pre_err, "encoded": encoded, "simulated": simulated},
+    )
+
+
+def check_miqp(
+    model: Any,
+    *,
+    result: Any = None,
+    tol: float = 1e-6,
+    rel_tol: float = 1e-6,
+    agree_tol: float = 1e-5,
+    scip: bool = True,
+    **oa_options: Any,
+) -> InvariantCheck:
+    r"""Invariant 5: the outer-approximation MIQP gap is within tolerance, and SCIP agrees.
+
+    Parameters
+    ----------
+    model : MILPModel
+        A convex MIQP (``P`` PSD).
+    result : MILPResult, optional
+        A :func:`~milpreach.solvers.highs.solve_miqp_oa` result; solved here when None.
+    tol, rel_tol : float
+        The OA gap must satisfy :math:`U - D \le \max(\text{tol}, \text{rel\_tol}|U|)`.
+    agree_tol : float
+        With pyscipopt installed (and ``scip=True``), SCIP's native MIQP optimum must
+        equal the OA optimum within ``agree_tol * max(1, |U|)``.
+    scip : bool
+        Compare with SCIP when it is installed.
+    **oa_options
+        Passed to ``solve_miqp_oa`` when ``result`` is None.
+
+    Returns
+    -------
+    InvariantCheck
+        ``data``: ``"oa"`` (MILPResult), ``"scip"`` (MILPResult or None), ``"gap"``
+        (``U - D``), ``"difference"`` (OA vs SCIP optimum, NaN without SCIP).
+    """
+    from milpreach.encoders.model import MILPModel
+    from milpreach.solvers._optional import has_pyscipopt
+    from milpreach.solvers.backends import solve_scip
+    from milpreach.solvers.highs import solve_miqp_oa
+
+    if not isinstance(model, MILPModel):
+        raise TypeError(f"`model` must be a MILPModel; got {type(model).__name__}.")
+    tol = check_nonneg_float("tol", tol)
+    rel_tol = check_nonneg_float("rel_tol", rel_tol)
+    agree = check_nonneg_float("agree_tol", agree_tol)
+    oa = result if result is not None else solve_miqp_oa(model, tol=tol, rel_tol=rel_tol, **oa_options)
+    if oa.objective is None:
+        detail = f"the outer approximation has no solution (status {oa.status})."
+        return InvariantCheck("miqp", False, detail, {"oa": oa})
+    U, D = float(oa.objective), float(oa.dual_bound)
+    gap = U - D
+    gap_ok = gap <= max(tol, rel_tol * abs(U)) * (1 + 1e-9)
+    sc = None
+    diff = float("nan")
+    agree_ok = True
+    if scip and has_pyscipopt():
+        sc = solve_scip(model)
+        if sc.objective is None:
+            agree_ok = False
+        else:
+            diff = abs(float(sc.objective) - U)
+            agree_ok = diff <= agree * max(1.0, abs(U))
+    passed = bool(gap_ok and agree_ok)
+    detail = f"outer approximation: U = {U:.9g}, D = {D:.9g}, U - D = {gap:.2e} after {oa.iterations} iterations"
+    detail += f" ({'within' if gap_ok else 'ABOVE'} tol {max(tol, rel_tol * abs(U)):.1e})"
+    if sc is not None:
+        shown = "no solution" if sc.objective is None else f"{sc.objective:.9g}"
+        detail += f"; SCIP's native MIQP optimum {shown} ({'agrees' if agree_ok else 'DISAGREES'}, |diff| = {diff:.2e})"
+    return InvariantCheck("miqp", passed, detail + ".", {"oa": oa, "scip": sc, "gap": gap, "difference": diff})
+
+
+__all__ += ["InvariantCheck", "check_exact_hull", "check_miqp", "recheck_solution"]

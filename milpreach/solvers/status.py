@@ -21,7 +21,7 @@ else:  # pragma: no cover - Python 3.10
             return str(self.value)
 
 
-__all__ = ["SolveStatus", "from_highs", "from_scip", "from_scipy"]
+__all__ = ["SolveStatus", "from_cvxpy", "from_highs", "from_scip", "from_scipy"]
 
 
 class SolveStatus(StrEnum):
@@ -99,6 +99,7 @@ _HIGHS: dict[str, SolveStatus] = {
 # scipy.optimize.milp: 0 optimal, 1 iteration or time limit, 2 infeasible, 3 unbounded, 4 other.
 _SCIPY: dict[int, SolveStatus] = {
     0: SolveStatus.OPTIMAL,
+    1: SolveStatus.UNKNOWN,  # a limit the message does not name
     2: SolveStatus.INFEASIBLE,
     3: SolveStatus.UNBOUNDED,
     4: SolveStatus.UNKNOWN,
@@ -125,6 +126,20 @@ _SCIP: dict[str, SolveStatus] = {
 }
 
 
+# cvxpy ``Problem.status`` strings. "inaccurate" answers are not proofs: UNKNOWN.
+_CVXPY: dict[str, SolveStatus] = {
+    "optimal": SolveStatus.OPTIMAL,
+    "infeasible": SolveStatus.INFEASIBLE,
+    "unbounded": SolveStatus.UNBOUNDED,
+    "user_limit": SolveStatus.TIME_LIMIT,
+    "infeasible_or_unbounded": SolveStatus.INFEASIBLE_OR_UNBOUNDED,
+    "optimal_inaccurate": SolveStatus.UNKNOWN,
+    "infeasible_inaccurate": SolveStatus.UNKNOWN,
+    "unbounded_inaccurate": SolveStatus.UNKNOWN,
+    "solver_error": SolveStatus.ERROR,
+}
+
+
 def from_highs(model_status: Any, *, node_limit_set: bool = False) -> SolveStatus:
     """Map a ``highspy.HighsModelStatus`` (or its member name) to :class:`SolveStatus`.
 
@@ -142,24 +157,31 @@ def from_highs(model_status: Any, *, node_limit_set: bool = False) -> SolveStatu
     return status
 
 
-def from_scipy(status: int, message: str = "") -> SolveStatus:
+def from_scipy(status: int, message: str = "", *, node_limit_set: bool = False) -> SolveStatus:
     """Map ``scipy.optimize.milp``'s ``status`` (and its ``message``) to :class:`SolveStatus`.
 
-    scipy folds every limit into status 1; the message tells which one it was.
+    scipy folds every limit into status 1 and reports HiGHS statuses it does not know
+    (the node limit, HiGHS's "solution limit") as status 4; its message quotes HiGHS's
+    own words, which tell them apart.
     """
-    if status == 1:
-        text = message.lower()
-        if "time limit" in text and "iteration" not in text:
+    text = message.lower()
+    if int(status) in (1, 4):
+        if "time limit" in text:
             return SolveStatus.TIME_LIMIT
-        if "node" in text or "solution limit" in text:
-            return SolveStatus.NODE_LIMIT
-        if "iteration" in text and "time" not in text:
+        if "solution limit" in text or "node limit" in text:
+            return SolveStatus.NODE_LIMIT if node_limit_set else SolveStatus.SOLUTION_LIMIT
+        if "iteration limit" in text:
             return SolveStatus.ITERATION_LIMIT
-        # "Iteration or time limit reached." names both: a limit, but not which one.
-        return SolveStatus.TIME_LIMIT if "time" in text else SolveStatus.UNKNOWN
+        if "interrupt" in text:
+            return SolveStatus.INTERRUPTED
     return _SCIPY.get(int(status), SolveStatus.UNKNOWN)
 
 
 def from_scip(status: str) -> SolveStatus:
     """Map a pyscipopt ``Model.getStatus()`` string to :class:`SolveStatus`."""
     return _SCIP.get(str(status).lower(), SolveStatus.UNKNOWN)
+
+
+def from_cvxpy(status: str) -> SolveStatus:
+    """Map a cvxpy ``Problem.status`` string to :class:`SolveStatus`."""
+    return _CVXPY.get(str(status).lower(), SolveStatus.UNKNOWN)
