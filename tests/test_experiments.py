@@ -292,6 +292,7 @@ def test_check_qualitative_passes_and_fails_on_synthetic_rows():
     assert claims["table2/pendulum/eps=0.1: reach solve time <= tube solve time"].passed
     assert claims["table3/eps=1: reach has no violation"].passed
     assert claims["table3/eps=1: naive violates the constraint"].passed
+    assert claims["table3/eps=1: reach cost <= naive cost"].passed
     assert not claims["feedback: reachable set bounded with G_k, growing without"].passed
 
     bad = [replace(good[1], error=0.6), good[0], replace(good[2], violations=0), replace(good[3], violations=2)]

@@ -297,7 +297,8 @@ def check_qualitative(
 
     Claims: reach cost and error <= tube in every Table 1 cell; reach set area below the
     tube set area (Fig. 4); reach faster than tube for sets and solver (Table 2); no
-    violation with reach and some with naive near the constraint (Table 3); the reachable
+    violation with reach, some with naive, and a reach cost no higher than naive's near
+    the constraint (Table 3); the reachable
     set bounded with feedback and growing without (Fig. 6). "Bounded" is read as: both
     linear-bound systems :math:`\overline W_x + \overline W_u G_k` and
     :math:`\underline W_x + \underline W_u G_k` are Schur stable (the Remark's condition)
@@ -358,6 +359,7 @@ def check_qualitative(
             )
         else:
             checks.append(Check(f"{tag}: naive violates the constraint", False, "missing result"))
+        checks.append(_compare(f"{tag}: reach cost <= naive cost", reach, naive, "cost", "reach", "naive"))
     if feedback is not None:
         with_fb, without = feedback
         a_fb, a_no = with_fb.areas(), without.areas()
@@ -481,6 +483,9 @@ def write_runs_json(path: Path, payload: Mapping[str, Any]) -> Path:
 
 # ---------------------------------------------------------------------- figures
 _COLORS = {"tube": "tab:orange", "reach": "tab:blue", "exact": "tab:green", "naive": "tab:red"}
+# Methods often apply the same controls (no constraint binds); distinct dashes keep both visible.
+_STYLES = {"tube": "--", "reach": "-", "exact": ":", "naive": "-."}
+_STATE_NAMES = {"pendulum": ("θ (rad)", "θ̇ (rad/s)"), "dubins": ("p_x", "p_y")}
 
 
 def _figure(rows: int, cols: int, width: float = 4.0, height: float = 3.2) -> Any:
@@ -530,7 +535,7 @@ def figure_set_areas(path: Path, curves: Sequence[AreaCurve]) -> Path | None:
                 if c.key[0].startswith("table1") and c.key[1] == env and c.key[2] == eps and c.key[5] == 1:
                     t = np.arange(1, c.mean.size + 1)
                     color = _COLORS.get(c.key[3])
-                    ax.plot(t, c.mean, color=color, label=f"{c.key[3]}/{c.key[4]}")
+                    ax.plot(t, c.mean, color=color, ls=_STYLES.get(c.key[3], "-"), label=f"{c.key[3]}/{c.key[4]}")
                     lo = np.maximum(c.mean - c.std, c.mean * 1e-3)
                     ax.fill_between(t, lo, c.mean + c.std, color=color, alpha=0.25)
             ax.set_yscale("log")
@@ -554,9 +559,10 @@ def figure_pendulum(
     ref = next(iter(runs.values()))
     t = np.arange(ref.states.shape[0])
     for m, r in runs.items():
-        axes[0][0].plot(t, r.states[:, 0], color=_COLORS.get(m), label=m)
-        axes[0][1].plot(t, r.states[:, 1], color=_COLORS.get(m), label=m)
-        axes[0][2].step(np.arange(r.controls.shape[0]), r.controls[:, 0], where="post", color=_COLORS.get(m), label=m)
+        style = {"color": _COLORS.get(m), "ls": _STYLES.get(m, "-"), "label": m}
+        axes[0][0].plot(t, r.states[:, 0], **style)
+        axes[0][1].plot(t, r.states[:, 1], **style)
+        axes[0][2].step(np.arange(r.controls.shape[0]), r.controls[:, 0], where="post", **style)
     axes[0][0].plot(t[1:], ref.references[:, 0], "k--", label="reference")
     axes[0][1].plot(t[1:], ref.references[:, 1], "k--", label="reference")
     for ax, name in zip(axes[0], ("θ (rad)", "θ̇ (rad/s)", "τ (applied, before w)"), strict=True):
@@ -620,7 +626,10 @@ def figure_sets(
                 continue
             drawn = True
             color = _COLORS[m]
-            ax.plot(r.states[:, 0], r.states[:, 1], "-", color=color, lw=1, label=f"{m} trajectory")
+            ax.plot(r.states[:, 0], r.states[:, 1], _STYLES[m], color=color, lw=1, label=f"{m} trajectory")
+            names = _STATE_NAMES.get(r.job.env, ("x_1", "x_2"))
+            ax.set_xlabel(names[0])
+            ax.set_ylabel(names[1])
             for lo, hi in zip(r.set_lower, r.set_upper, strict=True):
                 if np.all(np.isfinite(lo[:2])):
                     ax.add_patch(Rectangle(lo[:2], *(hi[:2] - lo[:2]), fill=False, ec=color, lw=0.6, alpha=0.7))
@@ -670,7 +679,8 @@ def figure_horizon(path: Path, rows: Sequence[Row]) -> Path | None:
             sel = sorted((r for r in hz if r.env == env and r.method == m), key=lambda r: r.horizon)
             N = [r.horizon for r in sel]
             for ax, attr in zip(axes[i], ("cost", "error", "solve_time"), strict=True):
-                ax.plot(N, [getattr(r, attr) for r in sel], "o-", color=_COLORS.get(m), label=m)
+                ax.plot(N, [getattr(r, attr) for r in sel], marker="o", ls=_STYLES.get(m, "-"), color=_COLORS.get(m),
+                        label=m)
                 ax.set_xlabel("horizon N")
                 ax.set_ylabel(attr.replace("_", " ") + (" (s)" if attr == "solve_time" else ""))
                 ax.set_title(env)
