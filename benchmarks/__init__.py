@@ -1,0 +1,109 @@
+"""milpreach benchmarks: speed and tightness against peers, measured side by side in one run.
+
+``python -m benchmarks [--quick] [--only SECTION]`` runs the sections below and writes
+``results.md`` and ``results.json`` (and the scaling PNGs) in this directory.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from benchmarks._config import Config
+from benchmarks._report import Section, Skipped, machine_info, versions, write_results
+
+__all__ = ["SECTIONS", "Config", "Section", "Skipped", "main_run", "run_section", "run_sections"]
+
+
+#: section name -> (module, title). Each module has ``run(cfg: Config) -> Section``.
+SECTIONS: dict[str, tuple[str, str]] = {
+    "bounds": ("benchmarks.bounds", "Bounds: CROWN and the recursion"),
+    "exact": ("benchmarks.exact", "Exact hulls: milpreach vs OMLT + Pyomo"),
+    "tightness": ("benchmarks.tightness", "Tightness: relaxed boxes vs the exact hull"),
+    "mpc": ("benchmarks.mpc", "MPC step time"),
+    "scaling": ("benchmarks.scaling", "Scaling"),
+}
+
+
+def run_section(name: str, cfg: Config) -> Section:
+    """Run one section; a missing dependency gives ``skipped``, a crash ``failed`` (with the error).
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`SECTIONS`.
+    cfg : Config
+    """
+    if name not in SECTIONS:
+        raise ValueError(f"`name` must be one of {sorted(SECTIONS)}; got {name!r}.")
+    module, title = SECTIONS[name]
+    load = _load()
+    start = time.perf_counter()
+    try:
+        fn: Callable[[Config], Section] = importlib.import_module(module).run
+        section = fn(cfg)
+    except Skipped as why:
+        section = Section(name, title, status="skipped", reason=str(why))
+    except Exception as exc:
+        # Keep going with the other sections, and keep the evidence: a failed benchmark is a result.
+        tb = traceback.format_exception(exc)
+        section = Section(
+            name,
+            title,
+            status="failed",
+            reason=f"{type(exc).__name__}: {exc}",
+            notes=("traceback (last lines): " + " | ".join(t.strip() for t in tb[-3:]),),
+        )
+    return replace(section, seconds=time.perf_counter() - start, load=load)
+
+
+def _load() -> float | None:
+    """The 1-minute load average: how busy the shared machine was when a section started."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def run_sections(names: Sequence[str], cfg: Config, progress: Callable[[str], Any] | None = None) -> list[Section]:
+    """Run the named sections in order (see :func:`run_section`)."""
+    out = []
+    for name in names:
+        if progress is not None:
+            progress(f"[benchmarks] {name} ...")
+        section = run_section(name, cfg)
+        if progress is not None:
+            progress(
+                f"[benchmarks] {name}: {section.status} in {section.seconds:.1f} s"
+                + (f" ({section.reason})" if section.reason else "")
+            )
+        out.append(section)
+    return out
+
+
+def main_run(cfg: Config, only: Sequence[str] | None = None, progress: Callable[[str], Any] | None = print) -> Path:
+    """Run the sections (all, or ``only``), write the results in ``cfg.out_dir``; return results.md's path.
+
+    With ``only``, the other sections of an existing ``results.json`` are kept.
+    """
+    names = list(only) if only else list(SECTIONS)
+    start = time.perf_counter()
+    sections = run_sections(names, cfg, progress)
+    meta = {
+        "mode": cfg.mode,
+        "quick": cfg.mode == "quick",
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "seconds": time.perf_counter() - start,
+        "machine": machine_info(),
+        "versions": versions(),
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(cfg).items()},
+    }
+    _, md = write_results(Path(cfg.out_dir), meta, sections, merge=bool(only))
+    return md
