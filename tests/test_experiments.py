@@ -132,6 +132,9 @@ def test_sweep_validation_messages():
         tiny_sweep(plants=("real",))
     with pytest.raises(ValidationError, match=re.escape("`methods` must be a non-empty sequence of Method; got ().")):
         tiny_sweep(methods=())
+    msg = "`tasks` 'near-constraint' exists for env 'dubins' only; got env 'pendulum'."
+    with pytest.raises(ValidationError, match=re.escape(msg)):
+        tiny_sweep(tasks="near-constraint")
     with pytest.raises(ValidationError, match=re.escape("`seed` must be an integer >= 0; got -1.")):
         tiny_sweep(seed=-1)
     with pytest.raises(ValidationError, match=re.escape("`formulation` must be a non-empty string; got ''.")):

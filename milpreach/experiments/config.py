@@ -152,6 +152,8 @@ class SweepConfig:
             raise ValidationError(f"`name` must be a non-empty string; got {self.name!r}.")
         _choice("env", self.env, ENVS)
         _choice("tasks", self.tasks, TASK_KINDS)
+        if self.tasks == "near-constraint" and self.env != "dubins":
+            raise ValidationError(f"`tasks` 'near-constraint' exists for env 'dubins' only; got env {self.env!r}.")
         plants = tuple(self.plants) if isinstance(self.plants, (tuple, list)) else (self.plants,)
         if not plants:
             raise ValidationError("`plants` must hold at least one of 'nndm', 'true'; got an empty sequence.")

@@ -204,5 +204,5 @@ def run_all(
     files.append(write_runs_json(out / "runs.json", payload))
     return ReproductionResult(
         config=config, episodes=tuple(episodes), rows=rows, feedback=feedback, checks=checks, files=tuple(files),
-        out_dir=out, wall_time=wall, exact=exact_reason, machine=machine,
+        out_dir=out, wall_time=time.perf_counter() - start, exact=exact_reason, machine=machine,
     )
