@@ -327,7 +327,7 @@ def test_near_bound_answers() -> None:
     np.testing.assert_allclose(R1.upper, [0.19, 2.0], atol=1e-6)  # the constraint is active
     np.testing.assert_allclose(R1.lower, [0.19, 1.9], atol=1e-6)
     assert reach_step.info["verified"] and reach_step.info["violation"] <= 1e-7
-    assert reach_step.info["casadi_numpy_gap"] <= 1e-9
+    assert reach_step.info["casadi_numpy_gap"] <= 1e-9 and reach_step.info["casadi_matches_numpy"]
     assert naive_step.sets == ()
     # the HPolytope of the same box gives the same answer; a cut p + v <= 2.05 moves it to u = -0.9
     as_polytope = MPC(near_bound_problem(as_hpolytope(prob.X)), "reach").solve(X_NEAR, REFS_NEAR)
@@ -544,6 +544,15 @@ def test_results_are_frozen_and_read_only() -> None:
     assert set_area(Box([0], [2])) == 2.0
     with pytest.raises(TypeError, match=re.escape("`S` must be a Box or a Zonotope; got list.")):
         set_area([1, 2])  # type: ignore[arg-type]
+
+
+def test_controller_pickles_for_process_pools() -> None:
+    import pickle
+
+    ctl = MPC(near_bound_problem(), "reach")
+    clone = pickle.loads(pickle.dumps(ctl))
+    assert (clone.formulation, clone.solver) == ("reach", "ipopt")
+    np.testing.assert_allclose(clone.solve(X_NEAR, REFS_NEAR).u, ctl.solve(X_NEAR, REFS_NEAR).u, atol=1e-9)
 
 
 # ====================================================================== the shipped pendulum

@@ -94,7 +94,7 @@ def tube_sets_at(
     *,
     epsilon: float = 1e-2,
     relative: bool = True,
-    max_terms: int = 1000,
+    max_terms: int = 5000,
 ) -> TubeSets:
     r"""Problem 2's sets at ``x_k``, linearizing at ``(x_k, u_{k-1})``.
 
@@ -162,7 +162,8 @@ class TubeIpopt(IpoptStep):
     mrpi_relative : bool
         Read ``mrpi_epsilon`` relative to the size of the set (default True).
     mrpi_max_terms : int
-        Limit on the number of Minkowski terms (default 1000).
+        Limit on the number of Minkowski terms (default 5000; a nearly uncontrollable
+        linearization, e.g. the car at rest, needs over 1000).
     **options
         Those of :class:`~milpreach.control.mpc.IpoptStep`.
 
@@ -180,7 +181,7 @@ class TubeIpopt(IpoptStep):
         *,
         mrpi_epsilon: float = 1e-2,
         mrpi_relative: bool = True,
-        mrpi_max_terms: int = 1000,
+        mrpi_max_terms: int = 5000,
         **options: Any,
     ) -> None:
         self.mrpi_epsilon = check_positive_float("mrpi_epsilon", mrpi_epsilon)
@@ -193,7 +194,7 @@ class TubeIpopt(IpoptStep):
     def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
         import casadi as ca
 
-        return ca.vertcat(*[ca.mtimes(ca.DM(np.array(P.H)), xs[i]) for P, i in state_constraint_blocks(self.prob)])
+        return ca.vertcat(*[ca.mtimes(ca.DM(np.array(P.H)), xs[i]) for P, i in self.blocks])
 
     def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
         t0 = time.perf_counter()
@@ -208,7 +209,7 @@ class TubeIpopt(IpoptStep):
             )
         except (ValidationError, SolverError) as exc:
             return PreparedStep(None, np.zeros(0), np.zeros(0), time.perf_counter() - t0, failed=f"tube sets: {exc}")
-        blocks = state_constraint_blocks(self.prob)
+        blocks = self.blocks
         ubg = np.concatenate([P.h - s for (P, _), s in zip(blocks, tube.state_shrink, strict=True)])
         infeasible = None
         if tube.state_empty:
