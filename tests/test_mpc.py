@@ -568,3 +568,18 @@ def test_pendulum_reach_step_is_verified_and_tighter_than_the_tube() -> None:
     assert tube_step.status is StepStatus.LOCAL
     # the paper's Fig. 3: the reachable box is far smaller than the tube cross-section
     assert reach_step.set_area < tube_step.set_area
+
+
+def test_dubins_car_steps_are_verified() -> None:
+    systems = pytest.importorskip("milpreach.systems")
+    car = systems.dubins_car()
+    prob = RobustTracking(car.dyn, Q=car.Q, R=car.R, X=car.X, U=car.U, eps=0.1)
+    x = np.array([-0.5, 0.2, 0.0])
+    refs = car.planner([0.5, -0.3])(0, x)
+    reach_step = MPC(prob, "reach").solve(x, refs)
+    assert reach_step.status is StepStatus.LOCAL and reach_step.info["casadi_matches_numpy"]
+    assert car.X.contains_box(reach_step.sets[0], tol=1e-7)
+    # linearized at rest (v = 0) the car can hardly move sideways: Z_k needs a long mRPI sum
+    tube_step = MPC(prob, "tube").solve(x, refs)
+    assert tube_step.status is StepStatus.LOCAL, tube_step.info.get("reason")
+    assert tube_step.info["mrpi_terms"] > 1000

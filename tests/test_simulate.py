@@ -10,7 +10,7 @@ import pytest
 from milpreach.control.mpc import MPC
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepStatus, Trajectory
-from milpreach.control.simulate import reference_window, simulate
+from milpreach.control.simulate import reference_window, simulate, violation_tolerance
 from milpreach.errors import ShapeError, ValidationError
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
@@ -114,8 +114,13 @@ def test_metrics_follow_their_definitions() -> None:
 
 def test_violation_flags_mark_states_outside_X() -> None:
     traj = simulate(MPC(near_constraint_task(), "naive"), [0.0], REF_OUTSIDE, steps=30, seed=0)
-    np.testing.assert_array_equal(traj.violation_flags, traj.states[1:, 0] > 1.0 + 1e-9)
+    np.testing.assert_array_equal(traj.violation_flags, traj.states[1:, 0] > 1.0 + 2e-9)
     assert traj.violations == int(traj.violation_flags.sum())
+
+
+def test_violation_tolerance_scales_with_X() -> None:
+    assert violation_tolerance(near_constraint_task()) == pytest.approx(2e-9)
+    assert violation_tolerance(nonlinear_task()) == pytest.approx(2e-9)
 
 
 def test_same_seed_same_perturbations() -> None:

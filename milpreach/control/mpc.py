@@ -343,8 +343,9 @@ class IpoptStep(StepSolver):
     parameters are ``x_k``, the references and the formulation's extra data, so the NLP
     is built once and re-solved every step with new numbers.
 
-    Options
-    -------
+    Parameters
+    ----------
+    prob : RobustTracking
     hessian : {"limited-memory", "exact"}
         IPOPT's Hessian: L-BFGS (default, fastest here) or CasADi's exact Hessian.
     max_iter : int

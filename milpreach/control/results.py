@@ -170,7 +170,7 @@ class Trajectory:
     errors : ndarray, shape ``(T,)``
         :math:`\lVert x_{k+1} - r_{k+1} \rVert_2`.
     violation_flags : ndarray of bool, shape ``(T,)``
-        True where ``x_{k+1}`` lies outside ``X`` (tolerance 1e-9).
+        True where ``x_{k+1}`` lies outside ``X`` (beyond ``1e-9 × (1 + scale of X)``).
     steps : tuple of StepResult
     set_areas, set_times, solve_times : ndarray, shape ``(T,)``
     """

@@ -14,10 +14,12 @@ from numpy.typing import ArrayLike
 
 from milpreach._validation import FloatArray, as_float_array, as_vector, check_finite, check_positive_int
 from milpreach.control.mpc import MPC
+from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepResult, Trajectory
 from milpreach.errors import ShapeError, ValidationError
+from milpreach.sets import Box
 
-__all__ = ["reference_window", "simulate"]
+__all__ = ["reference_window", "simulate", "violation_tolerance"]
 
 Plant = Callable[[FloatArray, FloatArray], ArrayLike]
 RefFunction = Callable[[int, FloatArray], ArrayLike]
@@ -27,6 +29,17 @@ def reference_window(refs: FloatArray, k: int, horizon: int) -> FloatArray:
     """Rows ``k..k+N`` of a reference array ``(T, n_x)``, the last row repeated past the end."""
     idx = np.minimum(np.arange(k, k + horizon + 1), refs.shape[0] - 1)
     return refs[idx]
+
+
+def violation_tolerance(prob: RobustTracking) -> float:
+    """``1e-9 × (1 + scale of X)``: a state this close to ``X`` is not counted as a violation.
+
+    IPOPT meets constraints to about 1e-9 of their scale, so a robust step can land a
+    rounding error outside a boundary it was steered onto.
+    """
+    X = prob.X
+    bounds = np.concatenate([X.lower, X.upper]) if isinstance(X, Box) else X.h
+    return 1e-9 * (1.0 + float(np.abs(bounds).max(initial=0.0)))
 
 
 def _reference_array(refs: ArrayLike, nx: int) -> FloatArray:
@@ -85,7 +98,7 @@ def simulate(
         With step ``k`` scored against ``refs_k[1]`` (the reference for ``x_{k+1}``):
         per-step cost :math:`(x_{k+1} - r_{k+1})^\top Q (x_{k+1} - r_{k+1}) + u_k^\top R u_k`,
         error :math:`\lVert x_{k+1} - r_{k+1} \rVert_2`, and a violation flag when
-        ``x_{k+1} ∉ X`` (tolerance 1e-9).
+        ``x_{k+1} ∉ X`` (beyond :func:`violation_tolerance`).
 
     Raises
     ------
@@ -150,7 +163,7 @@ def simulate(
     nxt = states[1:]
     stage = prob.stage_cost(nxt, controls, targets)
     errors = np.linalg.norm(nxt - targets, axis=1)
-    flags = ~np.asarray(prob.X.contains(nxt, tol=1e-9), dtype=bool)
+    flags = ~np.asarray(prob.X.contains(nxt, tol=violation_tolerance(prob)), dtype=bool)
     return Trajectory(
         states=states,
         controls=controls,

@@ -155,8 +155,9 @@ class TubeIpopt(IpoptStep):
     :func:`tube_sets_at`. The applied control is :math:`u = \hat u_0 + K(x_k - \hat x_0)`,
     which is :math:`\hat u_0` since :math:`\hat x_0 = x_k`. ``sets`` is ``(Z_k,)``.
 
-    Options
-    -------
+    Parameters
+    ----------
+    prob : RobustTracking
     mrpi_epsilon : float
         Accuracy of ``Z_k`` (default 1e-2).
     mrpi_relative : bool
