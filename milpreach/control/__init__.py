@@ -1,1 +1,32 @@
 """Robust tracking MPC for NNDMs: problems, formulations, tube sets, controllers and closed-loop simulation."""
+
+from milpreach.control.mpc import MPC, StepContext, StepSolver, available_formulations, fallback_controls, register
+from milpreach.control.problem import RobustTracking, as_hpolytope, reach_linear_constraints
+from milpreach.control.results import StepResult, StepStatus, Trajectory, set_area
+from milpreach.control.simulate import simulate
+from milpreach.control.tube import TubeSets, linearize, tube_sets_at
+from milpreach.control.tube_sets import MRPIApproximation, dlqr, mrpi_approximation, mrpi_outer
+
+__all__ = [
+    "MPC",
+    "MRPIApproximation",
+    "RobustTracking",
+    "StepContext",
+    "StepResult",
+    "StepSolver",
+    "StepStatus",
+    "Trajectory",
+    "TubeSets",
+    "as_hpolytope",
+    "available_formulations",
+    "dlqr",
+    "fallback_controls",
+    "linearize",
+    "mrpi_approximation",
+    "mrpi_outer",
+    "reach_linear_constraints",
+    "register",
+    "set_area",
+    "simulate",
+    "tube_sets_at",
+]
