@@ -45,7 +45,7 @@ def _check_order(lo_name: str, lo: FloatArray, hi_name: str, hi: FloatArray) -> 
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ValidationError(
-            f"`{lo_name}` must be <= `{hi_name}`; at index {i} {lo_name} = {lo[i]!r} > {hi_name} = {hi[i]!r}."
+            f"`{lo_name}` must be <= `{hi_name}`; at index {i} {lo_name} = {float(lo[i])!r} > {hi_name} = {float(hi[i])!r}."
         )
     if np.isposinf(lo).any() or np.isneginf(hi).any():
         i = int(np.flatnonzero(np.isposinf(lo) | np.isneginf(hi))[0])

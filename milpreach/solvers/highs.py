@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import highspy
@@ -583,7 +584,7 @@ def solve_miqp_oa(
     *,
     tol: float = 1e-6,
     rel_tol: float = 1e-6,
-    max_iter: int = 200,
+    max_iter: int = 100,
     time_limit: float | None = None,
     node_limit: int | None = None,
     psd_tol: float = 1e-9,
@@ -592,25 +593,29 @@ def solve_miqp_oa(
     r"""Solve a convex MIQP :math:`\min c^\top x + x^\top P x` by outer approximation on HiGHS.
 
     With the block-wise factorization :math:`x^\top P x = \sum_j (L_j x)^2`
-    (:func:`factor_quadratic`), the problem is written with one epigraph variable per
-    factor row,
+    (:func:`factor_quadratic`), the master problem has one epigraph variable per factor
+    row,
 
     .. math::
         \min_{x, t}\; c^\top x + \sum_j t_j \quad \text{s.t.}\quad
         t_j \ge 2 s L_j x - s^2 \;\; \forall s \in S_j, \quad x \in \mathcal X,
 
-    the tangent cuts of the convex :math:`t_j \ge (L_j x)^2` at the points
-    :math:`S_j` (initially the ends and middle of :math:`L_j x`'s range over the column
-    bounds). Each iteration solves this MILP on ONE HiGHS model, kept across iterations,
-    and adds the tangents at its solution :math:`\bar x`:
+    the tangent cuts of the convex :math:`t_j \ge (L_j x)^2` at the points :math:`S_j`
+    (initially the ends and middle of :math:`L_j x`'s range over the column bounds). It
+    is a MILP, kept in ONE HiGHS model across iterations. Each iteration (Duran and
+    Grossmann's outer approximation):
 
-    - upper bound :math:`U` = the true objective at the best :math:`\bar x` found;
-    - lower bound :math:`D` = the MILP's dual bound (the cuts only relax the objective,
-      so it bounds the MIQP optimum from below);
+    1. solves the master MILP: solution :math:`\bar x`, dual bound :math:`D` (the cuts
+       only relax the objective, so :math:`D` bounds the MIQP optimum from below);
+    2. fixes the integer columns at :math:`\bar x` and solves the remaining continuous
+       convex QP (HiGHS's QP solver, on a second HiGHS model with no integer columns,
+       built once): its optimum :math:`\hat x` is feasible for the MIQP, so the best
+       objective so far is an upper bound :math:`U`;
+    3. adds the tangents at :math:`\bar x` and :math:`\hat x`;
 
-    until :math:`U - D \le \max(\text{tol}, \text{rel\_tol}\,|U|)`. Per-row epigraphs
-    make each cut exact along its own direction, which is what makes the loop converge
-    in a few iterations for the separable costs of MPC.
+    until :math:`U - D \le \max(\text{tol}, \text{rel\_tol}\,|U|)`. The tangents at each
+    QP optimum make the master exact on that integer assignment, so no assignment is
+    revisited without closing the gap: the loop ends after finitely many iterations.
 
     Parameters
     ----------
@@ -623,11 +628,11 @@ def solve_miqp_oa(
     time_limit : float, optional
         Seconds for the whole loop.
     node_limit : int, optional
-        Node limit of each MILP.
+        Node limit of each master MILP.
     psd_tol : float
         Tolerance of the PSD check.
     options : mapping, optional
-        Raw HiGHS options.
+        Raw HiGHS options (both HiGHS models).
 
     Returns
     -------
@@ -638,7 +643,8 @@ def solve_miqp_oa(
 
     Notes
     -----
-    HiGHS never receives a Hessian here: the MILP it solves is linear.
+    The master MILP never has a Hessian; the QP subproblem has one and no integer
+    columns (HiGHS solves continuous QPs, not MIQPs).
 
     References
     ----------
@@ -656,34 +662,32 @@ def solve_miqp_oa(
         res = solve_milp(
             model, time_limit=time_limit, node_limit=node_limit, options=options, mip_rel_gap=rel_tol, mip_abs_gap=tol
         )
-        return _replace_result(res, backend="highs-oa", iterations=1)
+        return replace(res, backend="highs-oa", iterations=1)
     factor = factor_quadratic(model.P, psd_tol)
-    n = model.n_cols
-    L = factor.L
-    r = factor.n_rows
-    linear = model.with_objective(model.c, None, model.offset)
-    solver = HighsSolver(linear, options)
-    # The MILP must never see the quadratic: it is linear by construction.
-    assert not solver._has_hessian
-    solver.add_cols(np.zeros(r), np.full(r, _INF), cost=1.0)  # t_j at column n + j
+    n, L, r = model.n_cols, factor.L, factor.n_rows
+    ints = model.integer_columns
+    master = HighsSolver(model.with_objective(model.c, None, model.offset), options)
+    assert not master._has_hessian  # the MILP never sees the quadratic
+    master.add_cols(np.zeros(r), np.full(r, _INF), cost=1.0)  # t_j at column n + j
+    # The QP subproblem: integers fixed by column bounds, so it has no integer columns.
+    sub = HighsSolver(model.relax(), options) if ints.size else None
 
     def add_cuts(rows: NDArray[np.intp], points: FloatArray) -> int:
         if rows.size == 0:
             return 0
         A_cut, lo = _tangent_rows(L, rows, points)
-        solver.add_rows(A_cut, lo, np.full(rows.size, _INF))
+        master.add_rows(A_cut, lo, np.full(rows.size, _INF))
         return int(rows.size)
 
     # Initial tangents at the ends and the middle of each L_j x's range over the column
-    # bounds, so the first MILP is already bounded and informed; rows with an unbounded
-    # range start from tangents at +-1 and widen if the MILP comes back unbounded.
+    # bounds, so the first master is already bounded; rows with an unbounded range start
+    # from tangents at +-1 and widen while the master comes back unbounded.
     y_lo, y_hi = _row_ranges(L, np.asarray(model.col_lower), np.asarray(model.col_upper))
-    finite = np.isfinite(y_lo) & np.isfinite(y_hi)
+    finite = np.flatnonzero(np.isfinite(y_lo) & np.isfinite(y_hi))
+    unbounded_rows = np.setdiff1d(np.arange(r), finite)
     n_cuts = 0
-    all_rows = np.arange(r)
-    for pts in (y_lo, y_hi, (y_lo + y_hi) / 2.0):
-        n_cuts += add_cuts(all_rows[finite], pts[finite])
-    unbounded_rows = all_rows[~finite]
+    for pts in (y_lo[finite], y_hi[finite], (y_lo[finite] + y_hi[finite]) / 2.0):
+        n_cuts += add_cuts(finite, pts)
     scale = 1.0
     n_cuts += add_cuts(unbounded_rows, np.full(unbounded_rows.size, scale))
     n_cuts += add_cuts(unbounded_rows, np.full(unbounded_rows.size, -scale))
@@ -694,20 +698,38 @@ def solve_miqp_oa(
     lowers: list[float] = []
     total_nodes = 0
     t_start = time.perf_counter()
-    status = SolveStatus.ITERATION_LIMIT
-    message = "iteration limit reached"
+    status, message = SolveStatus.ITERATION_LIMIT, f"iteration limit ({max_iter}) reached"
     it = 0
+
+    def remaining() -> float:
+        return budget - (time.perf_counter() - t_start)
+
+    def offer(x: FloatArray) -> None:
+        nonlocal upper, best_x
+        val = model.objective_value(x)
+        if val < upper:
+            upper, best_x = val, np.array(x)
+
+    def cut_at(x: FloatArray, t: FloatArray | None) -> int:
+        """Tangents at ``L x`` on the rows whose epigraph is short (all rows when ``t`` is None)."""
+        y = L @ x
+        if t is None:
+            rows = np.arange(r)
+        else:
+            # a row short by less than tol / (2r) cannot matter: together they move U - D by tol / 2
+            slack = max(tol, rel_tol * abs(upper) if math.isfinite(upper) else 0.0) / (2.0 * r)
+            rows = np.flatnonzero(y**2 - t > slack)
+        return add_cuts(rows, y[rows])
+
     while it < max_iter:
-        it += 1
-        remaining = budget - (time.perf_counter() - t_start)
-        if remaining <= 0:
+        if remaining() <= 0:
             status, message = SolveStatus.TIME_LIMIT, "time limit reached between iterations"
             break
-        warm = None
-        if best_x is not None:
-            warm = np.concatenate([best_x, (L @ best_x) ** 2])
-        res = solver.solve(
-            time_limit=None if math.isinf(remaining) else remaining,
+        it += 1
+        warm = None if best_x is None else np.concatenate([best_x, (L @ best_x) ** 2])
+        left = remaining()
+        res = master.solve(
+            time_limit=None if math.isinf(left) else left,
             mip_rel_gap=rel_tol / 4.0,
             mip_abs_gap=tol / 4.0,
             node_limit=node_limit,
@@ -715,7 +737,7 @@ def solve_miqp_oa(
         )
         total_nodes += res.nodes
         if res.status is SolveStatus.INFEASIBLE:
-            status, message = SolveStatus.INFEASIBLE, "the MILP (same constraints, linear objective) is infeasible"
+            status, message = SolveStatus.INFEASIBLE, "the constraints are infeasible (the master MILP is)"
             break
         if res.status in (SolveStatus.UNBOUNDED, SolveStatus.INFEASIBLE_OR_UNBOUNDED):
             if unbounded_rows.size == 0 or scale > 1e8:
@@ -730,42 +752,41 @@ def solve_miqp_oa(
         if math.isfinite(res.dual_bound):
             lower = max(lower, res.dual_bound)
         if res.x is not None:
-            xk = res.x[:n]
-            val = model.objective_value(xk)
-            if val < upper:
-                upper, best_x = val, np.array(xk)
+            xbar = res.x[:n]
+            offer(xbar)
+            if sub is not None:
+                fixed = np.round(xbar[ints])
+                sub.set_col_bounds(ints, fixed, fixed)
+                left = remaining()
+                qp = sub.solve(time_limit=None if math.isinf(left) or left <= 0 else left)
+                if qp.x is not None and qp.status is SolveStatus.OPTIMAL:
+                    offer(qp.x)
+                    n_cuts += cut_at(qp.x, None)
         uppers.append(upper)
         lowers.append(lower)
         if upper - lower <= max(tol, rel_tol * abs(upper)):
             status, message = SolveStatus.OPTIMAL, "upper and lower bounds met"
             break
-        if res.status is not SolveStatus.OPTIMAL:
-            status, message = res.status, f"a MILP stopped: {res.message}"
+        if res.status is not SolveStatus.OPTIMAL or res.x is None:
+            status, message = res.status, f"a master MILP stopped: {res.message}"
             break
-        assert res.x is not None
-        y = L @ res.x[:n]
-        t = res.x[n:]
-        # A row whose epigraph is short by less than tol / (2r) cannot matter: all of them
-        # together move U - D by at most tol / 2.
-        cut_tol = max(tol, rel_tol * abs(upper) if math.isfinite(upper) else 0.0) / (2.0 * r)
-        violated = np.flatnonzero(y**2 - t > cut_tol)
-        if violated.size == 0:
-            # The epigraphs are tight at the MILP optimum, so what is left of U - D is the
-            # MILP's own gap, which no cut can close.
-            status, message = SolveStatus.GAP_LIMIT, "epigraphs tight at the MILP optimum; the MILP gap remains"
+        added = cut_at(res.x[:n], res.x[n:])
+        n_cuts += added
+        if added == 0 and sub is None:
+            # The epigraphs are tight at the master's optimum, so what is left of U - D is the
+            # master's own gap, which no cut can close.
+            status, message = SolveStatus.GAP_LIMIT, "epigraphs tight at the master optimum; the MILP gap remains"
             break
-        n_cuts += add_cuts(violated, y[violated])
     elapsed = time.perf_counter() - t_start
+    objective = upper if best_x is not None else None
     if status is SolveStatus.INFEASIBLE:
-        best_x, upper_out, lower = None, None, math.inf
-    else:
-        upper_out = upper if best_x is not None else None
+        best_x, objective, lower = None, None, math.inf
     return MILPResult(
         status=status,
         x=best_x,
-        objective=upper_out,
+        objective=objective,
         dual_bound=lower,
-        gap=relative_gap(upper_out, lower, "min"),
+        gap=relative_gap(objective, lower, "min"),
         nodes=total_nodes,
         time=elapsed,
         basis="incumbent" if status is SolveStatus.OPTIMAL else "dual_bound",
@@ -793,9 +814,3 @@ def solve_miqp(model: MILPModel, **options: Any) -> MILPResult:
             )
         return solve_qp(model, **options)
     return solve_miqp_oa(model, **options)
-
-
-def _replace_result(res: MILPResult, **changes: Any) -> MILPResult:
-    from dataclasses import replace
-
-    return replace(res, **changes)
