@@ -371,7 +371,8 @@ def test_highs_never_gets_a_hessian_with_integer_columns(monkeypatch: pytest.Mon
     assert integer_columns_at_hessian == [0]
     solver = HighsSolver(BANK[5].model)  # a continuous QP may carry a Hessian ...
     assert integer_columns_at_hessian == [0, 0]
-    with pytest.raises(SolverError, match=re.escape("refusing to make columns integer: this HiGHS model has a Hessian")):
+    msg = "refusing to make columns integer: this HiGHS model has a Hessian"
+    with pytest.raises(SolverError, match=re.escape(msg)):
         solver.set_integrality([0], True)  # ... but then no column may become integer
 
 

@@ -44,8 +44,9 @@ def _check_order(lo_name: str, lo: FloatArray, hi_name: str, hi: FloatArray) -> 
     bad = lo > hi
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
+        a, b = float(lo[i]), float(hi[i])
         raise ValidationError(
-            f"`{lo_name}` must be <= `{hi_name}`; at index {i} {lo_name} = {float(lo[i])!r} > {hi_name} = {float(hi[i])!r}."
+            f"`{lo_name}` must be <= `{hi_name}`; at index {i} {lo_name} = {a!r} > {hi_name} = {b!r}."
         )
     if np.isposinf(lo).any() or np.isneginf(hi).any():
         i = int(np.flatnonzero(np.isposinf(lo) | np.isneginf(hi))[0])
