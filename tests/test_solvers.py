@@ -572,3 +572,11 @@ def test_lp_relaxation_bound_is_below_the_milp(backend: str) -> None:
         pytest.skip("pyscipopt not installed")
     m = BANK[2].model
     assert BACKENDS[backend](m.relax()).objective <= solve(m, backend).objective + 1e-9
+
+
+@needs_scip
+def test_scip_params_are_validated() -> None:
+    msg = "`params` holds 'limits/tme' = 1.0, which SCIP refuses:"
+    with pytest.raises(ValidationError, match=re.escape(msg)):
+        solve_scip(BANK[0].model, params={"limits/tme": 1.0})
+    assert solve_scip(BANK[2].model, params={"limits/gap": 0.0}).objective == pytest.approx(-23.0)

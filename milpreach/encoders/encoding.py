@@ -613,7 +613,6 @@ def _obbt_tighten(
 ) -> tuple[FloatArray, FloatArray]:
     """Min and max each column over the LP in ``h``; keep whichever bound is tighter."""
     lo, hi = lo.copy(), hi.copy()
-    n = h.getNumCol()
     for j, c in enumerate(cols):
         for sign in (1.0, -1.0):
             h.changeColCost(int(c), sign)
@@ -630,7 +629,6 @@ def _obbt_tighten(
         if lo[j] > hi[j]:
             lo[j] = hi[j] = (lo[j] + hi[j]) / 2.0
         h.changeColBounds(int(c), float(lo[j]), float(hi[j]))
-    assert h.getNumCol() == n
     return lo, hi
 
 
@@ -755,8 +753,9 @@ def encode(
     index: dict[tuple[str, int, int], NDArray[np.intp]] = {}
     lp: highspy.Highs | None = None
     if bounds == "obbt":
-        lp = highspy.Highs()
-        lp.setOptionValue("output_flag", False)
+        from milpreach.solvers.highs import new_highs
+
+        lp = new_highs()
         # Only costs change between OBBT solves, so the basis stays primal feasible: primal simplex.
         lp.setOptionValue("simplex_strategy", 4)
     layers: list[tuple[int, int, int, int, int]] = []

@@ -25,9 +25,10 @@ from milpreach.solvers.status import SolveStatus
 
 __all__ = ["check_solution", "reach_exact"]
 
-#: HiGHS options of the exact reach MILPs: integrality and feasibility held 100x tighter
-#: than HiGHS's defaults, so that a binary at 1e-6 cannot bend a ReLU by big-M * 1e-6
-#: and every solution re-simulates to within 1e-6.
+#: HiGHS options of the exact reach MILPs. HiGHS's solutions are usually vertices and
+#: re-simulate to ~1e-15, but its default tolerances would allow a binary at 1e-6, which
+#: bends a ReLU by up to big-M * 1e-6; held 1000x tighter, the 1e-6 re-check stays
+#: meaningful for big-M constants up to ~1e3 (measured: no slower on these models).
 _EXACT_OPTIONS: dict[str, Any] = {
     "mip_feasibility_tolerance": 1e-9,
     "primal_feasibility_tolerance": 1e-9,

@@ -8,6 +8,8 @@ quadratic objective's upper and lower bounds meet.
 from __future__ import annotations
 
 import math
+import os
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import replace
@@ -28,6 +30,7 @@ __all__ = [
     "HighsSolver",
     "QuadraticFactor",
     "factor_quadratic",
+    "new_highs",
     "solve_milp",
     "solve_miqp",
     "solve_miqp_oa",
@@ -37,8 +40,32 @@ __all__ = [
 _INF = highspy.kHighsInf
 
 
-def _new_highs() -> highspy.Highs:
-    h = highspy.Highs()
+_banner_done = False
+
+
+def _silent_first_highs() -> highspy.Highs:
+    """The first ``Highs()`` of a process prints HiGHS's banner to fd 1 before any option can
+    be set; build that one with fd 1 pointed at /dev/null (later ones print nothing)."""
+    global _banner_done
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            h = highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+    _banner_done = True
+    return h
+
+
+def new_highs() -> highspy.Highs:
+    """A ``highspy.Highs`` with its output off (and no banner)."""
+    try:
+        h = highspy.Highs() if _banner_done else _silent_first_highs()
+    except OSError:  # no usable fd 1 (embedded interpreters): accept the banner
+        h = highspy.Highs()
     h.setOptionValue("output_flag", False)
     return h
 
@@ -97,7 +124,7 @@ class HighsSolver:
                 "quadratic objective); use milpreach.solvers.highs.solve_miqp_oa."
             )
         self._model = model
-        self._h = _new_highs()
+        self._h = new_highs()
         _apply_options(self._h, options)
         A = model.A
         status = self._h.passModel(
