@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -13,7 +14,7 @@ from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
 from milpreach.sets import Box
 
-__all__ = ["Case", "cases", "random_network", "shipped"]
+__all__ = ["Case", "cached_exact", "cases", "random_network", "remember_exact", "shipped"]
 
 
 def random_network(widths: tuple[int, ...], seed: int = 0) -> ReLUNetwork:
@@ -88,3 +89,21 @@ def cases(random_only: bool = False) -> tuple[list[Case], list[str]]:
             source = "shipped"
         out.append(Case(name, dyn, np.array(x0, dtype=float), np.array(u, dtype=float), source))
     return out, notes
+
+
+# Exact hulls computed in this process, so that the tightness section reuses the exact
+# section's MILP solves instead of repeating them: (system, source, horizon, eps) -> result.
+_EXACT: dict[tuple[str, str, int, float], Any] = {}
+
+
+def remember_exact(case: Case, horizon: int, eps: float, result: Any) -> None:
+    """Keep an exact reach result of ``case`` (its boxes serve every shorter horizon too)."""
+    _EXACT[(case.name, case.source, horizon, eps)] = result
+
+
+def cached_exact(case: Case, horizon: int, eps: float) -> Any | None:
+    """An exact result of ``case`` covering at least ``horizon`` steps at ``eps``, if one was kept."""
+    found = [
+        (h, r) for (n, s, h, e), r in _EXACT.items() if (n, s, e) == (case.name, case.source, eps) and h >= horizon
+    ]
+    return min(found, key=lambda hr: hr[0])[1] if found else None

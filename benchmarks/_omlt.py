@@ -88,7 +88,12 @@ def _network_block(pyo: Any, dyn: NNDM, lo: np.ndarray, hi: np.ndarray) -> tuple
 
 
 def omlt_hull(
-    dyn: NNDM, x0: Box, controls: list[Box], time_limit: float = 60.0, gap: float = 1e-9, threads: int | None = None
+    dyn: NNDM,
+    x0: Box,
+    controls: list[Box],
+    time_limit: float = 60.0,
+    gap: float = 1e-9,
+    options: dict[str, Any] | None = None,
 ) -> OmltHull:
     """Min and max of every coordinate of ``x_1..x_N`` (``N = len(controls)``) through OMLT.
 
@@ -103,6 +108,8 @@ def omlt_hull(
         Seconds per MILP.
     gap : float
         HiGHS relative and absolute MIP gap (tight, so the optimum is exact to 1e-6).
+    options : dict, optional
+        More raw HiGHS options (e.g. feasibility tolerances).
     """
     import pyomo.environ as pyo
     from pyomo.contrib.appsi.solvers import Highs
@@ -141,9 +148,7 @@ def omlt_hull(
     solver.config.stream_solver = False
     solver.config.time_limit = time_limit
     solver.config.load_solution = False
-    solver.highs_options = {"mip_rel_gap": gap, "mip_abs_gap": gap}
-    if threads is not None:
-        solver.highs_options["threads"] = threads
+    solver.highs_options = {"mip_rel_gap": gap, "mip_abs_gap": gap, **(options or {})}
     N = len(controls)
     lower, upper = np.empty((N, nx)), np.empty((N, nx))
     nodes, closed, statuses = 0, True, []

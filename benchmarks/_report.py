@@ -188,7 +188,7 @@ def _git_commit() -> str | None:
 def machine_info() -> dict[str, Any]:
     """CPU model, logical cores (total and usable by this process), OS, Python, threads."""
     try:
-        usable = len(os.sched_getaffinity(0))
+        usable: int | None = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         usable = os.cpu_count()
     info: dict[str, Any] = {

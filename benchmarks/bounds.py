@@ -7,6 +7,7 @@ can be imported. A baseline's time only counts if its bounds are identical to ou
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -249,7 +250,7 @@ def run(cfg: Config) -> Section:
     checked = []
     for t, fn, n in zip(targets, profiles, calls, strict=True):
         if t.met is False:
-            t = Target(t.name, t.value, t.limit, t.unit, t.kind, t.note, tuple(profile_top(fn, calls=n)))
+            t = replace(t, profile=tuple(profile_top(fn, calls=n)))
         checked.append(t)
     return Section(
         "bounds",
