@@ -64,7 +64,7 @@ def pattern_extremes(dyn: NNDM, x0: Box, controls: list[Box]) -> tuple[np.ndarra
             Sx = Sx + dt * (net.weights[-1] @ A_in)
             cx = cx + dt * (net.weights[-1] @ c_in + net.biases[-1])
             states.append((Sx, cx))
-        A, bb = np.vstack(A_ub), np.concatenate(b_ub)
+        A, bb = (np.vstack(A_ub), np.concatenate(b_ub)) if A_ub else (None, None)  # no ReLU: no region
         if linprog(np.zeros(nv), A_ub=A, b_ub=bb, bounds=box).status != 0:
             continue  # this pattern occurs nowhere in the box
         for k, (S, c) in enumerate(states):
@@ -192,6 +192,18 @@ def test_fixed_inputs_reproduce_forward(seed: int, with_eps: bool) -> None:
             np.testing.assert_allclose(enc.map.value(res.x, "pre", i, layer), pre[0], atol=1e-6)
             np.testing.assert_allclose(enc.map.value(res.x, "post", i, layer), np.maximum(pre[0], 0), atol=1e-6)
     assert enc.state_error(res.x) <= 1e-6
+
+
+def test_a_network_without_hidden_layers_is_an_lp() -> None:
+    rng = np.random.default_rng(3)
+    dyn = NNDM(ReLUNetwork([rng.normal(size=(2, 3))], [rng.normal(size=2)]), 2, dt=0.5)
+    x0, controls = Box([-1.0, 0.0], [0.0, 1.0]), [Box([-1.0], [1.0])] * 3
+    enc = encode(dyn, 3, x0, controls)
+    assert enc.n_binaries == 0 and enc.stats.n_relu == 0
+    lo, hi = milp_extremes(enc)
+    want_lo, want_hi = pattern_extremes(dyn, x0, controls)
+    np.testing.assert_allclose(lo, want_lo, atol=1e-7)
+    np.testing.assert_allclose(hi, want_hi, atol=1e-7)
 
 
 def test_eps_columns_range_over_the_minkowski_sum() -> None:

@@ -204,6 +204,7 @@ def test_status_is_a_str_enum() -> None:
     assert SolveStatus.TIME_LIMIT == "time_limit"
     assert str(SolveStatus.OPTIMAL) == "optimal"
     assert SolveStatus.TIME_LIMIT.is_limit and not SolveStatus.OPTIMAL.is_limit
+    assert SolveStatus.GAP_REACHED is SolveStatus.GAP_LIMIT
 
 
 def test_scipy_scip_cvxpy_status_maps() -> None:

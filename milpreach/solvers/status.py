@@ -40,6 +40,7 @@ class SolveStatus(StrEnum):
     ITERATION_LIMIT = "iteration_limit"
     SOLUTION_LIMIT = "solution_limit"
     GAP_LIMIT = "gap_limit"
+    GAP_REACHED = "gap_limit"  # alias: stopped at a gap tolerance (SCIP's "gaplimit")
     OBJECTIVE_BOUND = "objective_bound"
     OBJECTIVE_TARGET = "objective_target"
     MEMORY_LIMIT = "memory_limit"
