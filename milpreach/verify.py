@@ -489,7 +489,7 @@ def check_exact_hull(
         Containment tolerance, scaled by ``max(1, max |R_k|)``; the exact boxes carry the
         MILP tolerances (about 1e-6).
     exact_options : mapping, optional
-        Keyword options of :func:`~milpreach.encoders.exact.reach_exact`.
+        Keyword options of ``milpreach.encoders.exact.reach_exact``.
 
     Returns
     -------
@@ -632,7 +632,7 @@ def check_miqp(
     model : MILPModel
         A convex MIQP (``P`` PSD).
     result : MILPResult, optional
-        A :func:`~milpreach.solvers.highs.solve_miqp_oa` result; solved here when None.
+        A ``milpreach.solvers.highs.solve_miqp_oa`` result; solved here when None.
     tol, rel_tol : float
         The OA gap must satisfy :math:`U - D \le \max(\text{tol}, \text{rel\_tol}|U|)`.
     agree_tol : float
