@@ -7,31 +7,49 @@ big-M MILP/MIQP encodings solved with HiGHS, and robust tracking MPC built on bo
 from milpreach import errors, systems
 from milpreach.bounds import LinearBounds, crown, ibp
 from milpreach.bounds.reach import ReachResult, reach
+from milpreach.control import MPC, RobustTracking, StepResult, StepStatus, Trajectory, simulate
+from milpreach.encoders import Encoding, EncodingMap, MILPModel, encode
 from milpreach.graph import HorizonGraph, build_graph
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
 from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference
-from milpreach.verify import SoundnessReport, check_soundness
+from milpreach.solvers import MILPResult, SolveStatus
+from milpreach.verify import InvariantCheck, SoundnessReport, check_exact_hull, check_soundness, recheck_solution
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "MPC",
     "NNDM",
     "Box",
+    "Encoding",
+    "EncodingMap",
     "HPolytope",
     "HorizonGraph",
+    "InvariantCheck",
     "LinearBounds",
+    "MILPModel",
+    "MILPResult",
     "ReLUNetwork",
     "ReachResult",
+    "RobustTracking",
+    "SolveStatus",
     "SoundnessReport",
+    "StepResult",
+    "StepStatus",
+    "Trajectory",
     "Zonotope",
     "__version__",
     "build_graph",
+    "check_exact_hull",
     "check_soundness",
     "crown",
+    "encode",
     "errors",
     "ibp",
     "pontryagin_difference",
     "reach",
+    "recheck_solution",
+    "simulate",
     "systems",
 ]
