@@ -104,9 +104,16 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from milpreach.systems import train as training
+    from milpreach.systems import _training as training
 
-    path, metrics = training.train_and_save(args.system, out=args.out, seed=args.seed, progress=True)
+    recipe: dict[str, Any] = {}
+    if args.epochs is not None:
+        recipe["epochs"] = args.epochs
+    if args.samples is not None:
+        recipe["n_samples"] = args.samples
+    path, metrics = training.train_and_save(
+        args.system, out=args.out, seed=args.seed, progress=not args.no_progress, **recipe
+    )
     print(f"wrote {path}")
     for key, value in metrics.items():
         print(f"  {key}: {value}")
@@ -175,6 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("system", choices=_SYSTEM_NAMES)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="output .npz (default: the shipped model's path)")
+    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the shipped recipe's)")
+    p.add_argument("--samples", type=int, default=None, help="training samples (default: the shipped recipe's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
     return parser
 

@@ -1,0 +1,78 @@
+"""The `milpreach` command: each subcommand run in-process through `main`."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from milpreach.cli import build_parser, main
+from milpreach.network import ReLUNetwork
+
+
+def test_verify_shipped_pendulum_is_sound(capsys):
+    code = main(["verify", "pendulum", "--steps", "2", "--samples", "500", "--methods", "per-step", "recursion"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "| recursion | 2 | yes |" in out
+    assert "sound: every sample inside every box" in out
+
+
+def test_verify_npz_model_with_state_dim(tmp_path, capsys):
+    rng = np.random.default_rng(3)
+    net = ReLUNetwork([rng.normal(size=(6, 3)), rng.normal(size=(2, 6))], [rng.normal(size=6), np.zeros(2)])
+    path = tmp_path / "f.npz"
+    net.save(path)
+    code = main(["verify", str(path), "--state-dim", "2", "--steps", "3", "--samples", "300", "--x0", "0.1,0.2"])
+    assert code == 0
+    assert "unrolled" in capsys.readouterr().out
+
+
+def test_compare_reports_exact_hull_inside_relaxed_boxes(capsys):
+    code = main(["compare", "pendulum", "--steps", "2", "--eps", "0.5", "--methods", "recursion"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "exact hull: every MILP closed" in out
+    rows = [line.split() for line in out.splitlines() if line.startswith("recursion")]
+    assert len(rows) == 2
+    assert all(float(r[2]) >= 1.0 - 1e-9 and r[3] == "yes" for r in rows)
+
+
+def test_bad_model_name_is_a_clear_exit(capsys):
+    with pytest.raises(
+        SystemExit, match=re.escape("MODEL must be pendulum or dubins, a .npz or an .onnx file; got 'cart'")
+    ):
+        main(["verify", "cart"])
+
+
+def test_x0_of_the_wrong_size_is_a_clear_exit():
+    with pytest.raises(SystemExit, match=r"--x0 has 3 values; expected 2 \(the state dimension\)\."):
+        main(["verify", "pendulum", "--x0", "0,0,0"])
+
+
+def test_train_writes_a_loadable_model(tmp_path, capsys):
+    out = tmp_path / "pend.npz"
+    code = main(["train", "pendulum", "--epochs", "2", "--samples", "512", "--out", str(out), "--no-progress"])
+    assert code == 0
+    net = ReLUNetwork.load(out)
+    assert net.widths == (3, 32, 32, 2)
+    assert f"wrote {out}" in capsys.readouterr().out
+
+
+def test_every_subcommand_has_help():
+    parser = build_parser()
+    for command in ("reproduce", "verify", "compare", "train"):
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args([command, "--help"])
+        assert exc.value.code == 0
+
+
+def test_console_script_entry_point_runs():
+    done = subprocess.run(
+        [sys.executable, "-m", "milpreach.cli", "--help"], capture_output=True, text=True, check=False, timeout=120
+    )
+    assert done.returncode == 0
+    assert "reproduce" in done.stdout
