@@ -107,6 +107,8 @@ nav:
       - milpreach.sets: reference/sets.md
       - milpreach.bounds: reference/bounds.md
       - milpreach.graph: reference/graph.md
+      - milpreach.encoders: reference/encoders.md
+      - milpreach.solvers: reference/solvers.md
       - milpreach.verify: reference/verify.md
       - milpreach.control: reference/control.md
       - milpreach.systems: reference/systems.md
