@@ -199,12 +199,9 @@ def machine_info() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "git_commit": _git_commit(),
     }
-    try:
-        import torch
+    from benchmarks._torch_crown import THREADS
 
-        info["torch_threads"] = torch.get_num_threads()
-    except ImportError:
-        pass
+    info["torch_threads"] = THREADS  # what the torch baselines are run with
     return info
 
 
@@ -295,7 +292,7 @@ def render_markdown(meta: dict[str, Any], sections: list[dict[str, Any]]) -> str
         "",
         f"- machine: {m['cpu']}, {m['cores']} logical cores ({m['cores_usable']} usable), {m['platform']}",
         f"- python {m['python']}, git commit {m.get('git_commit') or 'unknown'}, "
-        f"torch threads {m.get('torch_threads', '—')}",
+        f"torch baselines on {m.get('torch_threads', '—')} thread(s)",
         "- versions: " + ", ".join(f"{k} {v or 'not installed'}" for k, v in meta["versions"].items()),
         "",
         "The machine is shared and noisy. Every time is the median of repeated runs with its spread "

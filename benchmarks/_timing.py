@@ -90,7 +90,8 @@ def _run(fn: Callable[[], Any], number: int) -> float:
 def calls_for(fn: Callable[[], Any], budget_s: float, cap: int = 10_000) -> int:
     """How many back-to-back calls of ``fn`` fill about ``budget_s`` seconds (at least 1)."""
     one = _run(fn, 1)  # also the warm-up call: imports, caches, first allocations
-    one = min(one, _run(fn, 1))
+    if one < budget_s:  # a second look, unless one call already fills the budget
+        one = min(one, _run(fn, 1))
     return int(max(1, min(cap, budget_s / max(one, 1e-9))))
 
 

@@ -15,15 +15,25 @@ import numpy as np
 
 from milpreach.network import ReLUNetwork
 
-__all__ = ["TorchCROWN"]
+__all__ = ["THREADS", "TorchCROWN"]
+
+
+#: torch intra-op threads of the baseline. On the shared 2-core benchmark machine two
+#: threads made torch CROWN 14-47x slower at batches of 10-1000 boxes than one (thread
+#: hand-off under load), so the baseline runs single-threaded to stay a fair one.
+THREADS = 1
 
 
 class TorchCROWN:
-    """CROWN and IBP for one network, with its weights held as float64 torch tensors."""
+    """CROWN and IBP for one network, with its weights held as float64 torch tensors.
+
+    Creating one sets torch's intra-op threads to :data:`THREADS` for the process.
+    """
 
     def __init__(self, net: ReLUNetwork) -> None:
         import torch
 
+        torch.set_num_threads(THREADS)
         self.torch = torch
         self.W = [torch.from_numpy(np.array(w)) for w in net.weights]
         self.b = [torch.from_numpy(np.array(b)) for b in net.biases]

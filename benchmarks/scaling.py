@@ -22,7 +22,7 @@ from milpreach.sets import Box
 
 __all__ = ["run"]
 
-_BATCH = 1_000  # boxes per call in the per-box curves of the width and depth sweeps
+_BATCH = 200  # boxes per call in the per-box curves of the width and depth sweeps
 
 
 def _boxes(n_in: int, batch: int, seed: int) -> Box:
@@ -37,7 +37,7 @@ def _sweep_net(cfg: Config, nets: list[tuple[int, Any]], label: str) -> tuple[li
     rows: list[tuple[Any, ...]] = []
     curves: dict[str, list[float]] = {
         "single (µs)": [],
-        "per box in a batch of 1000 (µs)": [],
+        "per box in a batch of 200 (µs)": [],
         "torch per box (µs)": [],
     }
     for x, net in nets:
@@ -51,12 +51,12 @@ def _sweep_net(cfg: Config, nets: list[tuple[int, Any]], label: str) -> tuple[li
                 "batch": partial(crown, net, batch),
                 "torch": partial(tc.crown, lo, hi),
             },
-            max(3, cfg.repeats // 3),
+            max(3, cfg.repeats // 5),
             cfg.budget_s,
         )
         s, b, tt = t["single"].median * 1e6, t["batch"].median * 1e6 / _BATCH, t["torch"].median * 1e6 / _BATCH
         curves["single (µs)"].append(s)
-        curves["per box in a batch of 1000 (µs)"].append(b)
+        curves["per box in a batch of 200 (µs)"].append(b)
         curves["torch per box (µs)"].append(tt)
         rows.append(
             (label, x, "-".join(map(str, net.widths)), s, t["single"].q1 * 1e6, t["single"].q3 * 1e6, b, tt, tt / b)
@@ -108,7 +108,7 @@ def run(cfg: Config) -> Section:
         "single (µs)",
         "single q1",
         "single q3",
-        "per box, batch 1000 (µs)",
+        "per box, batch 200 (µs)",
         "torch per box (µs)",
         "torch / ours (batch)",
     )
@@ -136,7 +136,7 @@ def run(cfg: Config) -> Section:
             "CROWN time vs network width and depth",
             cols,
             tuple(rows_w + rows_d),
-            "Baseline: the same CROWN math in torch, per box in the same batch of 1000.",
+            "Baseline: the same CROWN math in torch, per box in the same batch of 200 boxes.",
         )
     )
 
