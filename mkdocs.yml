@@ -93,6 +93,7 @@ nav:
       - Networks and NNDMs: guide/networks.md
       - Sets: guide/sets.md
       - Relaxed bounds: guide/bounds.md
+      - Exact encodings and solvers: guide/exact.md
       - Experiments and sweeps: guide/experiments.md
       - CLI: guide/cli.md
   - Tutorials:
