@@ -94,6 +94,7 @@ nav:
       - Sets: guide/sets.md
       - Relaxed bounds: guide/bounds.md
       - Exact encodings and solvers: guide/exact.md
+      - Robust MPC formulations: guide/mpc.md
       - Experiments and sweeps: guide/experiments.md
       - CLI: guide/cli.md
   - Tutorials:
