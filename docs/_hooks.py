@@ -72,13 +72,15 @@ def _summary(obj: Any) -> str:
     if not doc:
         return ""
     first = doc.strip().split("\n\n", 1)[0].replace("\n", " ")
-    # reST roles read badly in a table cell; keep their text only.
-    first = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", first)
+    # reST roles read badly in a table cell: math becomes arithmatex math, a
+    # cross-reference its (last) name in code.
+    first = re.sub(r":math:`([^`]+)`", r"$\1$", first)
+    first = re.sub(r":[a-z]+:`~?(?:[\w.]*\.)?([^`.]+)`", r"`\1`", first)
     return first.replace("|", "\\|")
 
 
 def public_api_table(package: str = "milpreach") -> str:
-    """A Markdown table of ``package.__all__``: name, kind, summary, each linked to its reference entry."""
+    """A Markdown table of ``package.__all__``: name, kind, summary, each name linked to its reference entry."""
     mod = importlib.import_module(package)
     rows = ["| name | kind | summary |", "| --- | --- | --- |"]
     for name in mod.__all__:
@@ -92,7 +94,7 @@ def public_api_table(package: str = "milpreach") -> str:
             kind = "function"
         else:
             kind = type(obj).__name__
-        cell = f"[`{package}.{name}`][{path}]" if path else f"`{package}.{name}`"
+        cell = f"[`{name}`][{path}]" if path else f"`{name}`"
         summary = _summary(obj) if path else f"`{obj!r}`"
         rows.append(f"| {cell} | {kind} | {summary} |")
     return "\n".join(rows) + "\n"

@@ -126,7 +126,7 @@ def test_public_api_table_lists_every_name() -> None:
     hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
     table = hooks.public_api_table()
     for name in milpreach.__all__:
-        assert f"`milpreach.{name}`" in table, name
+        assert f"| [`{name}`][" in table or f"| `{name}` |" in table, name
 
 
 def test_rst_roles_become_markdown() -> None:
