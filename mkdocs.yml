@@ -95,6 +95,7 @@ nav:
       - Relaxed bounds: guide/bounds.md
       - Exact encodings and solvers: guide/exact.md
       - Robust MPC formulations: guide/mpc.md
+      - Cross-validation: guide/cross-validation.md
       - Experiments and sweeps: guide/experiments.md
       - CLI: guide/cli.md
   - Tutorials:
