@@ -72,7 +72,8 @@ def fake_episode(job: Job) -> EpisodeResult:
         stage_cost=cost, stage_error=np.sqrt(cost), violations=int(job.formulation == "naive"),
         infeasible_steps=0, fallback_steps=0, set_time=np.full(T, 0.001 * scale), solve_time=np.full(T, 0.01 * scale),
         set_area=area if job.formulation != "naive" else np.full(T, np.nan),
-        set_lower=np.zeros((T, nx)), set_upper=np.ones((T, nx)), status=("local",) * T, error=None, wall_time=0.0,
+        set_lower=np.zeros((T, nx)), set_upper=np.ones((T, nx)), status=("local",) * T, fallback_reason=(None,) * T,
+        error=None, wall_time=0.0,
     )
 
 
@@ -501,7 +502,7 @@ def test_ties_pass_and_missing_sets_fail_with_the_reason():
     ]
     claims = _claims(rows)
     cost = claims["table1/pendulum/eps=0.1: reach cost <= tube cost"]
-    assert cost.passed and cost.detail.endswith("(tie)")
+    assert cost.passed and cost.detail.endswith("(tie: relative difference +1.0e-09)")
     area = claims["table1/pendulum/eps=0.1: reach set area <= tube set area"]
     assert not area.passed
     assert area.detail == "reach 0.01 vs tube nan (10/10 steps fell back) (no value to compare)"

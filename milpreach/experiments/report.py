@@ -247,9 +247,11 @@ def _valid(r: Row | None) -> bool:
     return r is not None and r.episodes > r.failed_episodes
 
 
-#: Relative tolerance of "<=" between two methods: closer numbers are a tie (the same
-#: controls up to the solvers' tolerances), which the paper's "<=" claims include.
-TIE_RTOL = 1e-6
+#: Relative tolerance of "<=" between two methods. When no constraint binds, two
+#: formulations solve the same step problem and differ only where IPOPT stopped at a limit
+#: (status "feasible") at slightly different points: averages then agree to ~1e-5. Closer
+#: than this is reported as a tie, which the paper's "<=" claims include.
+TIE_RTOL = 1e-4
 
 
 def _describe(r: Row, attr: str, label: str) -> str:
@@ -269,7 +271,10 @@ def _compare(name: str, ours: Row | None, base: Row | None, attr: str, ours_labe
     if not (math.isfinite(a) and math.isfinite(b)):
         return Check(name, False, detail + " (no value to compare)")
     tie = math.isclose(a, b, rel_tol=TIE_RTOL, abs_tol=1e-12)
-    return Check(name, bool(a <= b or tie), detail + (" (tie)" if tie else ""))
+    if tie:
+        rel = (a - b) / max(abs(a), abs(b)) if a != b else 0.0
+        detail += f" (tie: relative difference {rel:+.1e})"
+    return Check(name, bool(a <= b or tie), detail)
 
 
 def growth_acceleration(areas: np.ndarray) -> float:
@@ -454,6 +459,7 @@ def episode_record(r: EpisodeResult) -> dict[str, Any]:
             "set_lower": r.set_lower,
             "set_upper": r.set_upper,
             "status": list(r.status),
+            "fallback_reason": list(r.fallback_reason),
         },
     }
 

@@ -121,6 +121,9 @@ class EpisodeResult:
         Interval hull of that set placed at the next state's bound (NaN when none).
     status : tuple of str
         Solver status per step.
+    fallback_reason : tuple of str or None
+        Per step: why the fallback control was applied (the controller's ``info["reason"]``),
+        None where the solver's solution was applied.
     error : str or None
         The exception that ended the episode (its traceback's last line), or None.
     wall_time : float
@@ -144,6 +147,7 @@ class EpisodeResult:
     set_lower: FloatArray
     set_upper: FloatArray
     status: tuple[str, ...]
+    fallback_reason: tuple[str | None, ...]
     error: str | None
     wall_time: float
     cpu_time: float = float("nan")
@@ -270,10 +274,16 @@ def run_episode(job: Job) -> EpisodeResult:
             references=readonly(np.zeros((0, nx))), stage_cost=readonly(empty), stage_error=readonly(empty),
             violations=0, infeasible_steps=0, fallback_steps=0, set_time=readonly(empty), solve_time=readonly(empty),
             set_area=readonly(empty), set_lower=readonly(np.zeros((0, nx))), set_upper=readonly(np.zeros((0, nx))),
-            status=(), error=_last_line(exc), wall_time=time.perf_counter() - start,
+            status=(), fallback_reason=(), error=_last_line(exc), wall_time=time.perf_counter() - start,
             cpu_time=time.thread_time() - cpu,
         )
     return _from_trajectory(job, traj, nx, time.perf_counter() - start, time.thread_time() - cpu)
+
+
+def _reason(step: Any) -> str | None:
+    if step.fallback is None:
+        return None
+    return f"{step.fallback}: {step.info.get('reason', 'no reason recorded')}"
 
 
 def _from_trajectory(job: Job, traj: Any, nx: int, wall: float, cpu: float) -> EpisodeResult:
@@ -301,6 +311,7 @@ def _from_trajectory(job: Job, traj: Any, nx: int, wall: float, cpu: float) -> E
         set_lower=readonly(lows),
         set_upper=readonly(highs),
         status=tuple(str(s.status) for s in steps),
+        fallback_reason=tuple(_reason(s) for s in steps),
         error=None,
         wall_time=wall,
         cpu_time=cpu,
