@@ -28,8 +28,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 TUTORIALS = DOCS / "tutorials"
 
-# Tutorials that take more than a few seconds (measured on 2 cores); they run under `-m slow`.
-SLOW_TUTORIALS: set[str] = set()
 
 _FENCE = re.compile(r"^```python[^\n]*\n(.*?)^```", re.S | re.M)
 _DIRECTIVE = re.compile(r"^:::\s+([\w.]+)", re.M)
@@ -263,18 +261,14 @@ def test_documented_command_lines_parse() -> None:
 _SCRIPTS = sorted(TUTORIALS.glob("[0-9][0-9]_*.py"))
 
 
-def _tutorial_params() -> list[object]:
-    return [
-        pytest.param(s, id=s.stem, marks=[pytest.mark.slow] if s.stem in SLOW_TUTORIALS else [])
-        for s in _SCRIPTS
-    ]
-
-
 def _figures(script: Path) -> list[str]:
     return _FIGURE.findall(script.with_suffix(".md").read_text(encoding="utf-8"))
 
 
-@pytest.mark.parametrize("script", _tutorial_params())
+# Each tutorial takes 4-8 s on 2 cores (torch, IPOPT, HiGHS); together they would double
+# the default run, so they run with the slow tests (`pytest -m slow`, and in CI).
+@pytest.mark.slow
+@pytest.mark.parametrize("script", _SCRIPTS, ids=[s.stem for s in _SCRIPTS])
 def test_tutorial_runs_and_writes_its_figures(script: Path, tmp_path: Path) -> None:
     result = subprocess.run(
         [sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, env=_env(), timeout=600
