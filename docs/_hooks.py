@@ -2,7 +2,8 @@
 
 - ``benchmarks.md``: the marker ``<!-- benchmark-results -->`` becomes the text of
   ``benchmarks/results.md`` (written by ``python -m benchmarks``), or a note saying how to
-  produce it when the file does not exist, so the strict build passes either way.
+  produce it when the file does not exist, so the strict build passes either way. The
+  figures it shows are published under ``benchmark-figures/``.
 - ``reference/index.md``: the marker ``<!-- public-api -->`` becomes a table of every
   name in ``milpreach.__all__``, each linked to its entry in the reference. A name whose
   entry is missing leaves a dangling link, which fails the strict build.
@@ -20,6 +21,9 @@ from types import ModuleType
 from typing import Any
 
 BENCHMARK_MARKER = "<!-- benchmark-results -->"
+#: Where the figures of ``benchmarks/results.md`` are published in the site.
+BENCHMARK_FIGURES = "benchmark-figures"
+_IMAGE = re.compile(r"(!\[[^\]]*\]\()([^)\s]+)(\))")
 API_MARKER = "<!-- public-api -->"
 
 MISSING_RESULTS = """\
@@ -42,7 +46,9 @@ def benchmark_results(path: Path) -> str:
     """
     if not path.is_file():
         return MISSING_RESULTS
-    lines = path.read_text(encoding="utf-8").splitlines()
+    folder = path.parent
+    text = _IMAGE.sub(lambda m: m.group(1) + _figure_link(folder, m.group(2)) + m.group(3), path.read_text("utf-8"))
+    lines = text.splitlines()
     if lines and re.match(r"#\s", lines[0]):
         lines = lines[1:]
     headings = [i for i, line in enumerate(lines) if _is_heading(lines, i)]
@@ -50,6 +56,31 @@ def benchmark_results(path: Path) -> str:
         for i in headings:
             lines[i] = "#" + lines[i]
     return "\n".join(lines).strip("\n") + "\n"
+
+
+def _local_figure(folder: Path, target: str) -> Path | None:
+    """The file a relative image link of the results points to, if it is one."""
+    if "://" in target or target.startswith("/"):
+        return None
+    candidate = folder / target
+    return candidate if candidate.is_file() else None
+
+
+def _figure_link(folder: Path, target: str) -> str:
+    """Image links of the results, relative to ``benchmarks/``, rewritten to their published copy."""
+    return f"{BENCHMARK_FIGURES}/{target}" if _local_figure(folder, target) is not None else target
+
+
+def benchmark_figures(path: Path) -> list[tuple[str, Path]]:
+    """``(site path, file)`` of every local image the results file shows."""
+    if not path.is_file():
+        return []
+    out = []
+    for m in _IMAGE.finditer(path.read_text("utf-8")):
+        found = _local_figure(path.parent, m.group(2))
+        if found is not None:
+            out.append((f"{BENCHMARK_FIGURES}/{m.group(2)}", found))
+    return out
 
 
 def _is_heading(lines: list[str], index: int) -> bool:
@@ -98,6 +129,16 @@ def public_api_table(package: str = "milpreach") -> str:
         summary = _summary(obj) if path else f"`{obj!r}`"
         rows.append(f"| {cell} | {kind} | {summary} |")
     return "\n".join(rows) + "\n"
+
+
+def on_files(files: Any, config: Any, **kwargs: Any) -> Any:
+    """Publish the figures of ``benchmarks/results.md`` beside the Benchmarks page."""
+    from mkdocs.structure.files import File
+
+    root = Path(config["config_file_path"]).parent
+    for uri, source in benchmark_figures(root / "benchmarks" / "results.md"):
+        files.append(File.generated(config, uri, abs_src_path=str(source)))
+    return files
 
 
 def on_page_markdown(markdown: str, page: Any, config: Any, files: Any, **kwargs: Any) -> str:

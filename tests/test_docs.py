@@ -83,11 +83,21 @@ def test_build_passes_in_the_other_benchmark_state(tmp_path: Path) -> None:
     config = _copy_docs(tmp_path)
     have_results = (ROOT / "benchmarks" / "results.md").is_file()
     if not have_results:
-        (tmp_path / "benchmarks").mkdir()
-        (tmp_path / "benchmarks" / "results.md").write_text(
-            "# Benchmark results\n\n## CROWN speed\n\n| method | boxes/s |\n| --- | --- |\n| crown | 75000 |\n",
+        bench = tmp_path / "benchmarks"
+        bench.mkdir()
+        (bench / "results.md").write_text(
+            "# Benchmark results\n\n## CROWN speed\n\n| method | boxes/s |\n| --- | --- |\n| crown | 75000 |\n\n"
+            "![scaling](scaling.png)\n",
             encoding="utf-8",
         )
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig = plt.figure(figsize=(1, 1))
+        fig.savefig(bench / "scaling.png")
+        plt.close(fig)
     result = _mkdocs_build(config, tmp_path / "site")
     assert result.returncode == 0, result.stderr + result.stdout
     page = (tmp_path / "site" / "benchmarks" / "index.html").read_text(encoding="utf-8")
@@ -96,6 +106,8 @@ def test_build_passes_in_the_other_benchmark_state(tmp_path: Path) -> None:
     else:
         assert "<td>75000</td>" in page
         assert re.search(r"<h2[^>]*>CROWN speed", page), "the results' sections are the page's sections"
+        assert (tmp_path / "site" / "benchmark-figures" / "scaling.png").is_file(), "the results' figures are published"
+        assert "benchmark-figures/scaling.png" in page
 
 
 # ---------------------------------------------------------------------- hooks
