@@ -102,6 +102,7 @@ nav:
       - tutorials/index.md
       - 1. Bound a torch model: tutorials/01_bound_a_torch_model.md
       - 2. NNDM reachability: tutorials/02_nndm_reachability.md
+      - 3. One robust MPC step: tutorials/03_robust_mpc_step.md
       - 4. Bring your own model: tutorials/04_bring_your_own_model.md
       - 5. Reproduce the paper: tutorials/05_reproduce_the_paper.md
   - API reference:
