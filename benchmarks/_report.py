@@ -261,7 +261,12 @@ def _target_line(t: Target) -> str:
         verdict = f"**missed by {t.off_by:.2f}×**"
     value = "—" if t.value is None else fmt(float(t.value))
     line = f"- {t.name}: {value} {t.unit} (target {rel} {fmt(t.limit)} {t.unit}) — {verdict}"
-    return line + (f". {t.note}" if t.note else "")
+    if t.note:
+        line += f". {t.note}"
+    if t.met is False and t.profile:
+        top = t.profile[0]
+        line += f". Most own time: `{top['function']}`, {top['tottime_s'] * 1e3:.3g} ms per call (profile below)"
+    return line
 
 
 def _md_profile(t: Target) -> list[str]:
@@ -304,7 +309,8 @@ def render_markdown(meta: dict[str, Any], sections: list[dict[str, Any]]) -> str
     if summary:
         lines.extend(["## Targets", ""])
         for t in summary:
-            lines.append(_target_line(Target(**{k: t[k] for k in ("name", "value", "limit", "unit", "kind", "note")})))
+            fields = {k: t[k] for k in ("name", "value", "limit", "unit", "kind", "note")}
+            lines.append(_target_line(Target(**fields, profile=tuple(t["profile"]))))
         lines.append("")
     for s in sections:
         lines.extend([f"## {s['title']}", ""])
