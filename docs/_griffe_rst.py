@@ -24,6 +24,9 @@ _MATH_ROLE = re.compile(r":math:`([^`]+)`")
 # block as code already, so only the marker goes (``text::`` -> ``text:``, a lone ``::`` line).
 _LITERAL_AFTER_TEXT = re.compile(r"(?<=\S)::[ \t]*$", re.M)
 _LITERAL_ALONE = re.compile(r"^[ \t]*::[ \t]*\n", re.M)
+# A numpydoc "name : type" line (at the left margin of a section); the reference shows the
+# type as code already, so reST literal markup inside it would show as backquotes.
+_PARAM_LINE = re.compile(r"^([A-Za-z_*][\w*, ]*) : (.+)$", re.M)
 _XREF_ROLE = re.compile(r":(?:class|func|meth|attr|data|mod|obj|exc):`(~?)([^`]+)`")
 # ".. math::" with an optional first line, then the lines indented deeper than the directive.
 _MATH_BLOCK = re.compile(
@@ -122,6 +125,7 @@ class RstToMarkdown(griffe.Extension):
             return f"[`{shown}`][{resolved}]"
 
         text = _MATH_BLOCK.sub(block, text)
+        text = _PARAM_LINE.sub(lambda m: f"{m.group(1)} : {m.group(2).replace('``', '')}", text)
         text = _LITERAL_AFTER_TEXT.sub(":", text)
         text = _LITERAL_ALONE.sub("", text)
         text = _MATH_ROLE.sub(lambda m: f"${m.group(1)}$", text)

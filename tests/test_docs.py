@@ -152,6 +152,9 @@ def test_rst_roles_become_markdown() -> None:
     assert converted == "see [`Box`][milpreach.sets.Box], [`crown`][milpreach.bounds.crown.crown] and `_x`"
     block = ext.RstToMarkdown()._convert(pkg, obj, "Bounds:\n\n.. math::\n    a \\le b\n\nthen text.")
     assert block == "Bounds:\n\n$$\na \\le b\n$$\n\nthen text."
+    param = ext.RstToMarkdown()._convert(pkg, obj, "x0 : array_like, shape ``(n_x,)``\n    The ``x0`` box.\n")
+    # The markup leaves the type (shown as code), not the description.
+    assert param == "x0 : array_like, shape (n_x,)\n    The ``x0`` box.\n"
     literal = ext.RstToMarkdown()._convert(pkg, obj, "For example::\n\n    x = 1\n")
     assert literal == "For example:\n\n    x = 1\n"
 
