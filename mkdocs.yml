@@ -1,6 +1,5 @@
 site_name: milpreach
 site_description: Exact (MILP) and relaxed (CROWN) reachability and robust MPC for neural network dynamic models
-repo_name: milpreach
 docs_dir: docs
 strict: true
 
