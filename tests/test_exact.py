@@ -207,3 +207,24 @@ def test_exact_arguments() -> None:
         reach(dyn, x0, us, eps, method="exact", time_limt=1.0)
     with pytest.raises(ValidationError, match=re.escape("`options` holds 'bogus', which is not a HiGHS option")):
         reach_exact(dyn, x0, controls, options={"bogus": 1})
+
+
+@pytest.mark.slow
+def test_dubins_three_step_hull_with_unrolled_bounds_is_sound():
+    """Regression (benchmarks, 2026-12-12): one of these 18 MILPs ended in HiGHS kSolveError;
+    its meaningless dual bound (0) became the box's upper bound and sampled trajectories left it.
+    """
+    from milpreach.systems import dubins_car
+
+    dyn = dubins_car().dyn
+    x0, us, eps = np.array([0.2, -0.3, 0.5]), np.tile([1.0, 0.0], (3, 1)), 1.0
+    tight = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_tolerance": 1e-9}
+    r = reach(
+        dyn, x0, us, eps, method="exact", bounds="unrolled", time_limit=60,
+        mip_rel_gap=1e-9, mip_abs_gap=1e-9, options=tight,
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    ws = rng.uniform(-eps, eps, (20_000, 3, 2))
+    traj = dyn.rollout(np.tile(x0, (20_000, 1)), np.broadcast_to(us, ws.shape), ws)
+    for k, box in enumerate(r.boxes, start=1):
+        assert box.contains(traj[:, k], tol=1e-7).all()

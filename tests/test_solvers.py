@@ -581,3 +581,18 @@ def test_scip_params_are_validated() -> None:
     with pytest.raises(ValidationError, match=re.escape(msg)):
         solve_scip(BANK[0].model, params={"limits/tme": 1.0})
     assert solve_scip(BANK[2].model, params={"limits/gap": 0.0}).objective == pytest.approx(-23.0)
+
+
+def test_error_status_proves_no_bound(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Regression: HiGHS ended a DubinsCar MILP with kSolveError and mip_dual_bound = 0,
+    which was taken as a proven bound and gave an exact-reach box a trajectory left."""
+    model = next(ref.model for ref in BANK if ref.model.is_mip and ref.optimum is not None)
+    solver = HighsSolver(model)
+    assert solver.solve().status is SolveStatus.OPTIMAL
+    monkeypatch.setattr(solver._h, "getModelStatus", lambda: highspy.HighsModelStatus.kSolveError)
+    res = solver._result(0.0, node_limit_set=False)
+    assert res.status is SolveStatus.ERROR
+    assert res.dual_bound == -INF  # minimization: nothing is proven
+    assert res.basis == "dual_bound"
+    with pytest.raises(SolverError):
+        _ = res.value

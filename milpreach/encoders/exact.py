@@ -35,6 +35,10 @@ _EXACT_OPTIONS: dict[str, Any] = {
 }
 
 
+#: Statuses after which a MILP is solved once more, without the warm start.
+_RETRY = frozenset({SolveStatus.ERROR, SolveStatus.UNKNOWN, SolveStatus.NOT_SOLVED})
+
+
 def check_solution(enc: Encoding, x: Any, *, upto: int | None = None, tol: float = 1e-6) -> float:
     """Re-simulate a solution's inputs and compare with its encoded states; raise when they differ.
 
@@ -210,6 +214,19 @@ def reach_exact(
                     warm_start=start,
                 )
                 solve_time += res.time
+                if res.status in _RETRY:
+                    # HiGHS can fail numerically (seen: kSolveError on a warm-started DubinsCar
+                    # MILP); one cold retry usually closes it. If it does not, the bound below
+                    # falls back to the relaxed column bound, which is sound.
+                    res = solver.solve(
+                        c,
+                        sense=sense,  # type: ignore[arg-type]
+                        time_limit=tl,
+                        mip_rel_gap=rel_gap,
+                        mip_abs_gap=abs_gap,
+                        node_limit=node_limit,
+                    )
+                    solve_time += res.time
                 if res.status is SolveStatus.INFEASIBLE:
                     raise SolverError(
                         f"HiGHS reports the encoding infeasible while optimizing x_{k}[{j}] ({sense}); "

@@ -390,7 +390,7 @@ class HighsSolver:
         elif status in (SolveStatus.UNBOUNDED, SolveStatus.INFEASIBLE_OR_UNBOUNDED):
             dual = worst
             x, objective = (x, None) if status is SolveStatus.UNBOUNDED else (None, None)
-        elif mip:
+        elif mip and (status is SolveStatus.OPTIMAL or status.is_limit):
             dual = float(info.mip_dual_bound)
             if not math.isfinite(dual):
                 dual = worst
@@ -398,6 +398,8 @@ class HighsSolver:
                 # HiGHS may report a dual bound a hair past the incumbent; clip to it.
                 dual = min(dual, objective) if not maximize else max(dual, objective)
         else:
+            # An LP's optimum is its own bound; after an error HiGHS's numbers prove nothing
+            # (regression: a kSolveError MIP reported mip_dual_bound = 0, an unsound box).
             dual = objective if status is SolveStatus.OPTIMAL and objective is not None else worst
         if status is SolveStatus.OPTIMAL and x is None:
             status = SolveStatus.UNKNOWN  # "optimal" without a point is not an answer
