@@ -1,6 +1,6 @@
 """Tutorial 5: reproduce the paper's tables on a tiny configuration, read the outputs.
 
-The real run is one command, ``milpreach reproduce`` (``--quick`` for a two-minute
+The real run is one command, ``milpreach reproduce`` (``--quick`` for a short
 version); this script runs the same code path through the Python API on a configuration
 small enough to finish in seconds, then reads what it wrote. Run it from any directory:
 it writes ``reproduce-tiny/`` (the reproduction's outputs) and ``05_episode.png``.
