@@ -101,6 +101,7 @@ def reach_exact(
     recheck_tol: float = 1e-6,
     big_m_limit: float = DEFAULT_BIG_M_LIMIT,
     options: Mapping[str, Any] | None = None,
+    milp_method: str = "auto",
 ) -> ReachResult:
     r"""The box hull of the states reachable from ``x0`` under ``u_i + w_i`` in ``controls[i]``.
 
@@ -143,6 +144,9 @@ def reach_exact(
         See :func:`encode`.
     options : mapping, optional
         Raw HiGHS options (override the tight feasibility tolerances used by default).
+    milp_method : {"auto", "mip", "bnb"}
+        How each MILP is solved (see :meth:`~milpreach.solvers.highs.HighsSolver.solve`):
+        ``"auto"`` branches over HiGHS LPs first and hands hard MILPs to HiGHS's MIP.
 
     Returns
     -------
@@ -212,6 +216,7 @@ def reach_exact(
                     mip_abs_gap=abs_gap,
                     node_limit=node_limit,
                     warm_start=start,
+                    method=milp_method,
                 )
                 solve_time += res.time
                 if res.status in _RETRY:

@@ -39,6 +39,11 @@ __all__ = [
 
 _INF = highspy.kHighsInf
 
+#: LPs that ``method="auto"`` spends in milpreach's branch and bound before handing the
+#: MILP to HiGHS's MIP solver (measured on random 2x12 ReLU encodings with up to 20
+#: binaries: 3 to 10x faster than HiGHS's MIP, at most ~160 LPs).
+AUTO_BNB_NODES = 400
+
 
 _banner_done = False
 
@@ -312,6 +317,7 @@ class HighsSolver:
         node_limit: int | None = None,
         warm_start: ArrayLike | None = None,
         relax: bool = False,
+        method: str = "mip",
     ) -> MILPResult:
         """Solve the current model.
 
@@ -333,12 +339,24 @@ class HighsSolver:
             A (preferably feasible) point HiGHS starts its MIP search from.
         relax : bool
             Solve the continuous relaxation (integrality dropped for this solve only).
+        method : {"mip", "bnb", "auto"}
+            ``"mip"``: HiGHS's MIP solver. ``"bnb"``: milpreach's LP-based branch and bound
+            (:func:`~milpreach.solvers.bnb.branch_and_bound`) over this model's HiGHS LPs.
+            ``"auto"``: branch and bound for up to :data:`AUTO_BNB_NODES` LPs, then HiGHS's
+            MIP warm-started from its incumbent (small ReLU MILPs close in a few LPs, far
+            below HiGHS's ~10 ms set-up per MIP; large ones need HiGHS's cuts).
 
         Returns
         -------
         MILPResult
             ``basis="incumbent"`` when OPTIMAL, else ``"dual_bound"``.
         """
+        if method not in ("mip", "bnb", "auto"):
+            raise ValidationError(f"`method` must be 'mip', 'bnb' or 'auto'; got {method!r}.")
+        if method != "mip" and self.is_mip and not relax:
+            return self._solve_bnb(
+                objective, sense, offset, time_limit, mip_rel_gap, mip_abs_gap, node_limit, warm_start, method
+            )
         h = self._h
         if objective is not None:
             self.set_objective(objective, 0.0 if offset is None else offset, sense)
@@ -367,6 +385,44 @@ class HighsSolver:
         finally:
             if saved is not None:
                 self.set_integrality(np.flatnonzero(saved), True)
+
+    def _solve_bnb(
+        self,
+        objective: ArrayLike | None,
+        sense: Sense,
+        offset: float | None,
+        time_limit: float | None,
+        mip_rel_gap: float | None,
+        mip_abs_gap: float | None,
+        node_limit: int | None,
+        warm_start: ArrayLike | None,
+        method: str,
+    ) -> MILPResult:
+        from milpreach.solvers.bnb import branch_and_bound
+
+        if objective is not None:
+            self.set_objective(objective, 0.0 if offset is None else offset, sense)
+        elif offset is not None:
+            self._h.changeObjectiveOffset(float(offset))
+        rel = 1e-4 if mip_rel_gap is None else mip_rel_gap
+        abs_ = 1e-6 if mip_abs_gap is None else mip_abs_gap
+        budget = node_limit if method == "bnb" else min(node_limit or AUTO_BNB_NODES, AUTO_BNB_NODES)
+        res = branch_and_bound(
+            self, time_limit=time_limit, node_limit=budget, warm_start=warm_start, mip_rel_gap=rel, mip_abs_gap=abs_
+        )
+        if method == "bnb" or res.status in (SolveStatus.OPTIMAL, SolveStatus.INFEASIBLE):
+            return res
+        if res.status is SolveStatus.TIME_LIMIT or (node_limit is not None and node_limit <= AUTO_BNB_NODES):
+            return res  # the caller's own limit stopped it: report that, with its bound
+        left = None if time_limit is None else max(time_limit - res.time, 1e-3)
+        mip = self.solve(
+            time_limit=left,
+            node_limit=node_limit,
+            warm_start=res.x if res.x is not None else warm_start,
+            mip_rel_gap=rel,
+            mip_abs_gap=abs_,
+        )
+        return replace(mip, time=mip.time + res.time, info={**mip.info, "bnb_nodes": res.nodes})
 
     def _result(self, elapsed: float, node_limit_set: bool) -> MILPResult:
         h = self._h

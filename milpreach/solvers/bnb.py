@@ -1,0 +1,212 @@
+"""LP-based branch and bound on a :class:`~milpreach.solvers.highs.HighsSolver`'s model.
+
+For the small MILPs of ReLU encodings (a handful of unstable neurons), HiGHS's MIP solver
+spends ~10 ms per call in set-up, presolve and root work while each LP re-solve costs
+~0.2 ms; branching on the binaries over warm-started HiGHS LPs closes them in a few LPs.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from typing import Any
+
+import highspy
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
+from milpreach.solvers.highs import HighsSolver
+from milpreach.solvers.result import MILPResult, Sense, relative_gap
+from milpreach.solvers.status import SolveStatus
+
+__all__ = ["branch_and_bound"]
+
+_INT_TOL = 1e-9
+
+
+class _LPFailed(Exception):
+    """A node LP ended neither optimal nor infeasible; the caller falls back to HiGHS's MIP."""
+
+
+def branch_and_bound(
+    solver: HighsSolver,
+    objective: ArrayLike | None = None,
+    *,
+    sense: Sense = "min",
+    time_limit: float | None = None,
+    mip_rel_gap: float = 1e-6,
+    mip_abs_gap: float = 1e-7,
+    node_limit: int | None = None,
+    warm_start: ArrayLike | None = None,
+) -> MILPResult:
+    r"""Solve the solver's current MILP by best-first branch and bound over HiGHS LPs.
+
+    Every node is the LP relaxation with some integer columns' bounds tightened; a node
+    whose LP bound cannot beat the incumbent by more than the gap tolerance is pruned, a
+    fractional integer column is split into :math:`x_j \le \lfloor v \rfloor` and
+    :math:`x_j \ge \lceil v \rceil`. An integral LP point is re-solved with its integers
+    fixed, so every incumbent is an exact LP vertex of the MILP. The dual bound is the
+    smallest bound of an open node (or the incumbent), so a stop at a limit still returns a
+    proven bound (Land and Doig, 1960).
+
+    Parameters
+    ----------
+    solver : HighsSolver
+        Its model, objective and column bounds as they stand; integrality is relaxed for
+        the LPs and restored afterwards, and so are the column bounds.
+    objective : array_like, shape ``(n_cols,)``, optional
+        New linear objective (kept afterwards, as :meth:`HighsSolver.solve` does).
+    sense : {"min", "max"}
+    time_limit : float, optional
+        Seconds, checked between LPs (each LP runs to its end: they are small); on expiry
+        the result is ``TIME_LIMIT`` with its dual bound.
+    mip_rel_gap, mip_abs_gap : float
+        Stop when ``incumbent - bound <= max(abs_gap, rel_gap * |incumbent|)``.
+    node_limit : int, optional
+        At most this many LPs after the root; ``NODE_LIMIT`` beyond.
+    warm_start : array_like, shape ``(n_cols,)``, optional
+        Its integer part, rounded and fixed, is tried first as an incumbent.
+
+    Returns
+    -------
+    MILPResult
+        ``backend="highs-bnb"``, ``nodes`` = LPs solved. ``ERROR`` (no bound proven) when an
+        LP fails numerically: solve that model with :meth:`HighsSolver.solve` instead.
+    """
+    tl = math.inf if time_limit is None else check_positive_float("time_limit", time_limit)
+    rel = check_nonneg_float("mip_rel_gap", mip_rel_gap)
+    abs_ = check_nonneg_float("mip_abs_gap", mip_abs_gap)
+    max_nodes = math.inf if node_limit is None else check_positive_int("node_limit", node_limit)
+    if objective is not None:
+        solver.set_objective(objective, 0.0, sense)
+    h = solver.highs
+    maximize = h.getObjectiveSense()[1] == highspy.ObjSense.kMaximize
+    out_sense: Sense = "max" if maximize else "min"
+    sign = -1.0 if maximize else 1.0  # work with  sign * objective  to be minimized
+
+    ints = np.flatnonzero(solver._integrality).astype(np.int32)
+    lo0 = solver._col_lower[ints].copy()
+    hi0 = solver._col_upper[ints].copy()
+    h.changeColsIntegrality(ints.size, ints, np.zeros(ints.size, dtype=np.uint8))
+    h.setOptionValue("time_limit", math.inf)  # a limit left by an earlier solve must not cut an LP short
+    t0 = time.perf_counter()
+    lps = 0
+
+    def lp(lo: FloatArray, hi: FloatArray) -> tuple[float, FloatArray] | None:
+        """Solve the LP with the integer columns in [lo, hi]: (sign * value, x) or None if infeasible."""
+        nonlocal lps
+        lps += 1
+        h.changeColsBounds(ints.size, ints, lo, hi)
+        h.run()
+        status = h.getModelStatus()
+        if status == highspy.HighsModelStatus.kInfeasible:
+            return None
+        if status != highspy.HighsModelStatus.kOptimal:
+            raise _LPFailed(h.modelStatusToString(status))
+        return sign * float(h.getInfo().objective_function_value), np.array(h.getSolution().col_value)
+
+    best_val = math.inf
+    best_x: FloatArray | None = None
+    status = SolveStatus.OPTIMAL
+    message = "branch and bound closed"
+    open_nodes: list[tuple[float, int, FloatArray, FloatArray]] = []
+    pending: dict[int, FloatArray] = {}  # LP point of each open node, by key
+
+    def gap_tol() -> float:
+        return max(abs_, rel * abs(best_val)) if math.isfinite(best_val) else 0.0
+
+    try:
+        if warm_start is not None and ints.size:
+            ws = np.asarray(warm_start, dtype=np.float64).reshape(-1)
+            if ws.shape == (solver.n_cols,):
+                fixed = np.clip(np.round(ws[ints]), lo0, hi0)
+                got = lp(fixed, fixed)
+                if got is not None:
+                    best_val, best_x = got
+                    best_x[ints] = fixed
+        root = lp(lo0, hi0)
+        if root is not None:
+            heapq.heappush(open_nodes, (root[0], 0, lo0, hi0))
+            pending[0] = root[1]
+        counter = 1
+        while open_nodes:
+            bound, key, lo, hi = open_nodes[0]
+            if bound >= best_val - gap_tol():
+                break  # no open node can improve on the incumbent by more than the gap
+            if lps > max_nodes:
+                status, message = SolveStatus.NODE_LIMIT, f"node limit {node_limit} reached"
+                break
+            if time.perf_counter() - t0 > tl:
+                status, message = SolveStatus.TIME_LIMIT, f"time limit {time_limit} s reached"
+                break
+            heapq.heappop(open_nodes)
+            x = pending.pop(key)
+            v = x[ints]
+            frac = np.abs(v - np.round(v))
+            j = int(np.argmax(frac)) if frac.size else -1
+            if j < 0 or frac[j] <= _INT_TOL:
+                fixed = np.clip(np.round(v), lo, hi)
+                got = (bound, x) if not frac.any() else lp(fixed, fixed)
+                if got is not None and got[0] < best_val:
+                    best_val, best_x = got
+                    best_x[ints] = fixed  # columns fixed at lo = hi: their value is the bound
+                continue
+            for child_lo, child_hi in _children(lo, hi, j, v[j]):
+                got = lp(child_lo, child_hi)
+                if got is None or got[0] >= best_val - gap_tol():
+                    continue
+                heapq.heappush(open_nodes, (got[0], counter, child_lo, child_hi))
+                pending[counter] = got[1]
+                counter += 1
+    except _LPFailed as exc:
+        status, message = SolveStatus.ERROR, f"a node LP ended with status {exc}"
+    finally:
+        h.changeColsBounds(ints.size, ints, lo0, hi0)
+        h.changeColsIntegrality(ints.size, ints, solver._integrality[ints].astype(np.uint8))
+    elapsed = time.perf_counter() - t0
+    return _result(status, message, best_val, best_x, open_nodes, sign, out_sense, lps, elapsed)
+
+
+def _children(lo: FloatArray, hi: FloatArray, j: int, value: float) -> tuple[tuple[FloatArray, FloatArray], ...]:
+    down_hi = hi.copy()
+    down_hi[j] = math.floor(value)
+    up_lo = lo.copy()
+    up_lo[j] = math.ceil(value)
+    return (lo, down_hi), (up_lo, hi)
+
+
+def _result(
+    status: SolveStatus,
+    message: str,
+    best_val: float,
+    best_x: FloatArray | None,
+    open_nodes: list[tuple[float, int, Any, Any]],
+    sign: float,
+    sense: Sense,
+    lps: int,
+    elapsed: float,
+) -> MILPResult:
+    if status is SolveStatus.ERROR:
+        dual = -math.inf
+    else:
+        dual = min([best_val, *(node[0] for node in open_nodes)])
+    if status is SolveStatus.OPTIMAL and best_x is None:
+        status, message = SolveStatus.INFEASIBLE, "every node LP is infeasible"
+        dual = math.inf
+    objective = None if best_x is None else sign * best_val
+    dual_out = sign * dual
+    return MILPResult(
+        status=status,
+        x=best_x,
+        objective=objective,
+        dual_bound=dual_out,
+        gap=relative_gap(objective, dual_out, sense),
+        nodes=lps,
+        time=elapsed,
+        basis="incumbent" if status is SolveStatus.OPTIMAL else "dual_bound",
+        sense=sense,
+        backend="highs-bnb",
+        message=message,
+    )
