@@ -344,7 +344,8 @@ def test_cvxpy_emitter_composes_with_user_constraints() -> None:
     ucol = enc.map.columns("u", 0)
     solver.set_col_bounds(ucol, enc.model.col_lower[ucol], [limit])
     ref = solver.solve(enc.state_objective(2, 0), sense="max", mip_rel_gap=1e-9).require_optimal()
-    assert prob.value == pytest.approx(ref.objective, abs=1e-6)
+    # cvxpy runs HiGHS at its default gaps (mip_abs_gap = 1e-6): it may stop that far off
+    assert prob.value == pytest.approx(ref.objective, abs=2e-6)
     # the cvxpy solution is an encoded trajectory: it re-simulates
     assert enc.state_error(np.asarray(v["columns"].value)) <= 1e-6
 

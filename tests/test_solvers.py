@@ -275,7 +275,7 @@ def test_infeasible_result_is_never_a_number() -> None:
     res = solve_milp(BANK[4].model)
     assert res.status is SolveStatus.INFEASIBLE
     assert res.dual_bound == INF  # the optimum of an infeasible minimization
-    with pytest.raises(InfeasibleError, match=re.escape("the problem is infeasible (highs:")):
+    with pytest.raises(InfeasibleError, match=re.escape("the problem is infeasible (highs")):
         _ = res.value
     with pytest.raises(InfeasibleError):
         res.require_optimal()

@@ -317,7 +317,7 @@ class HighsSolver:
         node_limit: int | None = None,
         warm_start: ArrayLike | None = None,
         relax: bool = False,
-        method: str = "mip",
+        method: str = "auto",
     ) -> MILPResult:
         """Solve the current model.
 
@@ -404,8 +404,12 @@ class HighsSolver:
             self.set_objective(objective, 0.0 if offset is None else offset, sense)
         elif offset is not None:
             self._h.changeObjectiveOffset(float(offset))
-        rel = 1e-4 if mip_rel_gap is None else mip_rel_gap
-        abs_ = 1e-6 if mip_abs_gap is None else mip_abs_gap
+        if warm_start is not None and np.asarray(warm_start).reshape(-1).shape != (self.n_cols,):
+            raise ShapeError(f"`warm_start` has shape {np.shape(warm_start)}; expected ({self.n_cols},).")
+        # Unless asked otherwise, branch to 1e-9: LPs are cheap here, and an answer this
+        # close to the optimum is what HiGHS's MIP usually returns at its looser defaults.
+        rel = 1e-9 if mip_rel_gap is None else mip_rel_gap
+        abs_ = 1e-9 if mip_abs_gap is None else mip_abs_gap
         budget = node_limit if method == "bnb" else min(node_limit or AUTO_BNB_NODES, AUTO_BNB_NODES)
         res = branch_and_bound(
             self, time_limit=time_limit, node_limit=budget, warm_start=warm_start, mip_rel_gap=rel, mip_abs_gap=abs_
@@ -419,8 +423,9 @@ class HighsSolver:
             time_limit=left,
             node_limit=node_limit,
             warm_start=res.x if res.x is not None else warm_start,
-            mip_rel_gap=rel,
-            mip_abs_gap=abs_,
+            mip_rel_gap=mip_rel_gap,
+            mip_abs_gap=mip_abs_gap,
+            method="mip",
         )
         return replace(mip, time=mip.time + res.time, info={**mip.info, "bnb_nodes": res.nodes})
 
