@@ -53,13 +53,23 @@ def run_section(name: str, cfg: Config) -> Section:
         section = Section(name, title, status="skipped", reason=str(why))
     except Exception as exc:
         # Keep going with the other sections, and keep the evidence: a failed benchmark is a result.
-        tb = traceback.format_exception(exc)
+        # the innermost frames of the project's own code say where it broke
+        frames = [
+            f
+            for f in traceback.extract_tb(exc.__traceback__)
+            if "/milpreach/" in f.filename or "/benchmarks/" in f.filename
+        ]
+        where = " <- ".join(
+            f"{f.filename.rsplit('/', 2)[-2]}/{f.filename.rsplit('/', 1)[-1]}:{f.lineno} {f.name}"
+            for f in reversed(frames[-4:])
+        )
+        tb = [where] if where else traceback.format_exception(exc)[-3:]
         section = Section(
             name,
             title,
             status="failed",
             reason=f"{type(exc).__name__}: {exc}",
-            notes=("traceback (last lines): " + " | ".join(t.strip() for t in tb[-3:]),),
+            notes=("where (innermost first): " + " | ".join(t.strip() for t in tb),),
         )
     return replace(section, seconds=time.perf_counter() - start, load=load)
 
@@ -94,6 +104,7 @@ def main_run(cfg: Config, only: Sequence[str] | None = None, progress: Callable[
     With ``only``, the other sections of an existing ``results.json`` are kept.
     """
     names = list(only) if only else list(SECTIONS)
+    machine = machine_info()  # at the start: the code state measured, not the one after the run
     start = time.perf_counter()
     sections = run_sections(names, cfg, progress)
     meta = {
@@ -101,7 +112,7 @@ def main_run(cfg: Config, only: Sequence[str] | None = None, progress: Callable[
         "quick": cfg.mode == "quick",
         "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "seconds": time.perf_counter() - start,
-        "machine": machine_info(),
+        "machine": machine,
         "versions": versions(),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(cfg).items()},
     }

@@ -185,6 +185,21 @@ def _git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
+def _git_dirty() -> list[str] | None:
+    """Package files with uncommitted changes when the run started (the code measured is not HEAD's)."""
+    try:
+        out = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", "milpreach"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).resolve().parent,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return [line[3:] for line in out.stdout.splitlines() if line.strip()]
+
+
 def machine_info() -> dict[str, Any]:
     """CPU model, logical cores (total and usable by this process), OS, Python, threads."""
     try:
@@ -198,6 +213,7 @@ def machine_info() -> dict[str, Any]:
         "platform": platform.platform(),
         "python": sys.version.split()[0],
         "git_commit": _git_commit(),
+        "git_dirty": _git_dirty(),
     }
     from benchmarks._torch_crown import THREADS
 
@@ -296,7 +312,9 @@ def render_markdown(meta: dict[str, Any], sections: list[dict[str, Any]]) -> str
         f" ({meta['mode']} mode, {meta['seconds']:.0f} s).",
         "",
         f"- machine: {m['cpu']}, {m['cores']} logical cores ({m['cores_usable']} usable), {m['platform']}",
-        f"- python {m['python']}, git commit {m.get('git_commit') or 'unknown'}, "
+        f"- python {m['python']}, git commit {m.get('git_commit') or 'unknown'}"
+        + (f" (uncommitted changes in {', '.join(m['git_dirty'])})" if m.get("git_dirty") else "")
+        + ", "
         f"torch baselines on {m.get('torch_threads', '—')} thread(s)",
         "- versions: " + ", ".join(f"{k} {v or 'not installed'}" for k, v in meta["versions"].items()),
         "",

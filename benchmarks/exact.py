@@ -9,6 +9,7 @@ constants (ibp / crown / unrolled / obbt); OMLT derives its own by interval arit
 from __future__ import annotations
 
 import importlib.util
+import inspect
 from dataclasses import replace
 from functools import partial
 from typing import Any
@@ -32,22 +33,37 @@ HIGHS_OPTIONS = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_toleranc
 #: Two optima are the same when they agree to this, scaled by max(1, |x|).
 SAME_TOL = 1e-6
 BOUNDS = ("ibp", "crown", "unrolled", "obbt")
+#: The row that solves every MILP with HiGHS's own MIP solver instead of milpreach's default.
+MIP_VARIANT = "crown, HiGHS MIP"
 
 
-def ours_exact(case: Case, horizon: int, bounds: str, time_limit: float) -> ReachResult:
-    """milpreach's exact hull of ``x_1..x_horizon`` for ``case`` at :data:`EPS`."""
+def _variant(label: str) -> dict[str, Any]:
+    """reach(method="exact") options of a row label: a bound method, or :data:`MIP_VARIANT`."""
+    if label == MIP_VARIANT:
+        return {"bounds": "crown", "milp_method": "mip"}
+    return {"bounds": label}
+
+
+def ours_exact(case: Case, horizon: int, label: str, time_limit: float) -> ReachResult:
+    """milpreach's exact hull of ``x_1..x_horizon`` for ``case`` at :data:`EPS` (``label``: see :func:`_variant`)."""
     return reach(
         case.dyn,
         case.x0,
         case.controls(horizon),
         EPS,
         method="exact",
-        bounds=bounds,
         time_limit=time_limit,
         mip_rel_gap=GAP,
         mip_abs_gap=GAP,
         options=HIGHS_OPTIONS,
+        **_variant(label),
     )
+
+
+def _has_milp_method() -> bool:
+    from milpreach.encoders.exact import reach_exact
+
+    return "milp_method" in inspect.signature(reach_exact).parameters
 
 
 def _omlt(case: Case, horizon: int, time_limit: float) -> OmltHull:
@@ -175,12 +191,13 @@ def run(cfg: Config) -> Section:
     # Per system and side: seconds spent on horizons > 1, so that the slow tail stops in time.
     budget = {"ours": 240.0 if cfg.mode == "full" else 40.0, "omlt": 120.0 if cfg.mode == "full" else 20.0}
     variants_upto = 3 if cfg.mode == "full" else 1  # horizons run with every bound method
+    extra = (MIP_VARIANT,) if _has_milp_method() else ()
     for case in systems:
         spent = {"ours": 0.0, "omlt": 0.0}
         last: dict[str, list[float]] = {"ours": [], "omlt": []}
         for h in cfg.horizons:
             repeats = cfg.slow_repeats if h == 1 else 1
-            methods = BOUNDS if h <= variants_upto else ("crown",)
+            methods = (*BOUNDS, *extra) if h <= variants_upto else ("crown",)
             if h > 1 and not _affordable(last["ours"], spent["ours"], budget["ours"]):
                 notes.append(f"{case.name} N={h}+: milpreach not run (its budget of {budget['ours']:.0f} s is spent)")
                 break
@@ -279,7 +296,9 @@ def run(cfg: Config) -> Section:
         tuple(rows),
         "binaries: milpreach counts only unstable neurons; OMLT creates one per ReLU (HiGHS presolve removes the "
         "stable ones). build, solve, total: medians over the runs (N = 1 repeated, N > 1 once). "
-        "OMLT time / this > 1: milpreach is faster.",
+        "OMLT time / this > 1: milpreach is faster. B&B nodes: the LPs of milpreach's own branch and bound (its "
+        "default), or HiGHS's nodes where a MILP goes on to HiGHS's MIP solver. "
+        f"'{MIP_VARIANT}': every MILP handed to HiGHS's MIP solver (milp_method='mip').",
     )
     return Section(
         "exact", "Exact hulls: milpreach vs OMLT + Pyomo", tables=(table,), targets=tuple(targets), notes=tuple(notes)
