@@ -228,7 +228,15 @@ for i, block in enumerate(blocks):
 """
 
 
-@pytest.mark.parametrize("page", _PAGES, ids=[str(p.relative_to(ROOT)) for p in _PAGES])
+# README.md belongs to the lead and its example may solve exact MILPs (a minute or more on
+# 2 cores): it runs with the slow tests, the docs pages in the default run.
+_PAGE_PARAMS = [
+    pytest.param(p, id=str(p.relative_to(ROOT)), marks=[pytest.mark.slow] if p.name == "README.md" else [])
+    for p in _PAGES
+]
+
+
+@pytest.mark.parametrize("page", _PAGE_PARAMS)
 def test_page_code_blocks_run(page: Path, tmp_path: Path) -> None:
     """The ``python`` blocks of one page run in order in a fresh interpreter, as a reader would paste them."""
     result = subprocess.run(
