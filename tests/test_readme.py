@@ -14,6 +14,6 @@ def test_readme_python_blocks_run(capsys):
     for code in blocks:
         exec(compile(code, str(README), "exec"), {"__name__": "__readme__"})
     out = capsys.readouterr().out
-    areas = dict(re.findall(r"(\S+): area of R_5 = ([0-9.]+)", out))
+    areas = dict(re.findall(r"(\S+): area of R_5 = ([0-9.e+-]+)", out))
     assert set(areas) == {"per-step", "recursion", "unrolled", "exact"}
     assert float(areas["exact"]) <= float(areas["unrolled"]) <= float(areas["recursion"]) <= float(areas["per-step"])
