@@ -45,6 +45,7 @@ def run_section(name: str, cfg: Config) -> Section:
         raise ValueError(f"`name` must be one of {sorted(SECTIONS)}; got {name!r}.")
     module, title = SECTIONS[name]
     load = _load()
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     start = time.perf_counter()
     try:
         fn: Callable[[Config], Section] = importlib.import_module(module).run
@@ -71,7 +72,7 @@ def run_section(name: str, cfg: Config) -> Section:
             reason=f"{type(exc).__name__}: {exc}",
             notes=("where (innermost first): " + " | ".join(t.strip() for t in tb),),
         )
-    return replace(section, seconds=time.perf_counter() - start, load=load)
+    return replace(section, seconds=time.perf_counter() - start, load=load, started=started)
 
 
 def _load() -> float | None:
