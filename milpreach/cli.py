@@ -157,7 +157,9 @@ def _add_problem_options(p: argparse.ArgumentParser, methods: Sequence[str]) -> 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``milpreach`` command."""
-    parser = argparse.ArgumentParser(prog="milpreach", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="milpreach", description="Reproduce the paper, verify and compare bounds, train models."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("reproduce", help="run the paper's experiments and write tables, figures and runs.json")
