@@ -1,0 +1,866 @@
+r"""Global minimization of an MPC step's nominal cost by branch and bound over control cells.
+
+The step problems of the HiGHS formulations all read
+
+.. math::
+    \min_{\hat u \in C_0}\; J(\hat u) = \sum_{i<N} (\hat x_i - r_i)^\top Q (\hat x_i - r_i)
+        + \hat u_i^\top R \hat u_i + (\hat x_N - r_N)^\top Q_f (\hat x_N - r_N)
+    \quad\text{s.t.}\quad H \hat x_i \le h,\;\; G \hat u \le g,\;\;
+    H x_i(\hat u, w^s) \le h \;\; (s \in S)
+
+with :math:`\hat x = x(\hat u, 0)` the NNDM rollout from the point :math:`x_k` and
+:math:`x(\hat u, w^s)` the rollouts under a finite set of perturbation scenarios. The
+controls are few (:math:`N n_u`), so instead of one big-M MILP over the whole box this
+module splits the box into cells:
+
+- on every cell, CROWN bounds every pre-activation of every trajectory copy (nominal and
+  scenarios); neurons whose bounds have one sign are *stable*;
+- a cell's lower bound is a convex QP over CROWN's linear bounds of the states
+  (:math:`\underline A u + \underline a \le y \le \overline A u + \overline a`), certified
+  by weak duality (:func:`~milpreach.control._highs_qp.certified_lower_bound`);
+- a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
+  neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
+  exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated;
+- other cells are bisected; cells whose bound cannot beat the incumbent are pruned.
+
+The search stops when the incumbent's cost is within the gap tolerance of the smallest
+open lower bound: the result is a global optimum with a certified gap, exactly what the
+big-M MIQP would give (and the tests compare the two).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from milpreach._validation import FloatArray, readonly
+from milpreach.bounds.crown import crown_preactivations
+from milpreach.control._highs_qp import SmallQP
+from milpreach.nndm import NNDM
+from milpreach.solvers.status import SolveStatus
+
+__all__ = ["CellOptions", "CellProblem", "CellResult", "CellSearch", "Certification", "StateRows"]
+
+
+# ====================================================================== problem data
+@dataclass(frozen=True, eq=False)
+class StateRows:
+    """The constraint ``H x_i <= h`` on the predicted state ``x_i`` (``1 <= i <= N``).
+
+    Attributes
+    ----------
+    H : ndarray, shape ``(k, n_x)``
+    h : ndarray, shape ``(k,)``
+    step : int
+    """
+
+    H: FloatArray
+    h: FloatArray
+    step: int
+
+
+@dataclass(frozen=True, eq=False)
+class CellProblem:
+    r"""One step problem for the cell search (the module docstring's problem).
+
+    Attributes
+    ----------
+    dyn : NNDM
+    x : ndarray, shape ``(n_x,)``
+        The current state ``x_k`` (a point).
+    refs : ndarray, shape ``(N + 1, n_x)``
+    Q, Qf : ndarray, shape ``(n_x, n_x)``
+    R : ndarray, shape ``(n_u, n_u)``
+    lower, upper : ndarray, shape ``(N, n_u)``
+        The control box :math:`C_0` of each step.
+    nominal_rows : tuple of StateRows
+        Rows on the nominal states :math:`\hat x_i`.
+    scenario_rows : tuple of StateRows
+        Rows on every scenario copy :math:`x(\hat u, w^s)`.
+    G : ndarray, shape ``(m, N n_u)``
+    g : ndarray, shape ``(m,)``
+        Rows on the stacked controls.
+    feas_tol : float
+        A candidate is feasible when it violates no row by more than this; the QPs that
+        produce candidates tighten their rows by a tenth of it.
+    """
+
+    dyn: NNDM
+    x: FloatArray
+    refs: FloatArray
+    Q: FloatArray
+    Qf: FloatArray
+    R: FloatArray
+    lower: FloatArray
+    upper: FloatArray
+    nominal_rows: tuple[StateRows, ...] = ()
+    scenario_rows: tuple[StateRows, ...] = ()
+    G: FloatArray | None = None
+    g: FloatArray | None = None
+    feas_tol: float = 1e-9
+
+    @property
+    def horizon(self) -> int:
+        """``N``."""
+        return int(self.refs.shape[0] - 1)
+
+    @property
+    def n_vars(self) -> int:
+        """``N n_u``, the number of decision variables."""
+        return int(self.lower.size)
+
+    def stage_weights(self) -> list[FloatArray]:
+        """The state weights of ``x_1..x_N``: ``Q, ..., Q, Qf``."""
+        N = self.horizon
+        return [self.Qf if i == N else self.Q for i in range(1, N + 1)]
+
+    def rollout(self, u: FloatArray, shift: FloatArray | None = None) -> FloatArray:
+        """States ``x_0..x_N`` under controls ``u + shift``, shape ``(N + 1, n_x)``."""
+        us = u.reshape(self.lower.shape)
+        return self.dyn.rollout(self.x, us if shift is None else us + shift)
+
+    def cost(self, u: FloatArray, xs: FloatArray | None = None) -> float:
+        """The step objective at controls ``u`` (stacked ``(N n_u,)`` or ``(N, n_u)``)."""
+        us = u.reshape(self.lower.shape)
+        xs = self.rollout(u) if xs is None else xs
+        total = 0.0
+        for i in range(self.horizon):
+            e = xs[i] - self.refs[i]
+            total += float(e @ self.Q @ e + us[i] @ self.R @ us[i])
+        e = xs[-1] - self.refs[-1]
+        return total + float(e @ self.Qf @ e)
+
+    def violation(self, u: FloatArray, scenarios: Sequence[FloatArray] = ()) -> float:
+        """Worst violation of the control box, ``G u <= g`` and the rows of the nominal and scenario copies."""
+        v = u.reshape(-1)
+        worst = float(max(np.max(self.lower.reshape(-1) - v), np.max(v - self.upper.reshape(-1))))
+        if self.G is not None and self.g is not None and self.G.shape[0]:
+            worst = max(worst, float(np.max(self.G @ v - self.g)))
+        xs = self.rollout(v)
+        for r in self.nominal_rows:
+            worst = max(worst, float(np.max(r.H @ xs[r.step] - r.h)))
+        for w in scenarios:
+            xw = self.rollout(v, w)
+            for r in self.scenario_rows:
+                worst = max(worst, float(np.max(r.H @ xw[r.step] - r.h)))
+        return worst
+
+
+@dataclass(frozen=True)
+class CellOptions:
+    """Options of the cell search.
+
+    Attributes
+    ----------
+    max_patterns : int
+        A cell is solved as a leaf when its unstable neurons have at most this many
+        activation patterns (over all trajectory copies together); default 16.
+    gap_abs, gap_rel : float
+        Stop when ``upper - lower <= max(gap_abs, gap_rel * |upper|)``.
+    time_limit : float or None
+        Seconds; the search then stops with the bounds it has.
+    node_limit : int or None
+        Cells processed.
+    qp : {"highs", "clarabel"}
+        Solver of the small QPs.
+    min_width : float
+        Cells narrower than this fraction of the root box in every coordinate are not
+        split again (a leaf that cannot be closed there leaves its bound in the gap).
+    """
+
+    max_patterns: int = 16
+    gap_abs: float = 1e-8
+    gap_rel: float = 1e-8
+    time_limit: float | None = None
+    node_limit: int | None = None
+    qp: str = "highs"
+    min_width: float = 1e-9
+    branching: str = "widest"
+
+
+@dataclass(frozen=True)
+class Certification:
+    """The answer of a robustness check of a candidate.
+
+    Attributes
+    ----------
+    certified : bool
+        The candidate satisfies the robust constraint (within its tolerance).
+    scenarios : tuple of ndarray, shape ``(N, n_u)``
+        Perturbation sequences the candidate violates (to add to the search).
+    info : dict
+        What the check did (adversary statistics).
+    """
+
+    certified: bool
+    scenarios: tuple[FloatArray, ...] = ()
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class CellResult:
+    """Outcome of a cell search.
+
+    Attributes
+    ----------
+    status : SolveStatus
+        ``OPTIMAL`` (gap closed), ``INFEASIBLE`` (every cell pruned as infeasible),
+        ``TIME_LIMIT`` / ``NODE_LIMIT`` / ``ITERATION_LIMIT`` (stopped with bounds), or
+        ``GAP_LIMIT`` (nothing left to split, yet some leaf could not be closed).
+    u : ndarray, shape ``(N, n_u)``, or None
+        The incumbent (feasible and, with a certifier, certified).
+    upper : float
+        Its cost (``inf`` without one).
+    lower : float
+        A proven lower bound of the optimum (``inf`` when infeasible).
+    nodes, leaves, qps : int
+        Cells processed, leaves solved, QPs solved.
+    qp_failures : int
+        QPs that no solver could solve (their cell's bound stays the parent's).
+    scenarios : tuple of ndarray
+        Every scenario in the search at the end.
+    certifications : int
+        Calls of the certifier.
+    root_unstable : int
+        Unstable neurons of the root box over all copies (the binaries a big-M MILP over
+        the whole box would have).
+    max_leaf_unstable : int
+    state_error : float
+        ``max |predicted - NNDM.rollout|`` of the incumbent's leaf affine model (0 when
+        the incumbent did not come from a leaf).
+    time : float
+    message : str
+    iterations : int
+        Rounds of the scenario loop: 1 plus the number of times the certifier rejected a
+        candidate with new scenarios.
+    """
+
+    status: SolveStatus
+    u: FloatArray | None
+    upper: float
+    lower: float
+    nodes: int
+    leaves: int
+    qps: int
+    qp_failures: int
+    scenarios: tuple[FloatArray, ...]
+    certifications: int
+    root_unstable: int
+    max_leaf_unstable: int
+    state_error: float
+    time: float
+    message: str
+    iterations: int = 1
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def closed(self) -> bool:
+        """True when the gap was closed."""
+        return self.status is SolveStatus.OPTIMAL
+
+    @property
+    def gap(self) -> float:
+        """``upper - lower`` (``inf`` without an incumbent)."""
+        return self.upper - self.lower if math.isfinite(self.upper) else math.inf
+
+
+# ====================================================================== bounds of cells
+class _Net:
+    """The NNDM's arrays in the shapes the cell code uses."""
+
+    def __init__(self, dyn: NNDM) -> None:
+        self.net = dyn.net
+        self.nx, self.nu, self.dt = dyn.state_dim, dyn.control_dim, float(dyn.dt)
+        self.W = [np.asarray(w) for w in dyn.net.weights]
+        self.b = [np.asarray(b) for b in dyn.net.biases]
+        self.hidden = len(self.W) - 1
+
+
+@dataclass
+class _CopyBounds:
+    """CROWN over one cell for one trajectory copy (nominal or a scenario)."""
+
+    pre: list[list[tuple[FloatArray, FloatArray]]]  # [step][layer] -> (lo, hi), each (n_l,)
+    slo: FloatArray  # (N, n_x) state boxes of x_1..x_N
+    shi: FloatArray
+    lins: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]]  # x_i in [Ll u + ll, Lu u + lu]
+    unstable: int
+
+
+def _einsum_mv(A: FloatArray, v: FloatArray) -> FloatArray:
+    return np.einsum("bmn,bn->bm", A, v)
+
+
+def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift: FloatArray) -> list[_CopyBounds]:
+    r"""CROWN bounds of the copy with controls ``u + shift`` over a batch of cells ``[lo, hi]`` ``(B, N, n_u)``.
+
+    Per step, one CROWN pass over the box of ``(x_i, u_i + shift_i)`` gives every
+    pre-activation bound and the one-step linear bounds of :math:`x_{i+1}` in
+    :math:`(x_i, u_i)`; they are substituted into the bounds of :math:`x_i` in the cell's
+    controls (the paper's Theorem 1), and the state box is the intersection of that
+    recursion and the one-step concretization (both sound). The linear bounds returned
+    are in the *unshifted* controls ``u``.
+    """
+    B, N, nu = lo.shape
+    nx, dt = net.nx, net.dt
+    d = N * nu
+    slo_c = lo + shift
+    shi_c = hi + shift
+    c = ((slo_c + shi_c) / 2.0).reshape(B, d)
+    r = ((shi_c - slo_c) / 2.0).reshape(B, d)
+    Rlo = np.broadcast_to(x, (B, nx)).copy()
+    Rhi = Rlo.copy()
+    Ll = np.zeros((B, nx, d))
+    ll = Rlo.copy()
+    Lu = np.zeros((B, nx, d))
+    lu = Rlo.copy()
+    eye = np.eye(nx)
+    pres: list[list[tuple[FloatArray, FloatArray]]] = []
+    slo_all, shi_all, lins_all = [], [], []
+    for i in range(N):
+        cols = slice(i * nu, (i + 1) * nu)
+        zlo = np.concatenate([Rlo, slo_c[:, i]], axis=1)
+        zhi = np.concatenate([Rhi, shi_c[:, i]], axis=1)
+        pre, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(net.net, zlo, zhi)
+        pres.append(pre)
+        P = eye + dt * A_lo[:, :, :nx]
+        Qm = eye + dt * A_up[:, :, :nx]
+        Pu = dt * A_lo[:, :, nx:]
+        Qu = dt * A_up[:, :, nx:]
+        xc, xr = (Rlo + Rhi) / 2.0, (Rhi - Rlo) / 2.0
+        uc, ur = c[:, cols], r[:, cols]
+        ps_lo = (
+            _einsum_mv(P, xc) - _einsum_mv(np.abs(P), xr) + _einsum_mv(Pu, uc) - _einsum_mv(np.abs(Pu), ur) + dt * b_lo
+        )
+        ps_hi = (
+            _einsum_mv(Qm, xc)
+            + _einsum_mv(np.abs(Qm), xr)
+            + _einsum_mv(Qu, uc)
+            + _einsum_mv(np.abs(Qu), ur)
+            + dt * b_up
+        )
+        Pp, Pn = np.maximum(P, 0.0), np.minimum(P, 0.0)
+        Qp, Qn = np.maximum(Qm, 0.0), np.minimum(Qm, 0.0)
+        nLl = Pp @ Ll + Pn @ Lu
+        nll = _einsum_mv(Pp, ll) + _einsum_mv(Pn, lu) + dt * b_lo
+        nLu = Qp @ Lu + Qn @ Ll
+        nlu = _einsum_mv(Qp, lu) + _einsum_mv(Qn, ll) + dt * b_up
+        nLl[:, :, cols] += Pu
+        nLu[:, :, cols] += Qu
+        Ll, ll, Lu, lu = nLl, nll, nLu, nlu
+        rec_lo = _einsum_mv(Ll, c) - _einsum_mv(np.abs(Ll), r) + ll
+        rec_hi = _einsum_mv(Lu, c) + _einsum_mv(np.abs(Lu), r) + lu
+        Rlo = np.maximum(rec_lo, ps_lo)
+        Rhi = np.minimum(rec_hi, ps_hi)
+        # two sound boxes of one set cannot be disjoint; rounding can cross them
+        Rlo, Rhi = np.minimum(Rlo, Rhi), np.maximum(Rlo, Rhi)
+        slo_all.append(Rlo)
+        shi_all.append(Rhi)
+        # in the unshifted controls: L (u + shift) + l = L u + (L shift + l)
+        sv = shift.reshape(-1)
+        lins_all.append((Ll, ll + Ll @ sv, Lu, lu + Lu @ sv))
+    slo_s, shi_s = np.stack(slo_all, axis=1), np.stack(shi_all, axis=1)
+    out = []
+    for k in range(B):
+        pre_k = [[(lo_[k], hi_[k]) for lo_, hi_ in step] for step in pres]
+        unstable = sum(int(np.count_nonzero((a < 0.0) & (bb > 0.0))) for step in pre_k for a, bb in step)
+        lins_k = [(L1[k], l1[k], L2[k], l2[k]) for L1, l1, L2, l2 in lins_all]
+        out.append(_CopyBounds(pre_k, slo_s[k], shi_s[k], lins_k, unstable))
+    return out
+
+
+# ====================================================================== activation patterns
+@dataclass
+class _Patterns:
+    """Every activation pattern of one copy on one cell, with its affine trajectory.
+
+    ``M[p, i] u + m[p, i]`` is ``x_i`` under pattern ``p``; ``SA[p] u <= Sb[p]`` says
+    that ``p`` is the pattern at ``u`` (one row per unstable neuron).
+    """
+
+    M: FloatArray  # (P, N + 1, n_x, d)
+    m: FloatArray  # (P, N + 1, n_x)
+    SA: FloatArray  # (P, k, d)
+    Sb: FloatArray  # (P, k)
+
+
+def _patterns(net: _Net, x: FloatArray, shift: FloatArray, bounds: _CopyBounds) -> _Patterns:
+    """The affine maps of every activation pattern of the unstable neurons of ``bounds``."""
+    N, nu = shift.shape
+    nx, dt = net.nx, net.dt
+    d = N * nu
+    unstable = [
+        (i, layer, int(j))
+        for i in range(N)
+        for layer, (lo, hi) in enumerate(bounds.pre[i])
+        for j in np.flatnonzero((lo < 0.0) & (hi > 0.0))
+    ]
+    k = len(unstable)
+    P = 1 << k
+    bits = ((np.arange(P)[:, None] >> np.arange(k)[None, :]) & 1).astype(np.float64)
+    where = {key: t for t, key in enumerate(unstable)}
+    M = np.zeros((P, nx, d))
+    m = np.broadcast_to(x, (P, nx)).copy()
+    Ms, ms = [M], [m]
+    SA = np.zeros((P, k, d))
+    Sb = np.zeros((P, k))
+    for i in range(N):
+        A = np.concatenate([M, np.zeros((P, nu, d))], axis=1)
+        A[:, nx:, i * nu : (i + 1) * nu] = np.eye(nu)
+        a = np.concatenate([m, np.broadcast_to(shift[i], (P, nu))], axis=1)
+        for layer in range(net.hidden):
+            A = np.einsum("ij,pjd->pid", net.W[layer], A)
+            a = a @ net.W[layer].T + net.b[layer]
+            lo, hi = bounds.pre[i][layer]
+            mask = np.broadcast_to((lo >= 0.0).astype(np.float64), (P, lo.size)).copy()
+            for j in np.flatnonzero((lo < 0.0) & (hi > 0.0)):
+                t = where[(i, layer, int(j))]
+                on = bits[:, t] > 0
+                mask[:, j] = on
+                # on: pre >= 0, i.e. -A u <= a; off: pre <= 0, i.e. A u <= -a
+                sign = np.where(on, -1.0, 1.0)
+                SA[:, t] = sign[:, None] * A[:, j]
+                Sb[:, t] = np.where(on, a[:, j], -a[:, j])
+            A = A * mask[:, :, None]
+            a = a * mask
+        A = np.einsum("ij,pjd->pid", net.W[-1], A)
+        a = a @ net.W[-1].T + net.b[-1]
+        M = M + dt * A
+        m = m + dt * a
+        Ms.append(M)
+        ms.append(m)
+    return _Patterns(np.stack(Ms, axis=1), np.stack(ms, axis=1), SA, Sb)
+
+
+# ====================================================================== the search
+class _Cell:
+    __slots__ = ("copies", "hi", "lb", "lo", "relaxed", "splits")
+
+    def __init__(self, lo: FloatArray, hi: FloatArray, lb: float, copies: list[_CopyBounds], splits: int = 0) -> None:
+        self.lo = lo
+        self.hi = hi
+        self.lb = lb
+        self.copies = copies
+        self.relaxed = -1  # number of copies the relaxation QP bound was computed with
+        self.splits = splits
+
+
+Certifier = Callable[[FloatArray], Certification]
+
+
+class CellSearch:
+    """Branch and bound over control cells for one :class:`CellProblem`.
+
+    Parameters
+    ----------
+    problem : CellProblem
+    options : CellOptions
+    scenarios : sequence of ndarray, shape ``(N, n_u)``
+        Initial scenarios (more are added by the certifier).
+    """
+
+    def __init__(self, problem: CellProblem, options: CellOptions, scenarios: Sequence[FloatArray] = ()) -> None:
+        self.p = problem
+        self.o = options
+        self.net = _Net(problem.dyn)
+        N, nu = problem.lower.shape
+        self.N, self.nu, self.d = N, nu, N * nu
+        self.shifts: list[FloatArray] = [np.zeros((N, nu))]
+        for w in scenarios:
+            self._add_shift(np.asarray(w, dtype=np.float64).reshape(N, nu))
+        self.qp = SmallQP(options.qp)
+        self.weights = problem.stage_weights()
+        e0 = problem.x - problem.refs[0]
+        self.c0 = float(e0 @ problem.Q @ e0)
+        self.Rb = np.kron(np.eye(N), problem.R)
+        self.lam_R = float(np.linalg.eigvalsh(self.Rb).min()) if self.d else 0.0
+        self.lam_Q = [float(np.linalg.eigvalsh(W).min()) for W in self.weights]
+        self.diag_Q = [bool(np.allclose(W, np.diag(np.diag(W)))) for W in self.weights]
+        self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
+        self.upper = math.inf
+        self.best: FloatArray | None = None
+        self.best_error = 0.0
+        self.nodes = self.leaves = self.certifications = self.cuts = 0
+        self.max_leaf_unstable = 0
+        self.unresolved = math.inf
+        self.info: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ scenarios
+    def _add_shift(self, w: FloatArray) -> bool:
+        for s in self.shifts[1:]:
+            if np.allclose(s, w, rtol=0.0, atol=1e-12):
+                return False
+        self.shifts.append(readonly(np.array(w)))
+        return True
+
+    @property
+    def scenarios(self) -> tuple[FloatArray, ...]:
+        """The scenario shifts (without the nominal copy)."""
+        return tuple(self.shifts[1:])
+
+    # ------------------------------------------------------------------ incumbents
+    def gap_tol(self) -> float:
+        """The gap the search closes: ``max(gap_abs, gap_rel |upper|)``."""
+        up = self.upper if math.isfinite(self.upper) else 0.0
+        return max(self.o.gap_abs, self.o.gap_rel * abs(up))
+
+    def offer(self, u: FloatArray, certify: Certifier | None = None, error: float = 0.0) -> str:
+        """Offer a candidate; it becomes the incumbent if it is feasible, certified and better.
+
+        Returns ``"accepted"``, ``"ignored"`` (not better, or infeasible), ``"cut"`` (the
+        certifier rejected it and added scenarios) or ``"stuck"`` (rejected, but no new
+        scenario came out of it).
+        """
+        v = np.clip(np.asarray(u, dtype=np.float64).reshape(-1), self.p.lower.reshape(-1), self.p.upper.reshape(-1))
+        xs = self.p.rollout(v)
+        value = self.p.cost(v, xs)
+        if value >= self.upper:
+            return "ignored"
+        if self.p.violation(v, self.scenarios) > self.p.feas_tol:
+            return "ignored"
+        if certify is not None:
+            self.certifications += 1
+            cert = certify(v.reshape(self.N, self.nu))
+            if not cert.certified:
+                added = [self._add_shift(np.asarray(w).reshape(self.N, self.nu)) for w in cert.scenarios]
+                if any(added):
+                    self.cuts += 1
+                    return "cut"
+                self.info["uncertified"] = self.info.get("uncertified", 0) + 1
+                return "stuck"
+        self.upper, self.best, self.best_error = value, v, error
+        return "accepted"
+
+    # ------------------------------------------------------------------ bounds
+    def _bounds(self, lo: FloatArray, hi: FloatArray, shifts: Sequence[FloatArray]) -> list[list[_CopyBounds]]:
+        """Bounds of every cell (batch ``(B, N, n_u)``) for every copy in ``shifts``: ``[cell][copy]``."""
+        per_copy = [_cell_bounds(self.net, self.p.x, lo, hi, s) for s in shifts]
+        return [[per_copy[c][k] for c in range(len(shifts))] for k in range(lo.shape[0])]
+
+    def _box_lb(self, cell_lo: FloatArray, cell_hi: FloatArray, nominal: _CopyBounds) -> float:
+        """Cost bound from the nominal state boxes alone (cheap, for every new cell)."""
+        lb = self.c0
+        refs = self.p.refs
+        for i in range(self.N):
+            r = refs[i + 1]
+            dist = np.maximum(0.0, np.maximum(nominal.slo[i] - r, r - nominal.shi[i]))
+            W = self.weights[i]
+            lb += float(dist**2 @ np.diag(W)) if self.diag_Q[i] else self.lam_Q[i] * float(dist @ dist)
+        du = np.maximum(0.0, np.maximum(cell_lo.reshape(-1), -cell_hi.reshape(-1)))
+        if np.allclose(self.Rb, np.diag(np.diag(self.Rb))):
+            lb += float(du**2 @ np.diag(self.Rb))
+        else:
+            lb += self.lam_R * float(du @ du)
+        return lb
+
+    def _infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray, copies: Sequence[_CopyBounds]) -> bool:
+        """True when some row is violated on the whole cell (sound: boxes are outer bounds)."""
+        tol = self.p.feas_tol
+        for c, cb in enumerate(copies):
+            rows = self.p.nominal_rows if c == 0 else self.p.scenario_rows
+            for r in rows:
+                Hp, Hn = np.maximum(r.H, 0.0), np.minimum(r.H, 0.0)
+                low = Hp @ cb.slo[r.step - 1] + Hn @ cb.shi[r.step - 1]
+                if np.any(low > r.h + tol):
+                    return True
+        G, g = self.p.G, self.p.g
+        if G is not None and g is not None and G.shape[0]:
+            lo, hi = cell_lo.reshape(-1), cell_hi.reshape(-1)
+            low = np.maximum(G, 0.0) @ lo + np.minimum(G, 0.0) @ hi
+            if np.any(low > g + tol):
+                return True
+        return False
+
+    def _relaxation_lb(self, cell: _Cell) -> float:
+        """The QP over CROWN's linear state bounds of every copy (a certified lower bound)."""
+        N, nx, d = self.N, self.net.nx, self.d
+        n_copies = len(cell.copies)
+        nv = d + n_copies * N * nx
+        H = np.zeros((nv, nv))
+        g = np.zeros(nv)
+        const = self.c0
+        H[:d, :d] = self.Rb
+        for i in range(N):
+            sl = slice(d + i * nx, d + (i + 1) * nx)
+            W, r = self.weights[i], self.p.refs[i + 1]
+            H[sl, sl] = W
+            g[sl] = -2.0 * W @ r
+            const += float(r @ W @ r)
+        rows: list[FloatArray] = []
+        rhs: list[FloatArray] = []
+        ylo, yhi = [], []
+        eye = np.eye(nx)
+        for c, cb in enumerate(cell.copies):
+            base = d + c * N * nx
+            for i in range(N):
+                Ll, ll, Lu, lu = cb.lins[i]
+                cols = slice(base + i * nx, base + (i + 1) * nx)
+                R1 = np.zeros((nx, nv))
+                R1[:, :d] = Ll
+                R1[:, cols] = -eye
+                R2 = np.zeros((nx, nv))
+                R2[:, :d] = -Lu
+                R2[:, cols] = eye
+                rows += [R1, R2]
+                rhs += [-ll, lu]
+            for r in self.p.nominal_rows if c == 0 else self.p.scenario_rows:
+                R3 = np.zeros((r.H.shape[0], nv))
+                R3[:, base + (r.step - 1) * nx : base + r.step * nx] = r.H
+                rows.append(R3)
+                rhs.append(r.h)
+            ylo.append(cb.slo.reshape(-1))
+            yhi.append(cb.shi.reshape(-1))
+        G, gg = self.p.G, self.p.g
+        if G is not None and gg is not None and G.shape[0]:
+            R4 = np.zeros((G.shape[0], nv))
+            R4[:, :d] = G
+            rows.append(R4)
+            rhs.append(gg)
+        lo = np.concatenate([cell.lo.reshape(-1), *ylo])
+        hi = np.concatenate([cell.hi.reshape(-1), *yhi])
+        A = np.concatenate(rows) if rows else np.zeros((0, nv))
+        b = np.concatenate(rhs) if rhs else np.zeros(0)
+        out = self.qp.solve(H, g, const, lo, hi, A, b)
+        return out.lower
+
+    # ------------------------------------------------------------------ leaves
+    def _leaf(self, cell: _Cell) -> tuple[float, FloatArray | None, float]:
+        """Solve a leaf exactly: one QP per activation pattern (over all copies).
+
+        Returns the certified lower bound of the leaf, its best candidate and the
+        candidate's affine-model error against ``NNDM.rollout``.
+        """
+        p, N, d = self.p, self.N, self.d
+        pats = [_patterns(self.net, p.x, s, cb) for s, cb in zip(self.shifts, cell.copies, strict=True)]
+        lo, hi = cell.lo.reshape(-1), cell.hi.reshape(-1)
+        tol = p.feas_tol
+        G, gg = p.G, p.g
+        lower = math.inf
+        best_val, best_u, best_err = math.inf, None, 0.0
+        nom = pats[0]
+        for combo in itertools.product(*[range(pt.M.shape[0]) for pt in pats]):
+            k0 = combo[0]
+            Hq: FloatArray = np.array(self.Rb, dtype=np.float64)
+            gq = np.zeros(d)
+            cq = self.c0
+            for i in range(1, N + 1):
+                Mi, ei = nom.M[k0, i], nom.m[k0, i] - p.refs[i]
+                W = self.weights[i - 1]
+                Hq += Mi.T @ W @ Mi
+                gq += 2.0 * Mi.T @ W @ ei
+                cq += float(ei @ W @ ei)
+            # pattern rows are a partition, not constraints of the problem: never tightened
+            part_A = [pt.SA[k] for pt, k in zip(pats, combo, strict=True)]
+            part_b = [pt.Sb[k] for pt, k in zip(pats, combo, strict=True)]
+            prob_A: list[FloatArray] = []
+            prob_b: list[FloatArray] = []
+            for c, (pt, k) in enumerate(zip(pats, combo, strict=True)):
+                for r in p.nominal_rows if c == 0 else p.scenario_rows:
+                    prob_A.append(r.H @ pt.M[k, r.step])
+                    prob_b.append(r.h - r.H @ pt.m[k, r.step])
+            if G is not None and gg is not None and G.shape[0]:
+                prob_A.append(G)
+                prob_b.append(gg)
+            A = np.concatenate(part_A + prob_A) if (part_A or prob_A) else np.zeros((0, d))
+            b_true = np.concatenate(part_b + prob_b) if (part_b or prob_b) else np.zeros(0)
+            n_part = sum(a.shape[0] for a in part_A)
+            b_tight = b_true.copy()
+            # a margin well inside the acceptance tolerance: the QP's own feasibility
+            # tolerance (1e-10) cannot push a candidate past `tol`
+            b_tight[n_part:] -= tol / 10.0
+            # a pattern whose region misses the box is skipped without a solve
+            if A.shape[0] and np.any(
+                np.maximum(A, 0.0) @ lo + np.minimum(A, 0.0) @ hi > b_true + 1e-12 * (1 + np.abs(b_true))
+            ):
+                continue
+            out = self.qp.solve(Hq, gq, cq, lo, hi, A, b_tight, b_true)
+            if not out.ok:
+                lower = min(lower, cell.lb)
+                continue
+            lower = min(lower, out.lower)
+            if out.u is not None and out.value < best_val:
+                pred = nom.M[k0] @ out.u + nom.m[k0]
+                best_val, best_u = out.value, out.u
+                best_err = float(np.abs(pred - p.rollout(out.u)).max())
+        return lower, best_u, best_err
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, certify: Certifier | None = None, quick: Callable[[FloatArray], bool] | None = None) -> CellResult:
+        """Search until the gap closes (or a limit is hit).
+
+        Parameters
+        ----------
+        certify : callable, optional
+            ``u (N, n_u) -> Certification``, called on every candidate that would improve
+            the incumbent; rejected candidates add their scenarios to the search.
+        quick : callable, optional
+            ``u -> bool``: a cheap sufficient robustness test for the cell centres (a
+            centre that fails it is simply not offered).
+        """
+        t0 = time.perf_counter()
+        o = self.o
+        heap: list[tuple[float, int, _Cell]] = []
+        counter = itertools.count()
+        root_lo, root_hi = np.array(self.p.lower), np.array(self.p.upper)
+        copies = self._bounds(root_lo[None], root_hi[None], self.shifts)[0]
+        root_unstable = sum(cb.unstable for cb in copies)
+        status, message = SolveStatus.OPTIMAL, "gap closed"
+        if self._infeasible(root_lo, root_hi, copies):
+            heap = []
+        else:
+            root = _Cell(root_lo, root_hi, self._box_lb(root_lo, root_hi, copies[0]), copies)
+            heapq.heappush(heap, (root.lb, next(counter), root))
+        if quick is not None or certify is None:
+            self._offer_centre(root_lo, root_hi, certify, quick)
+        while heap:
+            lb, _, cell = heap[0]
+            if lb >= self.upper - self.gap_tol():
+                break
+            if o.time_limit is not None and time.perf_counter() - t0 > o.time_limit:
+                status, message = SolveStatus.TIME_LIMIT, f"time limit ({o.time_limit:g} s) reached"
+                break
+            if o.node_limit is not None and self.nodes >= o.node_limit:
+                status, message = SolveStatus.NODE_LIMIT, f"node limit ({o.node_limit}) reached"
+                break
+            heapq.heappop(heap)
+            self.nodes += 1
+            if len(cell.copies) < len(self.shifts):
+                # scenarios were added since the cell was bounded
+                new = self._bounds(cell.lo[None], cell.hi[None], self.shifts[len(cell.copies) :])[0]
+                cell.copies = cell.copies + new
+                if self._infeasible(cell.lo, cell.hi, cell.copies):
+                    continue
+            n_pat = 1
+            for cb in cell.copies:
+                n_pat <<= min(cb.unstable, 62)
+            leaf = n_pat <= o.max_patterns
+            if not leaf and cell.relaxed < len(cell.copies):
+                cell.relaxed = len(cell.copies)
+                bound = self._relaxation_lb(cell)
+                if bound == math.inf:
+                    continue
+                if bound > cell.lb:
+                    cell.lb = bound
+                    heapq.heappush(heap, (cell.lb, next(counter), cell))
+                    continue
+            if leaf:
+                self.leaves += 1
+                self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cb.unstable for cb in cell.copies))
+                lower, u, err = self._leaf(cell)
+                if lower == math.inf:
+                    continue
+                cell.lb = max(cell.lb, lower)
+                if (
+                    u is not None
+                    and self.p.cost(u) < self.upper - self.gap_tol()
+                    and self.offer(u, certify, err) == "cut"
+                ):
+                    # new scenarios: the leaf is solved again with them
+                    heapq.heappush(heap, (cell.lb, next(counter), cell))
+                    continue
+                if cell.lb >= self.upper - self.gap_tol():
+                    continue
+                # the leaf's best point was not usable (infeasible by rounding at a kink,
+                # or not certified without a new scenario): split it, or give up on it
+                if not self._split(cell, heap, counter, certify, quick):
+                    self.unresolved = min(self.unresolved, cell.lb)
+                continue
+            if not self._split(cell, heap, counter, certify, quick):
+                self.unresolved = min(self.unresolved, cell.lb)
+        open_lb = heap[0][0] if heap else math.inf
+        lower = min(open_lb, self.unresolved, self.upper)
+        if status is SolveStatus.OPTIMAL:
+            if self.best is None and not heap and self.unresolved == math.inf:
+                status, message = SolveStatus.INFEASIBLE, "every cell is infeasible"
+                lower = math.inf
+            elif self.upper - lower > self.gap_tol():
+                status = SolveStatus.GAP_LIMIT
+                message = "some leaves could not be closed at the smallest cell width"
+        u = None if self.best is None else self.best.reshape(self.N, self.nu)
+        return CellResult(
+            status=status,
+            u=u,
+            upper=self.upper,
+            lower=lower,
+            nodes=self.nodes,
+            leaves=self.leaves,
+            qps=self.qp.solves,
+            qp_failures=self.qp.failures,
+            scenarios=self.scenarios,
+            certifications=self.certifications,
+            root_unstable=root_unstable,
+            max_leaf_unstable=self.max_leaf_unstable,
+            state_error=self.best_error,
+            time=time.perf_counter() - t0,
+            message=message,
+            iterations=1 + self.cuts,
+            info={**self.info, "qp_retries": self.qp.retries},
+        )
+
+    def _offer_centre(
+        self, lo: FloatArray, hi: FloatArray, certify: Certifier | None, quick: Callable[[FloatArray], bool] | None
+    ) -> None:
+        # Centres only matter until a first incumbent exists: with one, best-first search
+        # processes the same cells whatever its value, and leaves supply better points.
+        if math.isfinite(self.upper):
+            return
+        u = (lo + hi) / 2.0
+        if certify is None or (quick is not None and self.p.cost(u) < self.upper and quick(u)):
+            self.offer(u)
+
+    def _split(
+        self,
+        cell: _Cell,
+        heap: list[tuple[float, int, _Cell]],
+        counter: Any,
+        certify: Certifier | None,
+        quick: Callable[[FloatArray], bool] | None,
+    ) -> bool:
+        """Bisect ``cell`` along its widest coordinate (relative to the root box); False if too narrow."""
+        width = (cell.hi - cell.lo).reshape(-1) / self.root_width
+        j = int(np.argmax(width))
+        if width[j] <= self.o.min_width:
+            return False
+        if self.o.branching == "widest":
+            cand = [j]
+        else:
+            cand = [int(k) for k in np.flatnonzero(width > self.o.min_width)]
+        nc = len(cand)
+        lo = np.repeat(cell.lo.reshape(1, -1), 2 * nc, axis=0)
+        hi = np.repeat(cell.hi.reshape(1, -1), 2 * nc, axis=0)
+        for t, k in enumerate(cand):
+            mid = (cell.lo.reshape(-1)[k] + cell.hi.reshape(-1)[k]) / 2.0
+            hi[2 * t, k] = mid
+            lo[2 * t + 1, k] = mid
+        lo = lo.reshape(2 * nc, self.N, self.nu)
+        hi = hi.reshape(2 * nc, self.N, self.nu)
+        allb = self._bounds(lo, hi, self.shifts)
+        if nc > 1:
+            score = []
+            for t in range(nc):
+                lbs = [self._box_lb(lo[2 * t + s], hi[2 * t + s], allb[2 * t + s][0]) for s in range(2)]
+                uns = sum(cb.unstable for s in range(2) for cb in allb[2 * t + s])
+                score.append((min(lbs), -uns) if self.o.branching == "lb" else (-uns, min(lbs)))
+            t = max(range(nc), key=lambda q: score[q])
+        else:
+            t = 0
+        lo, hi = lo[2 * t : 2 * t + 2], hi[2 * t : 2 * t + 2]
+        both = allb[2 * t : 2 * t + 2]
+        for k in range(2):
+            copies = both[k]
+            if self._infeasible(lo[k], hi[k], copies):
+                continue
+            lb = max(cell.lb, self._box_lb(lo[k], hi[k], copies[0]))
+            if lb >= self.upper - self.gap_tol():
+                continue
+            child = _Cell(lo[k], hi[k], lb, copies, cell.splits + 1)
+            heapq.heappush(heap, (lb, next(counter), child))
+            self._offer_centre(lo[k], hi[k], certify, quick)
+        return True

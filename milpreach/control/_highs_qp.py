@@ -1,0 +1,316 @@
+r"""Small dense convex QPs of the control-cell search, with a bound certified by weak duality.
+
+Every QP here is :math:`\min u^\top H u + g^\top u + c` over :math:`l \le u \le h`,
+:math:`A u \le b` with ``H`` symmetric PSD and a handful of variables. It is solved by
+HiGHS's QP solver (default) or Clarabel; whatever the solver returns, the lower bound used
+for pruning is recomputed from the returned primal and dual values (:func:`certified_lower_bound`),
+so a solver's inaccuracy can cost pruning, never soundness.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import highspy
+import numpy as np
+import scipy.sparse as sp
+
+from milpreach._validation import FloatArray
+from milpreach.errors import MissingDependencyError, ValidationError
+
+__all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound"]
+
+#: Names accepted by the ``qp`` option of the HiGHS step solvers.
+QP_BACKENDS = ("highs", "clarabel")
+
+_INF = highspy.kHighsInf
+# A constraint row whose coefficients are all below this (relative to the row's right-hand
+# side scale) is a constant: kept out of the solver, checked directly.
+_ZERO_ROW = 1e-13
+
+
+@dataclass(frozen=True)
+class QPOutcome:
+    """Result of one small QP.
+
+    Attributes
+    ----------
+    feasible : bool
+        False when the solver proved the QP infeasible (or a constant row is violated).
+    u : ndarray, shape ``(d,)``, or None
+        The primal solution, clipped into the column box.
+    value : float
+        The objective at ``u`` (``inf`` when infeasible).
+    lower : float
+        A proven lower bound of the QP optimum (:func:`certified_lower_bound`); ``inf``
+        when infeasible, ``-inf`` when the solver failed and proved nothing.
+    ok : bool
+        False when the solver failed (numerical trouble); ``lower`` is then ``-inf``.
+    """
+
+    feasible: bool
+    u: FloatArray | None
+    value: float
+    lower: float
+    ok: bool = True
+
+
+def certified_lower_bound(
+    H: FloatArray,
+    g: FloatArray,
+    c: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    A: FloatArray,
+    b: FloatArray,
+    u: FloatArray,
+    lam: FloatArray,
+) -> float:
+    r"""A lower bound of :math:`\min\{u^\top H u + g^\top u + c : l \le u \le h,\ A u \le b\}` from any ``(u, λ)``.
+
+    For :math:`\lambda \ge 0` and any :math:`\bar u`, the Lagrangian
+    :math:`L(u) = u^\top H u + g^\top u + c + \lambda^\top (A u - b)` is convex and below
+    the objective on the feasible set, so
+
+    .. math:: \min \ge \min_{l \le u \le h} L(u) \ge L(\bar u)
+              + \sum_j \min\{\partial_j L(\bar u)(l_j - \bar u_j),\ \partial_j L(\bar u)(h_j - \bar u_j)\},
+
+    the minimum over the box of the tangent plane at :math:`\bar u`. At a KKT point the
+    bound equals the optimum; elsewhere it is lower but still valid (weak duality), which is
+    what makes the pruning of the cell search independent of the QP solver's accuracy.
+    """
+    ub = np.clip(u, lo, hi)
+    lm = np.maximum(lam, 0.0)
+    val = float(ub @ H @ ub + g @ ub + c + lm @ (A @ ub - b))
+    grad = 2.0 * (H @ ub) + g + A.T @ lm
+    val += float(np.minimum(grad * (lo - ub), grad * (hi - ub)).sum())
+    return val
+
+
+class SmallQP:
+    """A reusable solver of small dense QPs (one HiGHS instance kept; Clarabel built per solve).
+
+    Parameters
+    ----------
+    backend : {"highs", "clarabel"}
+        The QP solver. A HiGHS solve that ends in an error status is retried with
+        Clarabel when it is installed (it is a dependency of cvxpy).
+    """
+
+    def __init__(self, backend: str = "highs") -> None:
+        if backend not in QP_BACKENDS:
+            raise ValidationError(f"`qp` must be one of {list(QP_BACKENDS)}; got {backend!r}.")
+        self.backend = backend
+        self.solves = 0
+        self.failures = 0
+        self.retries = 0
+        self._h: highspy.Highs | None = None
+        if backend == "clarabel":
+            _clarabel()
+
+    # ------------------------------------------------------------------ the entry point
+    def solve(
+        self,
+        H: FloatArray,
+        g: FloatArray,
+        c: float,
+        lo: FloatArray,
+        hi: FloatArray,
+        A: FloatArray,
+        b: FloatArray,
+        b_cert: FloatArray | None = None,
+    ) -> QPOutcome:
+        """Solve ``min u'Hu + g'u + c`` s.t. ``lo <= u <= hi``, ``A u <= b`` (``H`` PSD, ``A`` ``(m, d)``).
+
+        ``b_cert`` (default ``b``) are the right-hand sides the lower bound is certified
+        for: solving with rows tightened by a margin (``b < b_cert``) gives candidates
+        strictly inside the true constraints while the bound stays one of the true problem.
+        """
+        self.solves += 1
+        bc = b if b_cert is None else b_cert
+        A, b, bc, ok = _drop_constant_rows(A, b, bc)
+        if not ok or np.any(lo > hi):
+            return QPOutcome(False, None, math.inf, math.inf)
+        if H.shape[0] == 1:
+            out = _solve_1d(H, g, c, lo, hi, A, b)
+            if b_cert is None:
+                return out
+            true = _solve_1d(H, g, c, lo, hi, A, bc)
+            if not out.feasible:
+                return true
+            return QPOutcome(True, out.u, out.value, min(true.lower, out.value))
+        res = self._dispatch(H, g, c, lo, hi, A, b, bc)
+        if not res.feasible and b_cert is not None and np.any(b < bc):
+            # infeasible only with the margin: the bound must be the true problem's
+            res = self._dispatch(H, g, c, lo, hi, A, bc, bc)
+        return res
+
+    def _dispatch(
+        self,
+        H: FloatArray,
+        g: FloatArray,
+        c: float,
+        lo: FloatArray,
+        hi: FloatArray,
+        A: FloatArray,
+        b: FloatArray,
+        bc: FloatArray,
+    ) -> QPOutcome:
+        if self.backend == "highs":
+            res = self._highs(H, g, c, lo, hi, A, b, bc)
+            if res is not None:
+                return res
+            self.retries += 1
+            try:
+                _clarabel()
+            except MissingDependencyError:
+                self.failures += 1
+                return QPOutcome(True, None, math.inf, -math.inf, ok=False)
+        res = _clarabel_solve(H, g, c, lo, hi, A, b, bc)
+        if res is None:
+            self.failures += 1
+            return QPOutcome(True, None, math.inf, -math.inf, ok=False)
+        return res
+
+    # ------------------------------------------------------------------ HiGHS
+    def _highs(
+        self,
+        H: FloatArray,
+        g: FloatArray,
+        c: float,
+        lo: FloatArray,
+        hi: FloatArray,
+        A: FloatArray,
+        b: FloatArray,
+        bc: FloatArray,
+    ) -> QPOutcome | None:
+        if self._h is None:
+            h = highspy.Highs()
+            h.setOptionValue("output_flag", False)
+            # the candidates are re-checked at 1e-9 of the problem's scale: keep HiGHS below it
+            h.setOptionValue("primal_feasibility_tolerance", 1e-10)
+            h.setOptionValue("dual_feasibility_tolerance", 1e-10)
+            self._h = h
+        h = self._h
+        h.clearModel()
+        d, m = H.shape[0], A.shape[0]
+        M = sp.csr_array(A)
+        h.passModel(
+            d,
+            m,
+            int(M.nnz),
+            int(highspy.MatrixFormat.kRowwise),
+            int(highspy.ObjSense.kMinimize),
+            float(c),
+            np.ascontiguousarray(g, dtype=np.float64),
+            np.ascontiguousarray(lo, dtype=np.float64),
+            np.ascontiguousarray(hi, dtype=np.float64),
+            np.full(m, -_INF),
+            np.ascontiguousarray(b, dtype=np.float64),
+            M.indptr.astype(np.int32),
+            M.indices.astype(np.int32),
+            np.ascontiguousarray(M.data, dtype=np.float64),
+            np.zeros(d, dtype=np.int32),
+        )
+        # HiGHS minimizes c'u + 1/2 u'Qu and takes the lower triangle column-wise: Q = 2H.
+        Q = sp.csc_array(np.tril(2.0 * H))
+        h.passHessian(
+            d,
+            int(Q.nnz),
+            int(highspy.HessianFormat.kTriangular),
+            Q.indptr.astype(np.int32),
+            Q.indices.astype(np.int32),
+            np.ascontiguousarray(Q.data, dtype=np.float64),
+        )
+        h.run()
+        status = h.getModelStatus()
+        if status == highspy.HighsModelStatus.kInfeasible:
+            return QPOutcome(False, None, math.inf, math.inf)
+        if status != highspy.HighsModelStatus.kOptimal:
+            return None
+        sol = h.getSolution()
+        u = np.clip(np.array(sol.col_value, dtype=np.float64), lo, hi)
+        # HiGHS's row dual of an active upper bound is <= 0 (c - A'y - z = 0): lambda = -y.
+        lam = -np.array(sol.row_dual, dtype=np.float64) if m else np.zeros(0)
+        value = float(u @ H @ u + g @ u + c)
+        return QPOutcome(True, u, value, certified_lower_bound(H, g, c, lo, hi, A, bc, u, lam))
+
+
+# ---------------------------------------------------------------------- helpers
+def _drop_constant_rows(
+    A: FloatArray, b: FloatArray, bc: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, bool]:
+    """Rows ``0 u <= b_j`` are checked here (``b_j`` must be >= 0 up to rounding) and dropped."""
+    if A.shape[0] == 0:
+        return A, b, bc, True
+    scale = np.abs(A).max(axis=1)
+    const = scale <= _ZERO_ROW * (1.0 + np.abs(bc))
+    if not const.any():
+        return A, b, bc, True
+    if np.any(bc[const] < -1e-12 * (1.0 + np.abs(bc[const]))):
+        return A, b, bc, False
+    keep = ~const
+    return A[keep], b[keep], bc[keep], True
+
+
+def _solve_1d(
+    H: FloatArray, g: FloatArray, c: float, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
+) -> QPOutcome:
+    """One variable: the rows are interval bounds, and the minimizer is the clipped vertex."""
+    left, right = float(lo[0]), float(hi[0])
+    a = A[:, 0]
+    pos, neg = a > 0, a < 0
+    if pos.any():
+        right = min(right, float(np.min(b[pos] / a[pos])))
+    if neg.any():
+        left = max(left, float(np.max(b[neg] / a[neg])))
+    if left > right:
+        # infeasible unless the interval is empty by rounding alone
+        if left - right > 1e-12 * (1.0 + abs(left) + abs(right)):
+            return QPOutcome(False, None, math.inf, math.inf)
+        left = right = (left + right) / 2.0
+    q, p = float(H[0, 0]), float(g[0])
+    if q > 0:
+        t = min(max(-p / (2.0 * q), left), right)
+    else:
+        t = left if p > 0 else right
+    value = q * t * t + p * t + float(c)
+    # the interval minimum of a convex quadratic is exact: value and bound agree
+    return QPOutcome(True, np.array([t]), value, value)
+
+
+def _clarabel() -> object:
+    try:
+        import clarabel
+    except ImportError as exc:  # pragma: no cover - clarabel ships with cvxpy
+        raise MissingDependencyError(
+            "qp='clarabel' needs the clarabel package (installed with cvxpy: pip install cvxpy)."
+        ) from exc
+    return clarabel
+
+
+def _clarabel_solve(
+    H: FloatArray, g: FloatArray, c: float, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray, bc: FloatArray
+) -> QPOutcome | None:
+    clarabel = _clarabel()
+    d, m = H.shape[0], A.shape[0]
+    P = sp.csc_matrix(np.triu(2.0 * H))
+    rows = sp.csc_matrix(np.vstack([A, np.eye(d), -np.eye(d)]))
+    rhs = np.concatenate([b, hi, -lo])
+    settings = clarabel.DefaultSettings()  # type: ignore[attr-defined]
+    settings.verbose = False
+    settings.tol_gap_abs = 1e-10
+    settings.tol_gap_rel = 1e-10
+    settings.tol_feas = 1e-10
+    cones = [clarabel.NonnegativeConeT(rhs.size)]  # type: ignore[attr-defined]
+    sol = clarabel.DefaultSolver(P, np.asarray(g, dtype=np.float64), rows, rhs, cones, settings).solve()  # type: ignore[attr-defined]
+    status = str(sol.status)
+    if status == "PrimalInfeasible":
+        return QPOutcome(False, None, math.inf, math.inf)
+    if status not in ("Solved", "AlmostSolved"):
+        return None
+    u = np.clip(np.array(sol.x, dtype=np.float64), lo, hi)
+    lam = np.array(sol.z, dtype=np.float64)[:m]
+    value = float(u @ H @ u + g @ u + c)
+    return QPOutcome(True, u, value, certified_lower_bound(H, g, c, lo, hi, A, bc, u, lam))

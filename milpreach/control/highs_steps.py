@@ -1,0 +1,693 @@
+r"""The HiGHS formulations of robust tracking MPC: ``exact``, ``reach-linear``, ``naive`` and ``tube``.
+
+Each step problem is solved *globally*, with a lower and an upper bound on its optimum:
+the nominal dynamics enter exactly (the big-M disjunction of every ReLU, resolved by a
+branch and bound over control cells whose leaves are QPs, see
+:mod:`milpreach.control._highs_cells`), and ``exact`` adds the semi-infinite robust
+constraint, enforced by scenarios and certified by the adversary MILP
+(:func:`milpreach.control._highs_adversary.adversary`).
+
+Registered pairs: ``("exact", "highs")``, ``("reach-linear", "highs")``,
+``("naive", "highs")``, ``("tube", "highs")``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach._validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
+from milpreach.bounds.reach import reach
+from milpreach.control._highs_adversary import AdversaryReport, _adversary, check_controls
+from milpreach.control._highs_cells import (
+    CellOptions,
+    CellProblem,
+    CellResult,
+    CellSearch,
+    Certification,
+    StateRows,
+)
+from milpreach.control._highs_qp import QP_BACKENDS
+from milpreach.control.mpc import (
+    FORMULATIONS,
+    StepContext,
+    StepSolver,
+    bounds_violation,
+    fallback_controls,
+    register,
+    state_violation,
+)
+from milpreach.control.problem import (
+    RobustTracking,
+    box_in_polytope_violation,
+    reach_linear_bounds,
+    reach_linear_constraints,
+    state_constraint_blocks,
+)
+from milpreach.control.results import StepResult, StepStatus
+from milpreach.control.simulate import violation_tolerance
+from milpreach.control.tube import TubeSets, tube_sets_at
+from milpreach.errors import SolverError, ValidationError
+from milpreach.sets import Box
+from milpreach.solvers.status import SolveStatus
+
+__all__ = [
+    "WARM_STARTS",
+    "ExactHighs",
+    "HighsStep",
+    "NaiveHighs",
+    "ReachLinearHighs",
+    "TubeHighs",
+    "formulation_violation",
+]
+
+#: Values of the ``warm_start`` option: where the first incumbent comes from.
+WARM_STARTS = ("previous", "ipopt", "none")
+
+# The IPOPT pair whose solution warm-starts each HiGHS formulation (``warm_start="ipopt"``):
+# for ``exact`` it is ``reach``, whose feasible set lies inside exact's.
+_IPOPT_PARTNER = {"exact": "reach", "reach-linear": "reach-linear", "naive": "naive", "tube": "tube"}
+
+
+# ====================================================================== constraint re-checks
+def _blocks_violation(prob: RobustTracking, boxes: tuple[Box, ...]) -> float:
+    worst = -math.inf
+    for P, i in state_constraint_blocks(prob):
+        worst = max(worst, float(box_in_polytope_violation(P, boxes[i - 1].lower, boxes[i - 1].upper).max()))
+    return worst
+
+
+def formulation_violation(
+    prob: RobustTracking,
+    formulation: str,
+    x: ArrayLike,
+    us: ArrayLike,
+    u_prev: ArrayLike | None = None,
+) -> float:
+    r"""How far nominal controls ``us`` are from feasible in ``formulation``'s constraints (numpy).
+
+    The worst excess of any constraint (``<= 0`` means feasible; compare with a tolerance):
+
+    - ``"naive"``: :math:`\hat x_i \in X` (and ``X_f``) on the NNDM rollout, :math:`\hat u_i \in U`;
+    - ``"reach"``: the recursion boxes :math:`R_i` over :math:`\hat u \pm \varepsilon` inside
+      ``X``, :math:`\hat u_i \in U \ominus W`;
+    - ``"reach-linear"``: :math:`G \hat u \le g` (:func:`~milpreach.control.problem.reach_linear_constraints`),
+      :math:`\hat u_i \in U \ominus W`;
+    - ``"tube"``: :math:`\hat x_i \in X \ominus Z_k`, :math:`\hat u_i \in U \ominus K Z_k \ominus W`
+      with the tube sets linearized at ``(x, u_prev)`` (``nan`` when they cannot be built);
+    - ``"exact"``: the adversary's proven worst case of every row (``max bound - h``),
+      :math:`\hat u_i \in U \ominus W`.
+
+    Parameters
+    ----------
+    prob : RobustTracking
+    formulation : str
+    x : array_like, shape ``(n_x,)``
+    us : array_like, shape ``(N, n_u)``
+    u_prev : array_like, shape ``(n_u,)``, optional
+        The tube's linearization control (default zeros, a fresh controller's).
+
+    Returns
+    -------
+    float
+    """
+    if not isinstance(prob, RobustTracking):
+        raise TypeError(f"`prob` must be a RobustTracking; got {type(prob).__name__}.")
+    xv = prob.check_state(x)
+    uv = check_controls(prob, us)
+    tight = prob.tightened_controls()
+    if formulation == "naive":
+        return max(state_violation(prob, prob.dyn.rollout(xv, uv)), bounds_violation(uv, prob.U))
+    if formulation == "reach":
+        boxes = reach(prob.dyn, xv, uv, prob.eps, method="recursion").boxes
+        return max(_blocks_violation(prob, boxes), bounds_violation(uv, tight))
+    if formulation == "reach-linear":
+        G, g = reach_linear_constraints(prob, xv)
+        return max(float(np.max(G @ uv.reshape(-1) - g)), bounds_violation(uv, tight))
+    if formulation == "tube":
+        up = np.zeros(prob.control_dim) if u_prev is None else np.asarray(u_prev, dtype=np.float64)
+        try:
+            tube = tube_sets_at(prob, xv, up)
+        except (ValidationError, SolverError):
+            return math.nan
+        xs = prob.dyn.rollout(xv, uv)
+        return max(state_violation(prob, xs, list(tube.state_shrink)), bounds_violation(uv, tube.controls))
+    if formulation == "exact":
+        rep = _adversary(prob, xv, uv, True, violation_tolerance(prob), None, None)
+        return max(rep.bound_violation, bounds_violation(uv, tight))
+    raise ValidationError(
+        f"`formulation` must be one of 'exact', 'naive', 'reach', 'reach-linear', 'tube'; got {formulation!r}."
+    )
+
+
+# ====================================================================== the common step
+@dataclass
+class _Prepared:
+    """Per-step data of a HiGHS formulation (built by ``_prepare``)."""
+
+    controls: Box | None
+    nominal_rows: tuple[StateRows, ...] = ()
+    scenario_rows: tuple[StateRows, ...] = ()
+    G: FloatArray | None = None
+    g: FloatArray | None = None
+    set_time: float = 0.0
+    infeasible: str | None = None
+    failed: str | None = None
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Check:
+    violation: float
+    sets: tuple[Any, ...]
+    info: dict[str, Any]
+    set_time: float = 0.0
+
+
+def _rows(prob: RobustTracking, shrink: tuple[FloatArray, ...] | None = None) -> tuple[StateRows, ...]:
+    out = []
+    for b, (P, i) in enumerate(state_constraint_blocks(prob)):
+        h = P.h if shrink is None else P.h - shrink[b]
+        out.append(StateRows(np.asarray(P.H), np.asarray(h), i))
+    return tuple(out)
+
+
+def _status_of(res: CellResult) -> StepStatus:
+    if res.u is None:
+        return StepStatus.INFEASIBLE if res.status is SolveStatus.INFEASIBLE else StepStatus.FALLBACK
+    return StepStatus.OPTIMAL if res.status is SolveStatus.OPTIMAL else StepStatus.FEASIBLE
+
+
+class HighsStep(StepSolver):
+    r"""Base of the HiGHS formulations: the step problem solved globally, with certified bounds.
+
+    The nominal trajectory is the NNDM rollout from :math:`x_k` (exact: its ReLUs are
+    the big-M disjunction); the cost is Problem 1's on it. The global optimum is found by
+    a branch and bound over cells of the control box (:mod:`milpreach.control._highs_cells`):
+    CROWN-based QP bounds prune cells, and cells with few unstable neurons are solved
+    exactly, one QP per activation pattern. The result carries ``lower_bound`` (proven)
+    and ``upper_bound`` (the cost of the returned, re-checked controls).
+
+    Parameters
+    ----------
+    prob : RobustTracking
+    gap_abs, gap_rel : float
+        Stop when ``upper - lower <= max(gap_abs, gap_rel |upper|)`` (defaults 1e-8).
+    time_limit : float, optional
+        Seconds per step. A step stopped by it is ``FEASIBLE`` (with its incumbent and both
+        bounds) or ``FALLBACK`` (no feasible point found yet), never ``OPTIMAL``.
+    node_limit : int, optional
+        Cells per step, with the same reporting.
+    max_patterns : int
+        Leaves have at most this many activation patterns (default 16).
+    qp : {"auto", "highs", "clarabel"}
+        Solver of the cells' small QPs: ``"auto"`` (default) takes Clarabel when it is
+        installed (it comes with cvxpy; several times faster on these tiny dense QPs), else
+        HiGHS. Either way the bounds are re-derived from the returned primal and dual
+        values by weak duality, so the solver's accuracy cannot make a bound unsound.
+    warm_start : {"previous", "ipopt", "none"}
+        First incumbents: the previous step's solution shifted by one step (default);
+        also the IPOPT formulation's solution (``"ipopt"``: ``reach`` for ``exact``, the
+        same formulation otherwise); or nothing.
+    check_tol : float, optional
+        Tolerance of the re-check of the returned controls; default
+        :func:`~milpreach.control.simulate.violation_tolerance` (``1e-9`` of the scale of ``X``).
+        Candidates are produced strictly inside the constraints by this margin.
+
+    Notes
+    -----
+    ``info`` holds ``nodes``, ``leaves``, ``qps``, ``binaries`` (unstable neurons of the
+    whole box: the big-M MILP's binaries), ``max_leaf_binaries``, ``gap``, ``violation``,
+    ``verified``, ``state_error`` (the solution's affine model against ``NNDM.rollout``),
+    ``search_status`` and ``message``. An infeasible step (empty tightened sets, or every
+    cell proven infeasible) is ``INFEASIBLE``; a step without a usable solution is
+    ``FALLBACK``; both apply :func:`~milpreach.control.mpc.fallback_controls`.
+    """
+
+    options: ClassVar[tuple[str, ...]] = (
+        "check_tol",
+        "gap_abs",
+        "gap_rel",
+        "max_patterns",
+        "node_limit",
+        "qp",
+        "time_limit",
+        "warm_start",
+    )
+
+    def __init__(
+        self,
+        prob: RobustTracking,
+        *,
+        gap_abs: float = 1e-8,
+        gap_rel: float = 1e-8,
+        time_limit: float | None = None,
+        node_limit: int | None = None,
+        max_patterns: int = 16,
+        qp: str = "auto",
+        warm_start: str = "previous",
+        check_tol: float | None = None,
+        **unknown: Any,
+    ) -> None:
+        if unknown:
+            raise TypeError(
+                f"the ({self.formulation!r}, {self.solver!r}) formulation got unexpected option(s) "
+                f"{', '.join(sorted(unknown))}; its options are {', '.join(self.options)}."
+            )
+        super().__init__(prob)
+        gap_abs = check_nonneg_float("gap_abs", gap_abs)
+        gap_rel = check_nonneg_float("gap_rel", gap_rel)
+        tl = None if time_limit is None else check_positive_float("time_limit", time_limit)
+        nl = None if node_limit is None else check_positive_int("node_limit", node_limit)
+        mp = check_positive_int("max_patterns", max_patterns)
+        if qp not in ("auto", *QP_BACKENDS):
+            raise ValidationError(f"`qp` must be one of {['auto', *QP_BACKENDS]}; got {qp!r}.")
+        if warm_start not in WARM_STARTS:
+            raise ValidationError(f"`warm_start` must be one of {list(WARM_STARTS)}; got {warm_start!r}.")
+        self.check_tol = (
+            violation_tolerance(prob) if check_tol is None else check_positive_float("check_tol", check_tol)
+        )
+        self.warm_start = warm_start
+        self.cell_options = CellOptions(
+            max_patterns=mp,
+            gap_abs=gap_abs,
+            gap_rel=gap_rel,
+            time_limit=tl,
+            node_limit=nl,
+            qp=_resolve_qp(qp),
+        )
+        self.tight_controls = prob.tightened_controls()
+        self._ipopt: StepSolver | None = None
+
+    # ------------------------------------------------------------------ formulation hooks
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
+        raise NotImplementedError
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
+        raise NotImplementedError
+
+    def _certifier(
+        self, x: FloatArray, prep: _Prepared
+    ) -> tuple[Callable[[FloatArray], Certification] | None, Callable[[FloatArray], bool] | None]:
+        """The robustness check of candidates (``exact`` only) and a cheap sufficient test."""
+        return None, None
+
+    def _initial_scenarios(self) -> tuple[FloatArray, ...]:
+        return ()
+
+    def _finish(self, res: CellResult) -> None:
+        """Hook after each search (``exact`` keeps its scenarios)."""
+
+    def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: _Prepared) -> FloatArray:
+        return np.array(u[0])
+
+    # ------------------------------------------------------------------ one step
+    def reset(self) -> None:
+        if self._ipopt is not None:
+            self._ipopt.reset()
+
+    def _ipopt_guess(self, x: FloatArray, refs: FloatArray, context: StepContext) -> FloatArray | None:
+        if self._ipopt is None:
+            key = (_IPOPT_PARTNER[self.formulation], "ipopt")
+            if key not in FORMULATIONS:
+                return None
+            self._ipopt = FORMULATIONS[key](self.prob)
+        step = self._ipopt.solve(x, refs, context)
+        return np.array(step.u_nominal) if step.ok else None
+
+    def solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
+        prob = self.prob
+        N = prob.horizon
+        prep = self._prepare(x, refs, context)
+        if prep.failed is not None:
+            return self._fallback(x, refs, context, prep, StepStatus.FALLBACK, {"reason": prep.failed}, 0.0)
+        if prep.controls is None or prep.infeasible is not None:
+            reason = prep.infeasible or "the control constraint set is empty"
+            return self._fallback(
+                x, refs, context, prep, StepStatus.INFEASIBLE, {"reason": reason}, 0.0, lower=math.inf
+            )
+        box = prep.controls
+        problem = CellProblem(
+            dyn=prob.dyn,
+            x=x,
+            refs=refs,
+            Q=np.asarray(prob.Q),
+            Qf=np.asarray(prob.Qf),
+            R=np.asarray(prob.R),
+            lower=np.tile(box.lower, (N, 1)),
+            upper=np.tile(box.upper, (N, 1)),
+            nominal_rows=prep.nominal_rows,
+            scenario_rows=prep.scenario_rows,
+            G=prep.G,
+            g=prep.g,
+            feas_tol=self.check_tol,
+        )
+        search = CellSearch(problem, self.cell_options, self._initial_scenarios())
+        certify, quick = self._certifier(x, prep)
+        t_solve = time.perf_counter()
+        starts: list[tuple[str, FloatArray]] = []
+        if self.warm_start != "none" and context.guess is not None:
+            starts.append(("previous", np.array(context.guess)))
+        if self.warm_start == "ipopt":
+            guess = self._ipopt_guess(x, refs, context)
+            if guess is not None:
+                starts.append(("ipopt", guess))
+        accepted = []
+        for name, u0 in starts:
+            if search.offer(u0, certify) == "accepted":
+                accepted.append(name)
+        res = search.run(certify, quick)
+        self._finish(res)
+        solve_time = time.perf_counter() - t_solve
+        info: dict[str, Any] = {
+            "method": "cells",
+            "search_status": str(res.status),
+            "message": res.message,
+            "nodes": res.nodes,
+            "leaves": res.leaves,
+            "qps": res.qps,
+            "qp_failures": res.qp_failures,
+            "binaries": res.root_unstable,
+            "max_leaf_binaries": res.max_leaf_unstable,
+            "scenarios": len(res.scenarios),
+            "scenario_list": res.scenarios,
+            "iterations": res.iterations,
+            "certifications": res.certifications,
+            "gap": res.gap,
+            "gap_tol": search.gap_tol(),
+            "state_error": res.state_error,
+            "warm_started": tuple(accepted),
+            "time_limit": self.cell_options.time_limit,
+            **res.info,
+        }
+        status = _status_of(res)
+        if res.u is None:
+            reason = "every control cell is infeasible" if status is StepStatus.INFEASIBLE else res.message
+            lower = math.inf if status is StepStatus.INFEASIBLE else res.lower
+            return self._fallback(x, refs, context, prep, status, {**info, "reason": reason}, solve_time, lower=lower)
+        u = np.array(res.u)
+        check = self._check(x, u, prep)
+        info.update(check.info)
+        info["violation"] = check.violation
+        info["verified"] = bool(check.violation <= self.check_tol)
+        if not info["verified"]:
+            info["reason"] = (
+                f"the returned controls violate the constraints by {check.violation:.3g} "
+                f"(re-check tolerance {self.check_tol:.3g})"
+            )
+            info["rejected_u_nominal"] = u
+            return self._fallback(x, refs, context, prep, StepStatus.FALLBACK, info, solve_time, lower=res.lower)
+        xs = prob.dyn.rollout(x, u)
+        cost = prob.objective(xs, u, refs)
+        return StepResult(
+            u=self._applied(x, u, xs, prep),
+            u_nominal=u,
+            x_nominal=xs,
+            cost=cost,
+            status=status,
+            sets=check.sets,
+            set_time=prep.set_time + check.set_time,
+            solve_time=solve_time,
+            formulation=self.formulation,
+            solver=self.solver,
+            lower_bound=float(res.lower),
+            upper_bound=float(cost),
+            info=info,
+        )
+
+    def _fallback(
+        self,
+        x: FloatArray,
+        refs: FloatArray,
+        context: StepContext,
+        prep: _Prepared,
+        status: StepStatus,
+        info: dict[str, Any],
+        solve_time: float,
+        lower: float | None = None,
+    ) -> StepResult:
+        """Apply :func:`fallback_controls` (clipped to the formulation's control set) and report it."""
+        prob = self.prob
+        name, u = fallback_controls(prob, context.previous, prep.controls)
+        try:
+            check = self._check(x, u, prep)
+            info = {**info, "fallback_violation": check.violation}
+            sets: tuple[Any, ...] = check.sets
+            set_time = check.set_time
+        except (ValidationError, SolverError) as exc:  # pragma: no cover - a check that cannot run
+            info = {**info, "fallback_violation": math.nan, "fallback_check_error": str(exc)}
+            sets, set_time = (), 0.0
+        xs = prob.dyn.rollout(x, u)
+        return StepResult(
+            u=self._applied(x, u, xs, prep),
+            u_nominal=u,
+            x_nominal=xs,
+            cost=prob.objective(xs, u, refs),
+            status=status,
+            sets=sets,
+            set_time=prep.set_time + set_time,
+            solve_time=solve_time,
+            formulation=self.formulation,
+            solver=self.solver,
+            fallback=name,
+            lower_bound=None if lower is None else float(lower),
+            upper_bound=None,
+            info=info,
+        )
+
+
+def _resolve_qp(qp: str) -> str:
+    if qp != "auto":
+        return qp
+    try:
+        import clarabel  # noqa: F401
+    except ImportError:  # pragma: no cover - clarabel comes with cvxpy
+        return "highs"
+    return "clarabel"
+
+
+# ====================================================================== the formulations
+@register("naive", "highs")
+class NaiveHighs(HighsStep):
+    r"""The disturbance ignored, solved globally: :math:`\hat x_i \in X` (and ``X_f``), :math:`\hat u_i \in U`.
+
+    .. math::
+        \min_{\hat u}\ J(\hat x, \hat u) \quad\text{s.t.}\quad
+        \hat x_{i+1} = \hat x_i + dt\, f(\hat x_i, \hat u_i),\ \hat x_0 = x_k,\quad
+        H \hat x_i \le h\ (i = 1..N),\quad \hat u_i \in U
+
+    — the same problem as ``("naive", "ipopt")``, to its global optimum.
+    """
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
+        return _Prepared(self.prob.U, nominal_rows=_rows(self.prob))
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
+        xs = self.prob.dyn.rollout(x, u)
+        return _Check(max(state_violation(self.prob, xs), bounds_violation(u, prep.controls)), (), {})
+
+
+@register("reach-linear", "highs")
+class ReachLinearHighs(HighsStep):
+    r"""``reach-linear`` solved globally: :math:`G \hat u \le g`, :math:`\hat u_i \in U \ominus W`.
+
+    ``G, g`` from :func:`~milpreach.control.problem.reach_linear_constraints` (the
+    recursion with its relaxations fixed over ``U``, so ``R_i`` is affine in ``û``); the
+    cost is Problem 3's on the exact nominal rollout — the same problem as
+    ``("reach-linear", "ipopt")``. ``sets`` are the affine boxes ``R_i(û)``.
+    """
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
+        t0 = time.perf_counter()
+        G, g = reach_linear_constraints(self.prob, x)
+        lin = reach_linear_bounds(self.prob, x)
+        set_time = time.perf_counter() - t0
+        return _Prepared(self.tight_controls, G=np.asarray(G), g=np.asarray(g), set_time=set_time, data={"lin": lin})
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
+        G, g, lin = prep.G, prep.g, prep.data["lin"]
+        assert G is not None and g is not None
+        lo, hi = lin.boxes(u)
+        worst = max(float(np.max(G @ u.reshape(-1) - g)), bounds_violation(u, prep.controls))
+        boxes = tuple(Box._trusted(np.minimum(lo[i], hi[i]), np.maximum(lo[i], hi[i])) for i in range(lo.shape[0]))
+        return _Check(worst, boxes, {})
+
+
+@register("tube", "highs")
+class TubeHighs(HighsStep):
+    r"""The tube baseline (Problem 2) solved globally.
+
+    .. math::
+        \min_{\hat u}\ J \quad\text{s.t.}\quad
+        \hat x_{i+1} = \hat x_i + dt\, f(\hat x_i, \hat u_i),\ \hat x_0 = x_k,\quad
+        \hat x_i \in X \ominus Z_k,\quad \hat u_i \in U \ominus K Z_k \ominus W
+
+    with :math:`K, Z_k` from :func:`~milpreach.control.tube.tube_sets_at` (linearized at
+    ``(x_k, u_{k-1})``); applied :math:`u = \hat u_0 + K(x_k - \hat x_0) = \hat u_0`.
+    ``sets`` is ``(Z_k,)``.
+
+    Parameters
+    ----------
+    mrpi_epsilon, mrpi_relative, mrpi_max_terms
+        As for ``("tube", "ipopt")``.
+    **options
+        Those of :class:`HighsStep`.
+    """
+
+    options: ClassVar[tuple[str, ...]] = (*HighsStep.options, "mrpi_epsilon", "mrpi_max_terms", "mrpi_relative")
+
+    def __init__(
+        self,
+        prob: RobustTracking,
+        *,
+        mrpi_epsilon: float = 1e-2,
+        mrpi_relative: bool = True,
+        mrpi_max_terms: int = 5000,
+        **options: Any,
+    ) -> None:
+        self.mrpi_epsilon = check_positive_float("mrpi_epsilon", mrpi_epsilon)
+        if not isinstance(mrpi_relative, bool):
+            raise ValidationError(f"`mrpi_relative` must be True or False; got {mrpi_relative!r}.")
+        self.mrpi_relative = mrpi_relative
+        self.mrpi_max_terms = check_positive_int("mrpi_max_terms", mrpi_max_terms)
+        super().__init__(prob, **options)
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
+        t0 = time.perf_counter()
+        try:
+            tube = tube_sets_at(
+                self.prob,
+                x,
+                context.u_prev,
+                epsilon=self.mrpi_epsilon,
+                relative=self.mrpi_relative,
+                max_terms=self.mrpi_max_terms,
+            )
+        except (ValidationError, SolverError) as exc:
+            return _Prepared(None, set_time=time.perf_counter() - t0, failed=f"tube sets: {exc}")
+        infeasible = None
+        if tube.state_empty:
+            infeasible = "X ⊖ Z_k is empty"
+        elif tube.controls is None:
+            infeasible = "U ⊖ K Z_k ⊖ W is empty"
+        rows = _rows(self.prob, tube.state_shrink)
+        return _Prepared(
+            tube.controls, nominal_rows=rows, set_time=tube.set_time, infeasible=infeasible, data={"tube": tube}
+        )
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
+        tube: TubeSets | None = prep.data.get("tube")
+        xs = self.prob.dyn.rollout(x, u)
+        if tube is None:
+            return _Check(state_violation(self.prob, xs), (), {})
+        worst = max(state_violation(self.prob, xs, list(tube.state_shrink)), bounds_violation(u, prep.controls))
+        return _Check(worst, (tube.Z,), {"K": tube.K, **tube.info})
+
+    def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: _Prepared) -> FloatArray:
+        tube: TubeSets | None = prep.data.get("tube")
+        if tube is None:
+            return np.array(u[0])
+        # u = û_0 + K (x_k - x̂_0); x̂_0 = x_k, written out so the feedback law is explicit
+        return np.asarray(u[0] + tube.K @ (x - xs[0]), dtype=np.float64)
+
+
+@register("exact", "highs")
+class ExactHighs(HighsStep):
+    r"""The semi-infinite robust problem, solved globally and certified.
+
+    .. math::
+        \min_{\hat u \in (U \ominus W)^N}\ J(\hat x, \hat u) \quad\text{s.t.}\quad
+        x_i(\hat u, w) \in X\ (i = 1..N),\ x_N(\hat u, w) \in X_f
+        \quad \forall w \in W^N,
+
+    with :math:`\hat x = x(\hat u, 0)` the nominal NNDM rollout (Problem 1's cost on the
+    nominal trajectory) and :math:`x(\hat u, w)` the perturbed open-loop trajectory.
+
+    It is solved by scenarios: the search minimizes the cost subject to
+    :math:`x(\hat u, w^s) \in X` for a finite set of scenarios (the nominal one,
+    :math:`w = 0`, among them), exactly (big-M disjunction, enumerated in cells); every
+    candidate incumbent goes to the adversary (:func:`~milpreach.control._highs_adversary.adversary`),
+    which certifies it (every row's MILP dual bound within ``h + check_tol``) or returns
+    the worst perturbations, which become scenarios — all in one loop, the cells and
+    their bounds kept. The search's lower bound holds for every scenario set (fewer
+    constraints), so the final gap is certified; the returned controls are certified
+    robust. Scenarios are kept from one step to the next (they stay valid constraints).
+
+    Notes
+    -----
+    ``info["adversary"]`` is the final :class:`~milpreach.control._highs_adversary.AdversaryReport`;
+    ``sets`` are the recursion boxes at the solution tightened by the adversary's bounds
+    on coordinate rows (sound outer boxes of the perturbed states).
+    """
+
+    def __init__(self, prob: RobustTracking, **options: Any) -> None:
+        super().__init__(prob, **options)
+        self._scenarios: tuple[FloatArray, ...] = ()
+        self._reports: dict[bytes, AdversaryReport] = {}
+
+    def reset(self) -> None:
+        super().reset()
+        self._scenarios = ()
+
+    def _initial_scenarios(self) -> tuple[FloatArray, ...]:
+        return self._scenarios
+
+    def _finish(self, res: CellResult) -> None:
+        self._scenarios = res.scenarios
+
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
+        rows = _rows(self.prob)
+        self._reports = {}
+        return _Prepared(self.tight_controls, nominal_rows=rows, scenario_rows=rows)
+
+    def _report(self, x: FloatArray, u: FloatArray) -> AdversaryReport:
+        key = u.tobytes()
+        rep = self._reports.get(key)
+        if rep is None:
+            rep = _adversary(self.prob, x, u, True, self.check_tol, None, None)
+            self._reports[key] = rep
+        return rep
+
+    def _certifier(
+        self, x: FloatArray, prep: _Prepared
+    ) -> tuple[Callable[[FloatArray], Certification] | None, Callable[[FloatArray], bool] | None]:
+        prob, tol = self.prob, self.check_tol
+
+        def certify(u: FloatArray) -> Certification:
+            rep = self._report(x, np.asarray(u, dtype=np.float64))
+            if rep.certified:
+                return Certification(True, (), {"milps": rep.milps})
+            return Certification(False, rep.scenarios(limit=3), {"milps": rep.milps})
+
+        def quick(u: FloatArray) -> bool:
+            boxes = reach(prob.dyn, x, u, prob.eps, method="recursion").boxes
+            return _blocks_violation(prob, boxes) <= tol
+
+        return certify, quick
+
+    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
+        t0 = time.perf_counter()
+        rep = self._report(x, np.asarray(u, dtype=np.float64))
+        boxes = list(reach(self.prob.dyn, x, u, self.prob.eps, method="recursion").boxes)
+        blocks = state_constraint_blocks(self.prob)
+        for r in rep.rows:
+            P, i = blocks[r.block]
+            row = P.H[r.row]
+            j = int(np.argmax(np.abs(row)))
+            if np.count_nonzero(row) == 1 and row[j] != 0:
+                # a coordinate row bounds x_i[j] on one side: tighten the box with it
+                lo, hi = np.array(boxes[i - 1].lower), np.array(boxes[i - 1].upper)
+                if row[j] > 0:
+                    hi[j] = min(hi[j], r.bound / row[j])
+                else:
+                    lo[j] = max(lo[j], r.bound / row[j])
+                boxes[i - 1] = Box._trusted(np.minimum(lo, hi), np.maximum(lo, hi))
+        worst = max(rep.bound_violation, bounds_violation(u, prep.controls))
+        info = {"adversary": rep, "adversary_milps": rep.milps, "adversary_state_error": rep.state_error}
+        return _Check(worst, tuple(boxes), info, time.perf_counter() - t0)
