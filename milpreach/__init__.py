@@ -7,7 +7,16 @@ big-M MILP/MIQP encodings solved with HiGHS, and robust tracking MPC built on bo
 from milpreach import errors, systems
 from milpreach.bounds import LinearBounds, crown, ibp
 from milpreach.bounds.reach import ReachResult, reach
-from milpreach.control import MPC, RobustTracking, StepResult, StepStatus, Trajectory, simulate
+from milpreach.control import (
+    MPC,
+    CrossValidation,
+    RobustTracking,
+    StepResult,
+    StepStatus,
+    Trajectory,
+    cross_validate,
+    simulate,
+)
 from milpreach.encoders import Encoding, EncodingMap, MILPModel, encode
 from milpreach.graph import HorizonGraph, build_graph
 from milpreach.network import ReLUNetwork
@@ -22,6 +31,7 @@ __all__ = [
     "MPC",
     "NNDM",
     "Box",
+    "CrossValidation",
     "Encoding",
     "EncodingMap",
     "HPolytope",
@@ -43,6 +53,7 @@ __all__ = [
     "build_graph",
     "check_exact_hull",
     "check_soundness",
+    "cross_validate",
     "crown",
     "encode",
     "errors",

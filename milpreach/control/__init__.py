@@ -1,5 +1,6 @@
 """Robust tracking MPC for NNDMs: problems, formulations, tube sets, controllers and closed-loop simulation."""
 
+from milpreach.control.crossval import CrossValidation, adversary, cross_validate
 from milpreach.control.mpc import MPC, StepContext, StepSolver, available_formulations, fallback_controls, register
 from milpreach.control.problem import RobustTracking, as_hpolytope, reach_linear_constraints
 from milpreach.control.results import StepResult, StepStatus, Trajectory, set_area
@@ -9,6 +10,7 @@ from milpreach.control.tube_sets import MRPIApproximation, dlqr, mrpi_approximat
 
 __all__ = [
     "MPC",
+    "CrossValidation",
     "MRPIApproximation",
     "RobustTracking",
     "StepContext",
@@ -17,8 +19,10 @@ __all__ = [
     "StepStatus",
     "Trajectory",
     "TubeSets",
+    "adversary",
     "as_hpolytope",
     "available_formulations",
+    "cross_validate",
     "dlqr",
     "fallback_controls",
     "linearize",
