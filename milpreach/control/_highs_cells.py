@@ -173,6 +173,9 @@ class CellOptions:
     min_width : float
         Cells narrower than this fraction of the root box in every coordinate are not
         split again (a leaf that cannot be closed there leaves its bound in the gap).
+    batch : int
+        Cells taken from the queue at a time (best first); their children are bounded in
+        one batched CROWN call (default 8).
     """
 
     max_patterns: int = 16
@@ -182,7 +185,7 @@ class CellOptions:
     node_limit: int | None = None
     qp: str = "highs"
     min_width: float = 1e-9
-    branching: str = "widest"
+    batch: int = 8
 
 
 @dataclass(frozen=True)
@@ -299,7 +302,9 @@ def _einsum_mv(A: FloatArray, v: FloatArray) -> FloatArray:
 
 
 def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift: FloatArray) -> list[_CopyBounds]:
-    r"""CROWN bounds of the copy with controls ``u + shift`` over a batch of cells ``[lo, hi]`` ``(B, N, n_u)``.
+    r"""CROWN bounds of the copies with controls ``u + shift`` over a batch of cells ``[lo, hi]`` ``(B, N, n_u)``.
+
+    ``shift`` is ``(N, n_u)`` or one shift per cell, ``(B, N, n_u)``.
 
     Per step, one CROWN pass over the box of ``(x_i, u_i + shift_i)`` gives every
     pre-activation bound and the one-step linear bounds of :math:`x_{i+1}` in
@@ -311,6 +316,7 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
     B, N, nu = lo.shape
     nx, dt = net.nx, net.dt
     d = N * nu
+    shift = np.broadcast_to(shift, lo.shape)
     slo_c = lo + shift
     shi_c = hi + shift
     c = ((slo_c + shi_c) / 2.0).reshape(B, d)
@@ -364,8 +370,8 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
         slo_all.append(Rlo)
         shi_all.append(Rhi)
         # in the unshifted controls: L (u + shift) + l = L u + (L shift + l)
-        sv = shift.reshape(-1)
-        lins_all.append((Ll, ll + Ll @ sv, Lu, lu + Lu @ sv))
+        sv = shift.reshape(B, d)
+        lins_all.append((Ll, ll + _einsum_mv(Ll, sv), Lu, lu + _einsum_mv(Lu, sv)))
     slo_s, shi_s = np.stack(slo_all, axis=1), np.stack(shi_all, axis=1)
     out = []
     for k in range(B):
@@ -541,8 +547,16 @@ class CellSearch:
     # ------------------------------------------------------------------ bounds
     def _bounds(self, lo: FloatArray, hi: FloatArray, shifts: Sequence[FloatArray]) -> list[list[_CopyBounds]]:
         """Bounds of every cell (batch ``(B, N, n_u)``) for every copy in ``shifts``: ``[cell][copy]``."""
-        per_copy = [_cell_bounds(self.net, self.p.x, lo, hi, s) for s in shifts]
-        return [[per_copy[c][k] for c in range(len(shifts))] for k in range(lo.shape[0])]
+        B, S = lo.shape[0], len(shifts)
+        # one CROWN call for every (cell, copy) pair: numpy's per-call overhead dominates small batches
+        flat = _cell_bounds(
+            self.net,
+            self.p.x,
+            np.repeat(lo, S, axis=0),
+            np.repeat(hi, S, axis=0),
+            np.tile(np.stack(list(shifts)), (B, 1, 1)),
+        )
+        return [flat[k * S : (k + 1) * S] for k in range(B)]
 
     def _box_lb(self, cell_lo: FloatArray, cell_hi: FloatArray, nominal: _CopyBounds) -> float:
         """Cost bound from the nominal state boxes alone (cheap, for every new cell)."""
@@ -720,8 +734,7 @@ class CellSearch:
         if quick is not None or certify is None:
             self._offer_centre(root_lo, root_hi, certify, quick)
         while heap:
-            lb, _, cell = heap[0]
-            if lb >= self.upper - self.gap_tol():
+            if heap[0][0] >= self.upper - self.gap_tol():
                 break
             if o.time_limit is not None and time.perf_counter() - t0 > o.time_limit:
                 status, message = SolveStatus.TIME_LIMIT, f"time limit ({o.time_limit:g} s) reached"
@@ -729,51 +742,22 @@ class CellSearch:
             if o.node_limit is not None and self.nodes >= o.node_limit:
                 status, message = SolveStatus.NODE_LIMIT, f"node limit ({o.node_limit}) reached"
                 break
-            heapq.heappop(heap)
-            self.nodes += 1
-            if len(cell.copies) < len(self.shifts):
-                # scenarios were added since the cell was bounded
-                new = self._bounds(cell.lo[None], cell.hi[None], self.shifts[len(cell.copies) :])[0]
-                cell.copies = cell.copies + new
-                if self._infeasible(cell.lo, cell.hi, cell.copies):
-                    continue
-            n_pat = 1
-            for cb in cell.copies:
-                n_pat <<= min(cb.unstable, 62)
-            leaf = n_pat <= o.max_patterns
-            if not leaf and cell.relaxed < len(cell.copies):
-                cell.relaxed = len(cell.copies)
-                bound = self._relaxation_lb(cell)
-                if bound == math.inf:
-                    continue
-                if bound > cell.lb:
-                    cell.lb = bound
-                    heapq.heappush(heap, (cell.lb, next(counter), cell))
-                    continue
-            if leaf:
-                self.leaves += 1
-                self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cb.unstable for cb in cell.copies))
-                lower, u, err = self._leaf(cell)
-                if lower == math.inf:
-                    continue
-                cell.lb = max(cell.lb, lower)
-                if (
-                    u is not None
-                    and self.p.cost(u) < self.upper - self.gap_tol()
-                    and self.offer(u, certify, err) == "cut"
-                ):
-                    # new scenarios: the leaf is solved again with them
-                    heapq.heappush(heap, (cell.lb, next(counter), cell))
-                    continue
+            # a few of the best cells at once: their children are bounded in one batch
+            batch: list[_Cell] = []
+            while heap and len(batch) < o.batch and heap[0][0] < self.upper - self.gap_tol():
+                batch.append(heapq.heappop(heap)[2])
+            to_split: list[_Cell] = []
+            for cell in batch:
                 if cell.lb >= self.upper - self.gap_tol():
                     continue
-                # the leaf's best point was not usable (infeasible by rounding at a kink,
-                # or not certified without a new scenario): split it, or give up on it
-                if not self._split(cell, heap, counter, certify, quick):
-                    self.unresolved = min(self.unresolved, cell.lb)
-                continue
-            if not self._split(cell, heap, counter, certify, quick):
-                self.unresolved = min(self.unresolved, cell.lb)
+                self.nodes += 1
+                action = self._process(cell, certify)
+                if action == "split":
+                    to_split.append(cell)
+                elif action == "push":
+                    heapq.heappush(heap, (cell.lb, next(counter), cell))
+            if to_split:
+                self._split(to_split, heap, counter, certify, quick)
         open_lb = heap[0][0] if heap else math.inf
         lower = min(open_lb, self.unresolved, self.upper)
         if status is SolveStatus.OPTIMAL:
@@ -804,6 +788,44 @@ class CellSearch:
             info={**self.info, "qp_retries": self.qp.retries},
         )
 
+    def _process(self, cell: _Cell, certify: Certifier | None) -> str:
+        """Bound or solve one cell: ``"drop"`` (pruned or closed), ``"push"`` (back to the heap), ``"split"``."""
+        o = self.o
+        if len(cell.copies) < len(self.shifts):
+            # scenarios were added since the cell was bounded
+            new = self._bounds(cell.lo[None], cell.hi[None], self.shifts[len(cell.copies) :])[0]
+            cell.copies = cell.copies + new
+            if self._infeasible(cell.lo, cell.hi, cell.copies):
+                return "drop"
+        n_pat = 1
+        for cb in cell.copies:
+            n_pat <<= min(cb.unstable, 62)
+        if n_pat > o.max_patterns:
+            if cell.relaxed < len(cell.copies):
+                cell.relaxed = len(cell.copies)
+                bound = self._relaxation_lb(cell)
+                if bound == math.inf:
+                    return "drop"
+                if bound > cell.lb:
+                    cell.lb = bound
+                    return "push"
+            return "split"
+        self.leaves += 1
+        self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cb.unstable for cb in cell.copies))
+        lower, u, err = self._leaf(cell)
+        if lower == math.inf:
+            return "drop"
+        cell.lb = max(cell.lb, lower)
+        gap = self.gap_tol()
+        if u is not None and self.p.cost(u) < self.upper - gap and self.offer(u, certify, err) == "cut":
+            # new scenarios: the leaf is solved again with them
+            return "push"
+        if cell.lb >= self.upper - self.gap_tol():
+            return "drop"
+        # the leaf's best point was not usable (infeasible by rounding at a kink, or not
+        # certified without a new scenario): split it, or give up on it when too narrow
+        return "split"
+
     def _offer_centre(
         self, lo: FloatArray, hi: FloatArray, certify: Certifier | None, quick: Callable[[FloatArray], bool] | None
     ) -> None:
@@ -817,50 +839,44 @@ class CellSearch:
 
     def _split(
         self,
-        cell: _Cell,
+        cells: list[_Cell],
         heap: list[tuple[float, int, _Cell]],
         counter: Any,
         certify: Certifier | None,
         quick: Callable[[FloatArray], bool] | None,
-    ) -> bool:
-        """Bisect ``cell`` along its widest coordinate (relative to the root box); False if too narrow."""
-        width = (cell.hi - cell.lo).reshape(-1) / self.root_width
-        j = int(np.argmax(width))
-        if width[j] <= self.o.min_width:
-            return False
-        if self.o.branching == "widest":
-            cand = [j]
-        else:
-            cand = [int(k) for k in np.flatnonzero(width > self.o.min_width)]
-        nc = len(cand)
-        lo = np.repeat(cell.lo.reshape(1, -1), 2 * nc, axis=0)
-        hi = np.repeat(cell.hi.reshape(1, -1), 2 * nc, axis=0)
-        for t, k in enumerate(cand):
-            mid = (cell.lo.reshape(-1)[k] + cell.hi.reshape(-1)[k]) / 2.0
-            hi[2 * t, k] = mid
-            lo[2 * t + 1, k] = mid
-        lo = lo.reshape(2 * nc, self.N, self.nu)
-        hi = hi.reshape(2 * nc, self.N, self.nu)
-        allb = self._bounds(lo, hi, self.shifts)
-        if nc > 1:
-            score = []
-            for t in range(nc):
-                lbs = [self._box_lb(lo[2 * t + s], hi[2 * t + s], allb[2 * t + s][0]) for s in range(2)]
-                uns = sum(cb.unstable for s in range(2) for cb in allb[2 * t + s])
-                score.append((min(lbs), -uns) if self.o.branching == "lb" else (-uns, min(lbs)))
-            t = max(range(nc), key=lambda q: score[q])
-        else:
-            t = 0
-        lo, hi = lo[2 * t : 2 * t + 2], hi[2 * t : 2 * t + 2]
-        both = allb[2 * t : 2 * t + 2]
-        for k in range(2):
-            copies = both[k]
-            if self._infeasible(lo[k], hi[k], copies):
+    ) -> None:
+        """Bisect each cell along its widest coordinate (relative to the root box).
+
+        Cells narrower than ``min_width`` everywhere are not split: their bound stays in
+        the final gap.
+        """
+        los, his, parents = [], [], []
+        for cell in cells:
+            width = (cell.hi - cell.lo).reshape(-1) / self.root_width
+            j = int(np.argmax(width))
+            if width[j] <= self.o.min_width:
+                self.unresolved = min(self.unresolved, cell.lb)
                 continue
-            lb = max(cell.lb, self._box_lb(lo[k], hi[k], copies[0]))
+            mid = (cell.lo.reshape(-1)[j] + cell.hi.reshape(-1)[j]) / 2.0
+            lo = np.repeat(cell.lo.reshape(1, -1), 2, axis=0)
+            hi = np.repeat(cell.hi.reshape(1, -1), 2, axis=0)
+            hi[0, j] = mid
+            lo[1, j] = mid
+            los.append(lo)
+            his.append(hi)
+            parents += [cell, cell]
+        if not parents:
+            return
+        lo_all = np.concatenate(los).reshape(-1, self.N, self.nu)
+        hi_all = np.concatenate(his).reshape(-1, self.N, self.nu)
+        bounds = self._bounds(lo_all, hi_all, self.shifts)
+        for k, parent in enumerate(parents):
+            copies = bounds[k]
+            if self._infeasible(lo_all[k], hi_all[k], copies):
+                continue
+            lb = max(parent.lb, self._box_lb(lo_all[k], hi_all[k], copies[0]))
             if lb >= self.upper - self.gap_tol():
                 continue
-            child = _Cell(lo[k], hi[k], lb, copies, cell.splits + 1)
+            child = _Cell(lo_all[k], hi_all[k], lb, copies, parent.splits + 1)
             heapq.heappush(heap, (lb, next(counter), child))
-            self._offer_centre(lo[k], hi[k], certify, quick)
-        return True
+            self._offer_centre(lo_all[k], hi_all[k], certify, quick)

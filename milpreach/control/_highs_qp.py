@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import highspy
 import numpy as np
@@ -86,6 +87,78 @@ def certified_lower_bound(
     grad = 2.0 * (H @ ub) + g + A.T @ lm
     val += float(np.minimum(grad * (lo - ub), grad * (hi - ub)).sum())
     return val
+
+
+def _polish(
+    H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray, u: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """Re-solve the KKT system on the active set at ``u``: an exact optimum and its multipliers.
+
+    QP solvers stop at their tolerances (HiGHS's QP solver at about 1e-8 in the primal, so
+    bounds built on its point are that loose). The rows active at ``u`` (within 1e-7)
+    held as equalities, the variables at a bound fixed there, the stationarity and the
+    active rows form one linear system; its solution is accepted when it is feasible and
+    its multipliers are nonnegative. Returns ``(u, lambda)`` or None.
+    """
+    m = A.shape[0]
+    scale = 1.0 + np.abs(b)
+    active = np.flatnonzero(A @ u - b >= -1e-7 * scale) if m else np.zeros(0, dtype=np.intp)
+    width = 1e-7 * (1.0 + np.abs(lo) + np.abs(hi))
+    at_lo, at_hi = u <= lo + width, u >= hi - width
+    fixed = at_lo | at_hi
+    free = np.flatnonzero(~fixed)
+    ub = np.where(at_lo, lo, np.where(at_hi, hi, u))
+    if free.size == 0:
+        return None
+    Aa = A[active]
+    k = active.size
+    K = np.zeros((free.size + k, free.size + k))
+    K[: free.size, : free.size] = 2.0 * H[np.ix_(free, free)]
+    K[: free.size, free.size :] = Aa[:, free].T
+    K[free.size :, : free.size] = Aa[:, free]
+    fixed_idx = np.flatnonzero(fixed)
+    rhs = np.concatenate(
+        [
+            -(g[free] + 2.0 * H[np.ix_(free, fixed_idx)] @ ub[fixed_idx]),
+            b[active] - Aa[:, fixed_idx] @ ub[fixed_idx],
+        ]
+    )
+    sol, *_ = np.linalg.lstsq(K, rhs, rcond=None)
+    new = ub.copy()
+    new[free] = sol[: free.size]
+    lam = np.zeros(m)
+    lam[active] = sol[free.size :]
+    tol = 1e-12 * (1.0 + np.abs(new).max())
+    if np.any(new < lo - tol) or np.any(new > hi + tol) or np.any(lam < -1e-9 * (1.0 + np.abs(lam).max())):
+        return None
+    if m and np.any(A @ new - b > 1e-12 * scale):
+        return None
+    return np.clip(new, lo, hi), np.maximum(lam, 0.0)
+
+
+def _finish(
+    H: FloatArray,
+    g: FloatArray,
+    c: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    A: FloatArray,
+    b: FloatArray,
+    bc: FloatArray,
+    u: FloatArray,
+    lam: FloatArray,
+) -> QPOutcome:
+    """A solver's answer, polished on its active set, with the best valid lower bound."""
+    best_u = u
+    lower = certified_lower_bound(H, g, c, lo, hi, A, bc, u, lam)
+    polished = _polish(H, g, lo, hi, A, b, u)
+    if polished is not None:
+        pu, plam = polished
+        if pu @ H @ pu + g @ pu <= u @ H @ u + g @ u + 1e-12 * (1.0 + abs(float(u @ H @ u + g @ u))):
+            best_u = pu
+        lower = max(lower, certified_lower_bound(H, g, c, lo, hi, A, bc, pu, plam))
+    value = float(best_u @ H @ best_u + g @ best_u + c)
+    return QPOutcome(True, best_u, value, lower)
 
 
 class SmallQP:
@@ -233,8 +306,7 @@ class SmallQP:
         u = np.clip(np.array(sol.col_value, dtype=np.float64), lo, hi)
         # HiGHS's row dual of an active upper bound is <= 0 (c - A'y - z = 0): lambda = -y.
         lam = -np.array(sol.row_dual, dtype=np.float64) if m else np.zeros(0)
-        value = float(u @ H @ u + g @ u + c)
-        return QPOutcome(True, u, value, certified_lower_bound(H, g, c, lo, hi, A, bc, u, lam))
+        return _finish(H, g, c, lo, hi, A, b, bc, u, lam)
 
 
 # ---------------------------------------------------------------------- helpers
@@ -290,13 +362,48 @@ def _clarabel() -> object:
     return clarabel
 
 
+class _CSC:
+    """The four arrays of a CSC matrix, in the attributes Clarabel reads from a scipy matrix.
+
+    Building a ``scipy.sparse.csc_matrix`` for each tiny QP costs more than solving it
+    (format checks); :func:`_csc` falls back to scipy if Clarabel ever refuses this.
+    """
+
+    has_canonical_format = True
+    has_sorted_indices = True
+    format = "csc"
+
+    def __init__(self, data: FloatArray, indices: Any, indptr: Any, shape: tuple[int, int]) -> None:
+        self.data, self.indices, self.indptr, self.shape = data, indices, indptr, shape
+
+    @property
+    def nnz(self) -> int:
+        return int(self.data.size)
+
+
+_DUCK_CSC = [True]  # cleared the first time Clarabel refuses a _CSC
+
+
+def _csc(M: FloatArray) -> Any:
+    """A dense matrix in CSC form for Clarabel, built with numpy."""
+    mask = M.T != 0.0
+    indptr = np.zeros(M.shape[1] + 1, dtype=np.int64)
+    np.cumsum(mask.sum(axis=1), out=indptr[1:])
+    rows = np.nonzero(mask)[1].astype(np.int64)
+    data = np.ascontiguousarray(M.T[mask], dtype=np.float64)
+    if _DUCK_CSC[0]:
+        return _CSC(data, rows, indptr, (int(M.shape[0]), int(M.shape[1])))
+    return sp.csc_matrix((data, rows, indptr), shape=M.shape)
+
+
 def _clarabel_solve(
     H: FloatArray, g: FloatArray, c: float, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray, bc: FloatArray
 ) -> QPOutcome | None:
     clarabel = _clarabel()
     d, m = H.shape[0], A.shape[0]
-    P = sp.csc_matrix(np.triu(2.0 * H))
-    rows = sp.csc_matrix(np.vstack([A, np.eye(d), -np.eye(d)]))
+    eye = np.eye(d)
+    P = _csc(np.triu(2.0 * H))
+    rows = _csc(np.concatenate([A, eye, -eye]))
     rhs = np.concatenate([b, hi, -lo])
     settings = clarabel.DefaultSettings()  # type: ignore[attr-defined]
     settings.verbose = False
@@ -304,7 +411,17 @@ def _clarabel_solve(
     settings.tol_gap_rel = 1e-10
     settings.tol_feas = 1e-10
     cones = [clarabel.NonnegativeConeT(rhs.size)]  # type: ignore[attr-defined]
-    sol = clarabel.DefaultSolver(P, np.asarray(g, dtype=np.float64), rows, rhs, cones, settings).solve()  # type: ignore[attr-defined]
+    q = np.asarray(g, dtype=np.float64)
+    try:
+        solver = clarabel.DefaultSolver(P, q, rows, rhs, cones, settings)  # type: ignore[attr-defined]
+    except (AttributeError, TypeError):
+        if not _DUCK_CSC[0]:
+            raise
+        _DUCK_CSC[0] = False
+        P = _csc(np.triu(2.0 * H))
+        rows = _csc(np.concatenate([A, eye, -eye]))
+        solver = clarabel.DefaultSolver(P, q, rows, rhs, cones, settings)  # type: ignore[attr-defined]
+    sol = solver.solve()
     status = str(sol.status)
     if status == "PrimalInfeasible":
         return QPOutcome(False, None, math.inf, math.inf)
@@ -312,5 +429,4 @@ def _clarabel_solve(
         return None
     u = np.clip(np.array(sol.x, dtype=np.float64), lo, hi)
     lam = np.array(sol.z, dtype=np.float64)[:m]
-    value = float(u @ H @ u + g @ u + c)
-    return QPOutcome(True, u, value, certified_lower_bound(H, g, c, lo, hi, A, bc, u, lam))
+    return _finish(H, g, c, lo, hi, A, b, bc, u, lam)
