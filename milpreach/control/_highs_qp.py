@@ -129,7 +129,9 @@ def _polish(
     lam = np.zeros(m)
     lam[active] = sol[free.size :]
     tol = 1e-12 * (1.0 + np.abs(new).max())
-    if np.any(new < lo - tol) or np.any(new > hi + tol) or np.any(lam < -1e-9 * (1.0 + np.abs(lam).max())):
+    if np.any(new < lo - tol) or np.any(new > hi + tol):
+        return None
+    if m and np.any(lam < -1e-9 * (1.0 + np.abs(lam).max())):
         return None
     if m and np.any(A @ new - b > 1e-12 * scale):
         return None
