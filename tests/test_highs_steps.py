@@ -63,7 +63,9 @@ def random_nndm(seed: int, nx: int = 2, nu: int = 1, hidden: tuple[int, ...] = (
     return NNDM(ReLUNetwork(Ws, bs), nx, DT)
 
 
-def lqr_least_squares(prob: RobustTracking, M: np.ndarray, c: np.ndarray, x: np.ndarray, refs: np.ndarray) -> np.ndarray:
+def lqr_least_squares(
+    prob: RobustTracking, M: np.ndarray, c: np.ndarray, x: np.ndarray, refs: np.ndarray
+) -> np.ndarray:
     """The minimizer of the step cost for the affine model x+ = A x + B u + d, no constraints."""
     nx, nu, N = prob.state_dim, prob.control_dim, prob.horizon
     A = np.eye(nx) + DT * M[:, :nx]
@@ -87,9 +89,7 @@ def lqr_least_squares(prob: RobustTracking, M: np.ndarray, c: np.ndarray, x: np.
 def near_bound_problem(eps: float = 0.5, horizon: int = 1, all_active: bool = True) -> RobustTracking:
     build = affine_all_active if all_active else affine_relu_pairs
     dyn = NNDM(build(DOUBLE_INTEGRATOR, np.zeros(2)), 2, DT)
-    return RobustTracking(
-        dyn, Q=np.eye(2), R=0.01, X=Box([-1, -2], [1, 2]), U=Box([-5], [5]), eps=eps, horizon=horizon
-    )
+    return RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1, -2], [1, 2]), U=Box([-5], [5]), eps=eps, horizon=horizon)
 
 
 # x = (0, 1.9), r_1 = (0.5, 3): the cost alone wants u = 5.5; v+ = 1.9 + 0.1 (u + w) <= 2
@@ -116,7 +116,7 @@ BAD_OPTIONS = [
     ({"qp": "gurobi"}, ValidationError, "`qp` must be one of ['auto', 'highs', 'clarabel']; got 'gurobi'."),
     ({"warm_start": True}, ValidationError, "`warm_start` must be one of ['previous', 'ipopt', 'none']; got True."),
     ({"check_tol": -1e-9}, ValidationError, "`check_tol` must be a finite number > 0; got -1e-09."),
-    ({"hessian": "exact"}, TypeError, "the ('naive', 'highs') formulation got unexpected option(s) hessian; its options"),
+    ({"hessian": "exact"}, TypeError, "the ('naive', 'highs') formulation got unexpected option(s) hessian; its"),
 ]
 
 
@@ -146,8 +146,16 @@ def test_unconstrained_step_is_the_least_squares_answer(formulation: str, horizo
     build = affine_all_active if all_active else affine_relu_pairs
     dyn = NNDM(build(M, c), 2, DT)
     # |u| <= 40 keeps every neuron of the all-active net active (its offset is 50)
-    prob = RobustTracking(dyn, Q=np.diag([1.0, 0.5]), R=0.05, Qf=np.diag([2.0, 1.0]), X=Box.linf(np.zeros(2), 1e3),
-                          U=Box([-40.0], [40.0]), eps=0.01, horizon=horizon)
+    prob = RobustTracking(
+        dyn,
+        Q=np.diag([1.0, 0.5]),
+        R=0.05,
+        Qf=np.diag([2.0, 1.0]),
+        X=Box.linf(np.zeros(2), 1e3),
+        U=Box([-40.0], [40.0]),
+        eps=0.01,
+        horizon=horizon,
+    )
     x = rng.normal(size=2)
     refs = rng.normal(size=(horizon + 1, 2))
     step = MPC(prob, formulation, "highs").solve(x, refs)
@@ -198,14 +206,15 @@ def test_tube_highs_matches_tube_ipopt_and_applies_the_feedback_law() -> None:
     assert hi.status is StepStatus.OPTIMAL
     np.testing.assert_allclose(hi.u_nominal, ip.u_nominal, atol=1e-6)
     assert hi.cost <= ip.cost + 1e-6 * (1 + abs(ip.cost))
-    (Z,) = hi.sets
+    assert len(hi.sets) == 1 and hi.sets[0].dim == 2  # (Z_k,)
     K = hi.info["K"]
     np.testing.assert_allclose(hi.u, hi.u_nominal[0] + K @ (X_NEAR - hi.x_nominal[0]))
 
 
 def test_qp_backends_agree() -> None:
-    prob = RobustTracking(random_nndm(3), Q=np.eye(2), R=0.01, X=Box([-1, -1], [1, 1]), U=Box([-3], [3]),
-                          eps=0.1, horizon=2)
+    prob = RobustTracking(
+        random_nndm(3), Q=np.eye(2), R=0.01, X=Box([-1, -1], [1, 1]), U=Box([-3], [3]), eps=0.1, horizon=2
+    )
     x, refs = np.array([0.3, -0.2]), np.tile([0.6, 0.9], (3, 1))
     a = MPC(prob, "naive", "highs", qp="highs").solve(x, refs)
     b = MPC(prob, "naive", "highs", qp="clarabel").solve(x, refs)
@@ -316,8 +325,9 @@ def test_exact_step_is_the_robust_global_optimum_of_a_tiny_net() -> None:
 # ====================================================================== robustness in closed loop
 def near_constraint_pendulum(eps: float, horizon: int = 1) -> RobustTracking:
     pend = pendulum()
-    return RobustTracking(pend.dyn, Q=pend.Q, R=pend.R, X=Box([-np.pi, -1.0], [np.pi, 1.0]), U=pend.U,
-                          eps=eps, horizon=horizon)
+    return RobustTracking(
+        pend.dyn, Q=pend.Q, R=pend.R, X=Box([-np.pi, -1.0], [np.pi, 1.0]), U=pend.U, eps=eps, horizon=horizon
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -402,8 +412,15 @@ def test_a_proven_infeasible_step_reports_an_infinite_lower_bound() -> None:
 
 
 def test_a_node_limit_reports_both_bounds_never_optimal() -> None:
-    prob = RobustTracking(random_nndm(5, hidden=(16, 16), scale=2.0), Q=np.eye(2), R=0.01,
-                          X=Box([-2, -2], [2, 2]), U=Box([-3], [3]), eps=0.1, horizon=3)
+    prob = RobustTracking(
+        random_nndm(5, hidden=(16, 16), scale=2.0),
+        Q=np.eye(2),
+        R=0.01,
+        X=Box([-2, -2], [2, 2]),
+        U=Box([-3], [3]),
+        eps=0.1,
+        horizon=3,
+    )
     x, refs = np.array([0.5, -0.4]), np.tile([1.2, 0.8], (4, 1))
     full = MPC(prob, "naive", "highs").solve(x, refs)
     assert full.status is StepStatus.OPTIMAL and full.info["nodes"] > 4
@@ -419,8 +436,15 @@ def test_a_node_limit_reports_both_bounds_never_optimal() -> None:
 
 
 def test_a_time_limit_stops_the_search_with_its_bounds() -> None:
-    prob = RobustTracking(random_nndm(5, hidden=(16, 16), scale=2.0), Q=np.eye(2), R=0.01,
-                          X=Box([-2, -2], [2, 2]), U=Box([-3], [3]), eps=0.1, horizon=3)
+    prob = RobustTracking(
+        random_nndm(5, hidden=(16, 16), scale=2.0),
+        Q=np.eye(2),
+        R=0.01,
+        X=Box([-2, -2], [2, 2]),
+        U=Box([-3], [3]),
+        eps=0.1,
+        horizon=3,
+    )
     x, refs = np.array([0.5, -0.4]), np.tile([1.2, 0.8], (4, 1))
     step = MPC(prob, "exact", "highs", time_limit=1e-9).solve(x, refs)
     assert step.status in (StepStatus.FEASIBLE, StepStatus.FALLBACK)
@@ -444,8 +468,7 @@ def test_warm_start_from_ipopt_and_previous_is_offered() -> None:
 @pytest.mark.parametrize("horizon", [1, 3])
 def test_adversary_bounds_every_sampled_perturbation(horizon: int) -> None:
     dyn = random_nndm(2, hidden=(12, 12), scale=2.0)
-    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1, -1], [1, 1]), U=Box([-3], [3]), eps=0.4,
-                          horizon=horizon)
+    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1, -1], [1, 1]), U=Box([-3], [3]), eps=0.4, horizon=horizon)
     rng = np.random.default_rng(horizon)
     x, us = np.array([0.3, -0.5]), rng.uniform(-2, 2, (horizon, 1))
     full = adversary(prob, x, us, precheck=False)
@@ -526,8 +549,17 @@ def test_cell_search_reports_a_feasible_incumbent_and_its_model_error() -> None:
     dyn = random_nndm(4, hidden=(8, 8), scale=2.0)
     N = 2
     rows = (StateRows(np.vstack([np.eye(2), -np.eye(2)]), np.full(4, 0.7), 1),)
-    problem = CellProblem(dyn, np.array([0.1, 0.2]), np.tile([0.9, 0.9], (N + 1, 1)), np.eye(2), np.eye(2),
-                          np.array([[0.01]]), np.full((N, 1), -2.0), np.full((N, 1), 2.0), nominal_rows=rows)
+    problem = CellProblem(
+        dyn,
+        np.array([0.1, 0.2]),
+        np.tile([0.9, 0.9], (N + 1, 1)),
+        np.eye(2),
+        np.eye(2),
+        np.array([[0.01]]),
+        np.full((N, 1), -2.0),
+        np.full((N, 1), 2.0),
+        nominal_rows=rows,
+    )
     res = CellSearch(problem, CellOptions()).run()
     assert res.closed and res.u is not None
     assert problem.violation(res.u) <= problem.feas_tol
