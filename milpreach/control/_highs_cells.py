@@ -853,10 +853,10 @@ class CellSearch:
         los, his, parents = [], [], []
         for cell in cells:
             width = (cell.hi - cell.lo).reshape(-1) / self.root_width
-            j = int(np.argmax(width))
-            if width[j] <= self.o.min_width:
+            if width.max() <= self.o.min_width:
                 self.unresolved = min(self.unresolved, cell.lb)
                 continue
+            j = int(np.argmax(width))
             mid = (cell.lo.reshape(-1)[j] + cell.hi.reshape(-1)[j]) / 2.0
             lo = np.repeat(cell.lo.reshape(1, -1), 2, axis=0)
             hi = np.repeat(cell.hi.reshape(1, -1), 2, axis=0)
