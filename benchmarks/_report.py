@@ -189,7 +189,7 @@ def _git_dirty() -> list[str] | None:
     """Package files with uncommitted changes when the run started (the code measured is not HEAD's)."""
     try:
         out = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", "milpreach"],
+            ["git", "status", "--porcelain", "--untracked-files=all", "--", "milpreach"],
             capture_output=True,
             text=True,
             check=True,

@@ -75,8 +75,17 @@ def _system(name: str, seed: int) -> tuple[Any, np.ndarray, Any]:
 
 
 def _episode(
-    sysm: Any, x0: np.ndarray, planner: Any, formulation: str, solver: str, N: int, steps: int, seed: int
+    sysm: Any,
+    x0: np.ndarray,
+    planner: Any,
+    formulation: str,
+    solver: str,
+    N: int,
+    steps: int,
+    seed: int,
+    budget_s: float = float("inf"),
 ) -> dict[str, Any]:
+    """One warm-up step then up to ``steps`` timed steps, stopping early once ``budget_s`` is spent."""
     from milpreach.control.mpc import MPC
     from milpreach.control.problem import RobustTracking
 
@@ -87,9 +96,16 @@ def _episode(
     refs_of = planner(N)
     rng = np.random.default_rng(seed)
     x = np.array(x0, dtype=float)
-    wall, sets, solves, statuses, fallbacks = [], [], [], [], 0
+    wall: list[float] = []
+    sets: list[float] = []
+    solves: list[float] = []
+    statuses: list[str] = []
+    fallbacks: list[bool] = []
     last: tuple[np.ndarray, np.ndarray] = (x, refs_of(0, x))
+    begin = time.perf_counter()
     for k in range(steps + 1):
+        if k >= 1 and time.perf_counter() - begin > budget_s:
+            break  # the budget is spent (a warm-up over budget is then the only sample)
         refs = refs_of(k, x)
         last = (x.copy(), refs)
         t = time.perf_counter()
@@ -98,20 +114,33 @@ def _episode(
         sets.append(step.set_time)
         solves.append(step.solve_time)
         statuses.append(str(step.status))
-        fallbacks += step.fallback is not None
+        fallbacks.append(step.fallback is not None)
         w = rng.uniform(-EPS, EPS, sysm.dyn.control_dim)
         x = sysm.dyn.step(x, step.u, w)
+    skip = 1 if len(wall) > 1 else 0  # the warm-up step, unless it is all there is
     return {
         "setup": setup,
         "first": wall[0],
-        "wall": wall[1:],
-        "set": sets[1:],
-        "solve": solves[1:],
-        "statuses": statuses,
-        "fallbacks": fallbacks,
+        "timed": len(wall) - skip,
+        "wall": wall[skip:],
+        "set": sets[skip:],
+        "solve": solves[skip:],
+        "statuses": statuses[skip:],
+        "fallbacks": sum(fallbacks[skip:]),
         "ctl": ctl,
         "last": last,
     }
+
+
+def _predict(walls: list[float], horizons: tuple[int, ...], N: int) -> float:
+    """Seconds per step at horizon ``N``, extrapolated from the steps at the smaller horizons (0 if unknown)."""
+    if not walls:
+        return 0.0
+    if len(walls) == 1:
+        return walls[0]
+    n0, n1 = horizons[len(walls) - 2], horizons[len(walls) - 1]
+    growth = (walls[-1] / max(walls[-2], 1e-9)) ** ((N - n1) / (n1 - n0))  # geometric in N
+    return walls[-1] * max(growth, 1.0)
 
 
 def _q(values: list[float], p: float) -> float:
@@ -135,8 +164,9 @@ def run(cfg: Config) -> Section:
     paper = paper_table2()
     horizons = HORIZONS if cfg.mode == "full" else HORIZONS[:2] if cfg.mode == "quick" else HORIZONS[:1]
     notes = [
-        f"eps = {EPS}; {cfg.mpc_steps} timed closed-loop steps per row on the NNDM plant (w ~ U[-eps, eps]) after "
-        "one warm-up step; times per step in ms: median [q1–q3]",
+        f"eps = {EPS}; up to {cfg.mpc_steps} timed closed-loop steps per row on the NNDM plant (w ~ U[-eps, eps]) "
+        "after one warm-up step (fewer when a row's time budget is spent); times per step in ms: median [q1–q3]; "
+        "infeasible and fallback counts are over the timed steps; a row with 0 timed steps shows its warm-up step",
         "set = StepResult.set_time (reach: one evaluation of R_1..R_N at the solution; tube: linearization, LQR and "
         "mRPI set); solve = StepResult.solve_time (reach: every IPOPT iteration evaluates the sets too); "
         "wall = the whole MPC.solve call. setup = building the controller (CasADi graph, HiGHS model), once",
@@ -147,6 +177,8 @@ def run(cfg: Config) -> Section:
         notes.append("not registered yet (no row, target not measured): " + ", ".join(f"{f}/{s}" for f, s in missing))
     rows: list[tuple[Any, ...]] = []
     targets = []
+    # seconds one (system, pair, N) row may take; slower rows time fewer steps, larger N are skipped
+    row_budget = {"full": 15.0, "quick": 4.0}.get(cfg.mode, 1.0)
     for name in ("pendulum", "dubins_car"):
         try:
             sysm, x0, planner = _system(name, cfg.seed)
@@ -154,9 +186,17 @@ def run(cfg: Config) -> Section:
             notes.append(f"{name}: shipped system unavailable ({type(exc).__name__}: {exc}); skipped")
             continue
         for formulation, solver in pairs:
+            walls: list[float] = []  # median step time of each horizon run so far
             for N in horizons:
+                predicted = _predict(walls, horizons, N)
+                if predicted > row_budget:
+                    notes.append(
+                        f"{name} {formulation}/{solver} N={N}: not run (a step is predicted to take "
+                        f"{predicted:.3g} s from the smaller horizons, over the {row_budget:g} s budget of a row)"
+                    )
+                    break
                 try:
-                    ep = _episode(sysm, x0, planner, formulation, solver, N, cfg.mpc_steps, cfg.seed)
+                    ep = _episode(sysm, x0, planner, formulation, solver, N, cfg.mpc_steps, cfg.seed, row_budget)
                 except Exception as exc:
                     notes.append(f"{name} {formulation}/{solver} N={N}: failed ({type(exc).__name__}: {exc})")
                     continue
@@ -164,6 +204,7 @@ def run(cfg: Config) -> Section:
                 paper_set = paper.get((env, formulation, "set_time_mean")) if N == 1 else None
                 paper_solve = paper.get((env, formulation, "solve_time_mean")) if N == 1 else None
                 wall = float(np.median(ep["wall"]))
+                walls.append(wall)
                 infeasible = sum("infeasible" in s for s in ep["statuses"])
                 rows.append(
                     (
@@ -171,6 +212,7 @@ def run(cfg: Config) -> Section:
                         formulation,
                         solver,
                         N,
+                        ep["timed"],
                         _ms(ep["set"]),
                         _ms(ep["solve"]),
                         wall * 1e3,
@@ -201,8 +243,8 @@ def run(cfg: Config) -> Section:
                         t = replace(t, profile=tuple(prof))
                     targets.append(t)
     # baseline: the non-robust `naive` formulation with the same solver and horizon
-    naive = {(r[0], r[2], r[3]): r[6] for r in rows if r[1] == "naive"}
-    rows = [(*r, None if (r[0], r[2], r[3]) not in naive else r[6] / naive[(r[0], r[2], r[3])]) for r in rows]
+    naive = {(r[0], r[2], r[3]): r[7] for r in rows if r[1] == "naive"}
+    rows = [(*r, None if (r[0], r[2], r[3]) not in naive else r[7] / naive[(r[0], r[2], r[3])]) for r in rows]
     table = Table(
         "MPC step time (ms per step)",
         (
@@ -210,6 +252,7 @@ def run(cfg: Config) -> Section:
             "formulation",
             "solver",
             "N",
+            "timed steps",
             "set",
             "solve",
             "wall median",
