@@ -33,6 +33,7 @@ from milpreach.control._highs_cells import (
     Certification,
     StateRows,
 )
+from milpreach.control._highs_milp import MilpSearch
 from milpreach.control._highs_qp import QP_BACKENDS
 from milpreach.control.mpc import (
     FORMULATIONS,
@@ -58,6 +59,7 @@ from milpreach.sets import Box
 from milpreach.solvers.status import SolveStatus
 
 __all__ = [
+    "METHODS",
     "WARM_STARTS",
     "ExactHighs",
     "HighsStep",
@@ -69,6 +71,9 @@ __all__ = [
 
 #: Values of the ``warm_start`` option: where the first incumbent comes from.
 WARM_STARTS = ("previous", "ipopt", "none")
+
+#: Values of the ``method`` option: the global solver of the step problem.
+METHODS = ("cells", "milp")
 
 # The IPOPT pair whose solution warm-starts each HiGHS formulation (``warm_start="ipopt"``):
 # for ``exact`` it is ``reach``, whose feasible set lies inside exact's.
@@ -215,6 +220,13 @@ class HighsStep(StepSolver):
         First incumbents: the previous step's solution shifted by one step (default);
         also the IPOPT formulation's solution (``"ipopt"``: ``reach`` for ``exact``, the
         same formulation otherwise); or nothing.
+    method : {"cells", "milp"}
+        ``"cells"`` (default): the branch and bound over control cells
+        (:mod:`milpreach.control._highs_cells`). ``"milp"``: one big-M MILP master on HiGHS
+        with outer approximation of the cost and, for ``exact``, scenario copies, all in one
+        loop (:mod:`milpreach.control._highs_milp`) — the same global optimum, usually much
+        slower (tens of seconds at ``N = 3`` on the shipped models, against a fraction of
+        a second), kept as an independent exact solver.
     check_tol : float, optional
         Tolerance of the re-check of the returned controls; default
         :func:`~milpreach.control.simulate.violation_tolerance` (``1e-9`` of the scale of ``X``).
@@ -235,6 +247,7 @@ class HighsStep(StepSolver):
         "gap_abs",
         "gap_rel",
         "max_patterns",
+        "method",
         "node_limit",
         "qp",
         "time_limit",
@@ -253,6 +266,7 @@ class HighsStep(StepSolver):
         qp: str = "auto",
         warm_start: str = "previous",
         check_tol: float | None = None,
+        method: str = "cells",
         **unknown: Any,
     ) -> None:
         if unknown:
@@ -270,6 +284,9 @@ class HighsStep(StepSolver):
             raise ValidationError(f"`qp` must be one of {['auto', *QP_BACKENDS]}; got {qp!r}.")
         if warm_start not in WARM_STARTS:
             raise ValidationError(f"`warm_start` must be one of {list(WARM_STARTS)}; got {warm_start!r}.")
+        if method not in METHODS:
+            raise ValidationError(f"`method` must be one of {list(METHODS)}; got {method!r}.")
+        self.method = method
         self.check_tol = (
             violation_tolerance(prob) if check_tol is None else check_positive_float("check_tol", check_tol)
         )
@@ -348,7 +365,11 @@ class HighsStep(StepSolver):
             g=prep.g,
             feas_tol=self.check_tol,
         )
-        search = CellSearch(problem, self.cell_options, self._initial_scenarios())
+        search: CellSearch | MilpSearch
+        if self.method == "cells":
+            search = CellSearch(problem, self.cell_options, self._initial_scenarios())
+        else:
+            search = MilpSearch(problem, self.cell_options, self._initial_scenarios())
         certify, quick = self._certifier(x, prep)
         t_solve = time.perf_counter()
         starts: list[tuple[str, FloatArray]] = []
@@ -366,7 +387,7 @@ class HighsStep(StepSolver):
         self._finish(res)
         solve_time = time.perf_counter() - t_solve
         info: dict[str, Any] = {
-            "method": "cells",
+            "method": self.method,
             "search_status": str(res.status),
             "message": res.message,
             "nodes": res.nodes,
