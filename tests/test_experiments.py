@@ -430,6 +430,16 @@ def _episode_numbers(result):
     return [(e.job, e.states.tolist(), e.controls.tolist(), e.stage_cost.tolist(), e.status) for e in result.episodes]
 
 
+def _assert_same_up_to_solver_tolerance(got, want):
+    """Threads in one process share HiGHS's task scheduler, so concurrent MILPs may stop at
+    another point within their gap tolerance: same jobs and statuses, numbers to 1e-6."""
+    assert [e.job for e in got.episodes] == [e.job for e in want.episodes]
+    for a, b in zip(got.episodes, want.episodes, strict=True):
+        assert a.status == b.status
+        for name in ("states", "controls", "stage_cost"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-6, atol=1e-8)
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     from milpreach.experiments import run_all
@@ -473,7 +483,7 @@ def test_same_numbers_with_a_thread_pool(tiny_run, tmp_path):
 
     with ThreadPoolExecutor(2) as pool:
         threads = run_all(tmp_path / "threads", executor=pool, progress=False, config=tiny_config())
-    assert _episode_numbers(threads) == _episode_numbers(tiny_run)
+    _assert_same_up_to_solver_tolerance(threads, tiny_run)
 
 
 @pytest.mark.slow
@@ -492,7 +502,7 @@ def test_same_numbers_with_a_dask_client(tiny_run, tmp_path):
     cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None)
     with cluster, distributed.Client(cluster) as client:
         got = run_all(tmp_path / "dask", executor=client.get_executor(), progress=False, config=tiny_config())
-    assert _episode_numbers(got) == _episode_numbers(tiny_run)
+    _assert_same_up_to_solver_tolerance(got, tiny_run)
 
 
 def test_ties_pass_and_missing_sets_fail_with_the_reason():
