@@ -525,6 +525,7 @@ class CellSearch:
         self.lam_Q = [float(np.linalg.eigvalsh(W).min()) for W in self.weights]
         self.diag_Q = [bool(np.allclose(W, np.diag(np.diag(W)))) for W in self.weights]
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
+        self._coordinate_box = self._coordinate_rows()
         self.upper = math.inf
         self.best: FloatArray | None = None
         self.best_error = 0.0
@@ -609,6 +610,108 @@ class CellSearch:
             lb += self.lam_R * float(du @ du)
         return lb
 
+    def _coordinate_rows(self) -> tuple[FloatArray, FloatArray] | None:
+        """The nominal rows as intervals ``(N, n_x)`` per coordinate, or None.
+
+        Available when every weight is diagonal and every nominal row bounds one coordinate
+        (the benchmarks: ``Q`` diagonal, ``X`` a box); the cost bound of a cell then
+        separates by coordinate (:meth:`_separable_lb`).
+        """
+        if not all(self.diag_Q):
+            return None
+        lo = np.full((self.N, self.net.nx), -np.inf)
+        hi = np.full((self.N, self.net.nx), np.inf)
+        for r in self.p.nominal_rows:
+            for row, h in zip(r.H, r.h, strict=True):
+                nz = np.flatnonzero(row)
+                if nz.size != 1:
+                    return None
+                j, a = int(nz[0]), float(row[nz[0]])
+                if a > 0:
+                    hi[r.step - 1, j] = min(hi[r.step - 1, j], h / a)
+                else:
+                    lo[r.step - 1, j] = max(lo[r.step - 1, j], h / a)
+        return lo, hi
+
+    def _separable_lb(
+        self, lo: FloatArray, hi: FloatArray, noms: Sequence[_CopyBounds]
+    ) -> tuple[FloatArray, FloatArray]:
+        r"""Cost bounds of a batch of cells ``(B, N, n_u)`` from CROWN's linear state bounds, vectorized.
+
+        With diagonal weights and coordinate rows, for fixed ``u`` the best states inside
+        CROWN's bounds are the references clipped to
+        :math:`[a(u), b(u)] = [\max(\underline A u + \underline a, l),\ \min(\overline A u + \overline a, h)]`
+        (``l, h`` the state box and the rows), so the relaxation's optimum is
+        :math:`\min_{u \in C} \varphi(u)` with
+
+        .. math:: \varphi(u) = c_0 + \sum q\,[\max(0, a(u) - r)^2 + \max(0, r - b(u))^2] + u^\top R u,
+
+        a convex piecewise quadratic (``a`` is convex, ``b`` concave). A few projected
+        Newton steps approach its minimizer :math:`\bar u`, and the tangent plane there gives
+        the bound :math:`\varphi(\bar u) + \min_{u \in C} \partial\varphi(\bar u)^\top (u - \bar u)`,
+        valid wherever the iterations stopped (convexity).
+
+        Returns the bounds ``(B,)`` and, per cell, whether they are the relaxation QP's
+        bound: true when no row can bind inside the cell (:math:`a \le b` on all of it),
+        so that the QP would add nothing.
+        """
+        assert self._coordinate_box is not None
+        xlo, xhi = self._coordinate_box
+        B, d, N = lo.shape[0], self.d, self.N
+        Ll = np.stack([np.stack([cb.lins[i][0] for i in range(N)]) for cb in noms])  # (B, N, n_x, d)
+        ll = np.stack([np.stack([cb.lins[i][1] for i in range(N)]) for cb in noms])
+        Lu = np.stack([np.stack([cb.lins[i][2] for i in range(N)]) for cb in noms])
+        lu = np.stack([np.stack([cb.lins[i][3] for i in range(N)]) for cb in noms])
+        box_lo = np.maximum(np.stack([cb.slo for cb in noms]), xlo)
+        box_hi = np.minimum(np.stack([cb.shi for cb in noms]), xhi)
+        q = np.stack([np.diag(W) for W in self.weights])  # (N, n_x)
+        ref = self.p.refs[1:]
+        ulo, uhi = lo.reshape(B, d), hi.reshape(B, d)
+        Rb = self.Rb
+        uc, ur = (ulo + uhi) / 2.0, (uhi - ulo) / 2.0
+        low_max = np.einsum("bijd,bd->bij", Ll, uc) + np.einsum("bijd,bd->bij", np.abs(Ll), ur) + ll
+        up_min = np.einsum("bijd,bd->bij", Lu, uc) - np.einsum("bijd,bd->bij", np.abs(Lu), ur) + lu
+        inside = np.all((low_max <= box_hi) & (up_min >= box_lo), axis=(1, 2))
+
+        def phi(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            low = np.einsum("bijd,bd->bij", Ll, u) + ll
+            up = np.einsum("bijd,bd->bij", Lu, u) + lu
+            on_a, on_b = low > box_lo, up < box_hi
+            ea = np.maximum(0.0, np.where(on_a, low, box_lo) - ref)
+            eb = np.maximum(0.0, ref - np.where(on_b, up, box_hi))
+            val = self.c0 + (q * (ea**2 + eb**2)).sum(axis=(1, 2)) + np.einsum("bd,de,be->b", u, Rb, u)
+            wa = 2.0 * q * ea * on_a
+            wb = -2.0 * q * eb * on_b
+            grad = np.einsum("bij,bijd->bd", wa, Ll) + np.einsum("bij,bijd->bd", wb, Lu) + 2.0 * u @ Rb
+            ha = 2.0 * q * ((ea > 0) & on_a)
+            hb = 2.0 * q * ((eb > 0) & on_b)
+            hess = np.einsum("bij,bijd,bije->bde", ha, Ll, Ll) + np.einsum("bij,bijd,bije->bde", hb, Lu, Lu)
+            return val, grad, hess + 2.0 * Rb
+
+        u = (ulo + uhi) / 2.0
+        val, grad, hess = phi(u)
+        eye = np.eye(d)
+        for _ in range(8):
+            # Newton on the coordinates not pinned at a bound by their gradient
+            pinned = ((u <= ulo) & (grad > 0)) | ((u >= uhi) & (grad < 0))
+            mask = pinned[:, :, None] | pinned[:, None, :]
+            reg = 1e-12 * (1.0 + np.abs(hess).max(axis=(1, 2)))[:, None, None]
+            Hf = np.where(mask, 0.0, hess) + eye * (pinned[:, :, None] + reg)
+            step = -np.linalg.solve(Hf, np.where(pinned, 0.0, grad)[:, :, None])[:, :, 0]
+            best_u, best_val = u, val
+            for t in (1.0, 0.5, 0.25, 0.1):
+                cand = np.clip(u + t * step, ulo, uhi)
+                cv = phi(cand)[0]
+                better = cv < best_val
+                best_u = np.where(better[:, None], cand, best_u)
+                best_val = np.where(better, cv, best_val)
+            if np.all(best_val >= val - 1e-15 * (1.0 + np.abs(val))):
+                break
+            u = best_u
+            val, grad, hess = phi(u)
+        bound = np.asarray(val + np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1), dtype=np.float64)
+        return bound, inside
+
     def _infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray, copies: Sequence[_CopyBounds]) -> bool:
         """True when some row is violated on the whole cell (sound: boxes are outer bounds)."""
         tol = self.p.feas_tol
@@ -626,6 +729,11 @@ class CellSearch:
             if np.any(low > g + tol):
                 return True
         return False
+
+    def _qp_adds_nothing(self) -> bool:
+        """True when the relaxation QP would only repeat :meth:`_separable_lb` (no scenario, no ``G`` rows)."""
+        G = self.p.G
+        return len(self.shifts) == 1 and (G is None or G.shape[0] == 0)
 
     def _relaxation_lb(self, cell: _Cell) -> float:
         """The QP over CROWN's linear state bounds of every copy (a certified lower bound)."""
@@ -905,13 +1013,20 @@ class CellSearch:
         lo_all = np.concatenate(los).reshape(-1, self.N, self.nu)
         hi_all = np.concatenate(his).reshape(-1, self.N, self.nu)
         bounds = self._bounds(lo_all, hi_all, self.shifts)
+        sep, inside = None, None
+        if self._coordinate_box is not None:
+            sep, inside = self._separable_lb(lo_all, hi_all, [b[0] for b in bounds])
         for k, parent in enumerate(parents):
             copies = bounds[k]
             if self._infeasible(lo_all[k], hi_all[k], copies):
                 continue
             lb = max(parent.lb, self._box_lb(lo_all[k], hi_all[k], copies[0]))
+            if sep is not None:
+                lb = max(lb, float(sep[k]))
             if lb >= self.upper - self.gap_tol():
                 continue
             child = _Cell(lo_all[k], hi_all[k], lb, copies, parent.splits + 1)
+            if inside is not None and inside[k] and self._qp_adds_nothing():
+                child.relaxed = len(copies)
             heapq.heappush(heap, (lb, next(counter), child))
             self._offer_centre(lo_all[k], hi_all[k], certify, quick)
