@@ -35,7 +35,12 @@ def random_nndm(seed: int, nx: int = 2, nu: int = 1, hidden: tuple[int, ...] = (
 def small_problem(seed: int = 0, horizon: int = 1, eps: float = 0.2) -> RobustTracking:
     # X tight enough that the robust constraint binds for references outside it
     return RobustTracking(
-        random_nndm(seed), Q=np.eye(2), R=0.01, X=Box([-0.8, -0.8], [0.8, 0.8]), U=Box([-3], [3]), eps=eps,
+        random_nndm(seed),
+        Q=np.eye(2),
+        R=0.01,
+        X=Box([-0.8, -0.8], [0.8, 0.8]),
+        U=Box([-3], [3]),
+        eps=eps,
         horizon=horizon,
     )
 
@@ -45,8 +50,10 @@ def assert_ok(cv: CrossValidation) -> None:
 
 
 # ====================================================================== the invariants hold
-@pytest.mark.parametrize("horizon", [1, 3])
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize(
+    ("seed", "horizon"),
+    [(0, 1), (1, 1), (1, 3), pytest.param(0, 3, marks=pytest.mark.slow)],  # (0, 3): ~2000 cells per HiGHS pair
+)
 def test_invariants_hold_on_random_small_networks(seed: int, horizon: int) -> None:
     prob = small_problem(seed, horizon)
     rng = np.random.default_rng(seed)
@@ -76,8 +83,9 @@ def test_invariants_hold_on_the_shipped_models(system: str) -> None:
 
 def test_invariants_hold_on_the_pendulum_near_its_bound_over_three_steps() -> None:
     pend = pendulum()
-    prob = RobustTracking(pend.dyn, Q=pend.Q, R=pend.R, X=Box([-np.pi, -1.0], [np.pi, 1.0]), U=pend.U, eps=0.5,
-                          horizon=3)
+    prob = RobustTracking(
+        pend.dyn, Q=pend.Q, R=pend.R, X=Box([-np.pi, -1.0], [np.pi, 1.0]), U=pend.U, eps=0.5, horizon=3
+    )
     cv = cross_validate(prob, [0.2, 0.8], np.tile([0.5, 2.0], (4, 1)))
     assert_ok(cv)
     # the robust constraint binds: exact is strictly better than reach's conservative answer
@@ -101,8 +109,9 @@ def test_invariants_hold_on_the_dubins_car_over_three_steps(seed: int) -> None:
 @pytest.mark.parametrize("horizon", [1, 3])
 def test_invariants_hold_on_a_deeper_network_with_more_states(horizon: int) -> None:
     dyn = random_nndm(5, nx=4, nu=1, hidden=(16, 16, 16), scale=1.0)
-    prob = RobustTracking(dyn, Q=np.eye(4), R=0.01, X=Box.linf(np.zeros(4), 1.5), U=Box([-3], [3]), eps=0.1,
-                          horizon=horizon)
+    prob = RobustTracking(
+        dyn, Q=np.eye(4), R=0.01, X=Box.linf(np.zeros(4), 1.5), U=Box([-3], [3]), eps=0.1, horizon=horizon
+    )
     rng = np.random.default_rng(horizon)
     x = rng.uniform(-1, 1, 4)
     assert_ok(cross_validate(prob, x, np.tile(x + 0.4, (horizon + 1, 1))))
@@ -149,8 +158,9 @@ class _WorseNaive(NaiveHighs):
         u = np.zeros_like(step.u_nominal)
         xs = self.prob.dyn.rollout(x, u)
         cost = self.prob.objective(xs, u, refs)
-        return dataclasses.replace(step, u=u[0], u_nominal=u, x_nominal=xs, cost=cost, lower_bound=cost,
-                                   upper_bound=cost)
+        return dataclasses.replace(
+            step, u=u[0], u_nominal=u, x_nominal=xs, cost=cost, lower_bound=cost, upper_bound=cost
+        )
 
 
 class _OverboundExact(ExactHighs):
@@ -214,7 +224,11 @@ BAD_CALLS: list[tuple[dict[str, Any], type[Exception], str]] = [
     ({"prob": "p"}, TypeError, "`prob` must be a RobustTracking; got str."),
     ({"x": [0.0]}, ShapeError, "`x` has length 1; expected 2."),
     ({"refs": np.zeros((3, 2))}, ShapeError, "`refs` has shape (3, 2); expected (2, 2): the reference states"),
-    ({"pairs": [("exact", "ipopt")]}, ValidationError, "`pairs` holds ('exact', 'ipopt'), which is not a registered pair"),
+    (
+        {"pairs": [("exact", "ipopt")]},
+        ValidationError,
+        "`pairs` holds ('exact', 'ipopt'), which is not a registered pair",
+    ),
     ({"pairs": ["naive"]}, ValidationError, "`pairs` holds 'naive', which is not a registered pair"),
     ({"tol": 0.0}, ValidationError, "`tol` must be a finite number > 0; got 0.0."),
     (
