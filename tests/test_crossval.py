@@ -1,4 +1,4 @@
-"""cross_validate: DESIGN.md's invariants 2-5 on shipped and random models, the report, broken solvers caught, bad input."""
+"""cross_validate: DESIGN.md's invariants 2-5 on shipped and random models, the report, broken solvers, bad input."""
 
 from __future__ import annotations
 
@@ -130,7 +130,7 @@ def test_report_structure_and_table() -> None:
         "5: certified gap naive/highs",
     }
     name, passed, detail = cv.checks[0]
-    assert passed and "ipopt" in detail
+    assert name == "2: highs <= ipopt (naive)" and passed and "ipopt" in detail
     text = cv.table()
     assert "naive/highs" in text and "naive/ipopt" in text
     assert f"OK: {len(cv.checks)}/{len(cv.checks)} checks passed" in text
