@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from milpreach.control._highs_adversary import adversary
-from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows
+from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
 from milpreach.control._highs_qp import SmallQP, certified_lower_bound
 from milpreach.control.highs_steps import ExactHighs, NaiveHighs, formulation_violation
 from milpreach.control.mpc import MPC, available_formulations
@@ -567,3 +567,87 @@ def test_cell_search_reports_a_feasible_incumbent_and_its_model_error() -> None:
     assert res.nodes >= res.leaves >= 1 and res.qps >= res.leaves
     assert res.lower <= res.upper <= res.lower + 1e-7
     assert isinstance(NaiveHighs, type)
+
+
+# ====================================================================== the MILP method, polytopes, bounds
+MILP_CASES = [
+    ("near", lambda: near_bound_problem(all_active=False), X_NEAR, REFS_NEAR),
+    (
+        "tiny",
+        lambda: RobustTracking(
+            random_nndm(11, hidden=(10,), scale=4.0),
+            Q=np.eye(2),
+            R=0.01,
+            X=Box([-0.6, -0.6], [0.6, 0.6]),
+            U=Box([-3], [3]),
+            eps=0.3,
+        ),
+        np.array([0.3, 0.4]),
+        np.array([[0.0, 0.0], [0.9, 0.9]]),
+    ),
+]
+
+
+@pytest.mark.parametrize("formulation", ["exact", "naive", "reach-linear"])
+@pytest.mark.parametrize(("name", "make", "x", "refs"), MILP_CASES, ids=[c[0] for c in MILP_CASES])
+def test_the_milp_master_and_the_cells_find_the_same_optimum(
+    formulation: str, name: str, make: Any, x: np.ndarray, refs: np.ndarray
+) -> None:
+    prob = make()
+    cells = MPC(prob, formulation, "highs").solve(x, refs)
+    milp = MPC(prob, formulation, "highs", method="milp").solve(x, refs)
+    assert cells.status is milp.status
+    if cells.status is StepStatus.OPTIMAL:
+        assert milp.cost == pytest.approx(cells.cost, abs=1e-7)
+        assert milp.lower_bound is not None and milp.lower_bound <= cells.cost + 1e-7
+        assert cells.lower_bound is not None and cells.lower_bound <= milp.cost + 1e-7
+        assert milp.info["method"] == "milp" and milp.info["state_error"] <= 1e-6
+        if formulation == "exact":
+            assert milp.info["adversary"].certified
+
+
+def test_exact_on_a_polytope_matches_reach_on_a_linear_model() -> None:
+    # p + v <= 2.05 cuts the box: for the linear model CROWN is exact, so reach's answer
+    # (u = -0.9, from test_mpc) is exact's as well.
+    base = near_bound_problem()
+    H = np.vstack([np.eye(2), -np.eye(2), [[1.0, 1.0]]])
+    prob = RobustTracking(base.dyn, Q=base.Q, R=base.R, X=HPolytope(H, [1, 2, 1, 2, 2.05]), U=base.U, eps=0.5)
+    step = MPC(prob, "exact", "highs").solve(X_NEAR, REFS_NEAR)
+    assert step.status is StepStatus.OPTIMAL
+    np.testing.assert_allclose(step.u, [-0.9], atol=1e-6)
+    assert step.info["adversary"].certified
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cell_lower_bounds_are_below_every_feasible_cost_in_the_cell(seed: int) -> None:
+    # Soundness of both cell bounds by sampling: random cells of a random net, N = 2.
+    dyn = random_nndm(seed, hidden=(8, 8), scale=2.0)
+    N = 2
+    rows = (StateRows(np.vstack([np.eye(2), -np.eye(2)]), np.full(4, 1.0), 1),)
+    rng = np.random.default_rng(seed)
+    problem = CellProblem(
+        dyn,
+        np.array([0.2, -0.1]),
+        rng.uniform(-1, 1, (N + 1, 2)),
+        np.eye(2),
+        np.eye(2),
+        np.array([[0.05]]),
+        np.full((N, 1), -2.0),
+        np.full((N, 1), 2.0),
+        nominal_rows=rows,
+    )
+    search = CellSearch(problem, CellOptions())
+    for _ in range(6):
+        c = rng.uniform(-1.5, 1.5, (N, 1))
+        r = rng.uniform(0.05, 0.5, (N, 1))
+        lo, hi = np.maximum(c - r, -2.0), np.minimum(c + r, 2.0)
+        copies = search._bounds(lo[None], hi[None], search.shifts)[0]
+        sep, _ = search._separable_lb(lo[None], hi[None], [copies[0]])
+        qp = search._relaxation_lb(_Cell(lo, hi, -np.inf, copies))
+        us = rng.uniform(lo.reshape(-1), hi.reshape(-1), (500, N))
+        feasible = [u for u in us if problem.violation(u) <= 0.0]
+        if not feasible:
+            continue
+        best = min(problem.cost(u) for u in feasible)
+        assert sep[0] <= best + 1e-9
+        assert qp <= best + 1e-9
