@@ -524,6 +524,7 @@ class CellSearch:
         self.lam_R = float(np.linalg.eigvalsh(self.Rb).min()) if self.d else 0.0
         self.lam_Q = [float(np.linalg.eigvalsh(W).min()) for W in self.weights]
         self.diag_Q = [bool(np.allclose(W, np.diag(np.diag(W)))) for W in self.weights]
+        self.diag_R = bool(np.allclose(self.Rb, np.diag(np.diag(self.Rb))))
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
         self._coordinate_box = self._coordinate_rows()
         self.upper = math.inf
@@ -604,7 +605,7 @@ class CellSearch:
             W = self.weights[i]
             lb += float(dist**2 @ np.diag(W)) if self.diag_Q[i] else self.lam_Q[i] * float(dist @ dist)
         du = np.maximum(0.0, np.maximum(cell_lo.reshape(-1), -cell_hi.reshape(-1)))
-        if np.allclose(self.Rb, np.diag(np.diag(self.Rb))):
+        if self.diag_R:
             lb += float(du**2 @ np.diag(self.Rb))
         else:
             lb += self.lam_R * float(du @ du)
