@@ -15,17 +15,31 @@ module splits the box into cells:
 
 - on every cell, CROWN bounds every pre-activation of every trajectory copy (nominal and
   scenarios); neurons whose bounds have one sign are *stable*;
-- a cell's lower bound is a convex QP over CROWN's linear bounds of the states
-  (:math:`\underline A u + \underline a \le y \le \overline A u + \overline a`), certified
-  by weak duality (:func:`~milpreach.control._highs_qp.certified_lower_bound`);
+- a cell's lower bound comes from CROWN's linear bounds of the states
+  (:math:`\underline A u + \underline a \le y \le \overline A u + \overline a`): in closed
+  form by coordinate when the weights are diagonal and the rows bound coordinates
+  (:meth:`CellSearch._separable_lb`), else as a convex QP; every bound is certified by
+  weak duality or convexity (:func:`~milpreach.control._highs_qp.certified_lower_bound`),
+  so no solver tolerance can make it unsound;
 - a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
   neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
   exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated;
-- other cells are bisected; cells whose bound cannot beat the incumbent are pruned.
+- other cells are bisected along their widest coordinate; cells whose bound cannot beat
+  the incumbent are pruned.
 
-The search stops when the incumbent's cost is within the gap tolerance of the smallest
-open lower bound: the result is a global optimum with a certified gap, exactly what the
-big-M MIQP would give (and the tests compare the two).
+A leaf's best point is offered to a *certifier* (the adversary of the ``exact``
+formulation); a rejected point adds its worst perturbations as scenarios, and the leaf is
+solved again with them. The search stops when the incumbent's cost is within the gap
+tolerance of the smallest open lower bound: a global optimum with a certified gap, the
+big-M MIQP's own answer (the tests compare the two), at a small fraction of its time on
+the shipped models (the big-M disjunction over the whole box makes HiGHS's relaxation
+weak; on a cell most neurons are stable).
+
+References
+----------
+Land, Doig, "An automatic method of solving discrete programming problems",
+Econometrica 28 (1960); Bunel, Turkaslan, Torr, Kohli, Kumar, "A unified view of piecewise
+linear neural network verification", NeurIPS 2018 (branch and bound over input domains).
 """
 
 from __future__ import annotations
