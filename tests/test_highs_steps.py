@@ -116,6 +116,7 @@ BAD_OPTIONS = [
     ({"qp": "gurobi"}, ValidationError, "`qp` must be one of ['auto', 'highs', 'clarabel']; got 'gurobi'."),
     ({"warm_start": True}, ValidationError, "`warm_start` must be one of ['previous', 'ipopt', 'none']; got True."),
     ({"check_tol": -1e-9}, ValidationError, "`check_tol` must be a finite number > 0; got -1e-09."),
+    ({"method": "bnb"}, ValidationError, "`method` must be one of ['cells', 'milp']; got 'bnb'."),
     ({"hessian": "exact"}, TypeError, "the ('naive', 'highs') formulation got unexpected option(s) hessian; its"),
 ]
 
@@ -124,6 +125,16 @@ BAD_OPTIONS = [
 def test_options_are_validated(options: dict[str, Any], error: type[Exception], message: str) -> None:
     with pytest.raises(error, match=re.escape(message)):
         MPC(near_bound_problem(), "naive", "highs", **options)
+
+
+def test_controllers_pickle_before_and_after_a_step() -> None:
+    import pickle
+
+    ctl = MPC(near_bound_problem(), "exact", "highs")
+    first = pickle.loads(pickle.dumps(ctl)).solve(X_NEAR, REFS_NEAR)
+    ctl.solve(X_NEAR, REFS_NEAR)
+    again = pickle.loads(pickle.dumps(ctl)).solve(X_NEAR, REFS_NEAR)  # with its kept scenarios
+    np.testing.assert_allclose(again.u, first.u, atol=1e-9)
 
 
 def test_tube_options_are_validated() -> None:

@@ -2,8 +2,9 @@ r"""The HiGHS formulations of robust tracking MPC: ``exact``, ``reach-linear``, 
 
 Each step problem is solved *globally*, with a lower and an upper bound on its optimum:
 the nominal dynamics enter exactly (the big-M disjunction of every ReLU, resolved by a
-branch and bound over control cells whose leaves are QPs, see
-:mod:`milpreach.control._highs_cells`), and ``exact`` adds the semi-infinite robust
+branch and bound over control cells whose leaves are QPs, :mod:`milpreach.control._highs_cells`,
+or, with ``method="milp"``, by one big-M MILP master with outer approximation,
+:mod:`milpreach.control._highs_milp`), and ``exact`` adds the semi-infinite robust
 constraint, enforced by scenarios and certified by the adversary MILP
 (:func:`milpreach.control._highs_adversary.adversary`).
 
