@@ -19,6 +19,7 @@ import scipy.sparse as sp
 
 from milpreach._validation import FloatArray
 from milpreach.errors import MissingDependencyError, ValidationError
+from milpreach.solvers.highs import new_highs
 
 __all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound"]
 
@@ -261,8 +262,7 @@ class SmallQP:
         bc: FloatArray,
     ) -> QPOutcome | None:
         if self._h is None:
-            h = highspy.Highs()
-            h.setOptionValue("output_flag", False)
+            h = new_highs()
             # the candidates are re-checked at 1e-9 of the problem's scale: keep HiGHS below it
             h.setOptionValue("primal_feasibility_tolerance", 1e-10)
             h.setOptionValue("dual_feasibility_tolerance", 1e-10)
