@@ -165,6 +165,17 @@ def test_jobs_share_seeds_across_methods_and_eps_and_respect_caps():
     assert episode_seed(7, 0) == jobs[0].seed and episode_seed(7, 0) != episode_seed(8, 0)
 
 
+def test_method_horizons_replace_the_sweep_horizons():
+    sweep = tiny_sweep(methods=(REACH, EXACT), horizons=(1, 3, 5), method_horizons=(("exact/highs", (1, 3)),))
+    jobs = make_jobs(sweep, TASKS)
+    assert sorted({(j.formulation, j.horizon) for j in jobs}) == [
+        ("exact", 1), ("exact", 3), ("reach", 1), ("reach", 3), ("reach", 5),
+    ]
+    assert full_config().sweep("horizon-dubins").horizons_for(EXACT) == (1, 3)
+    with pytest.raises(ValidationError, match=re.escape("`method_horizons['exact/highs'][0]` must be an integer >= 1")):
+        tiny_sweep(method_horizons=(("exact/highs", (0,)),))
+
+
 def test_make_jobs_needs_enough_tasks():
     with pytest.raises(ValidationError, match=re.escape("`tasks` has 1 entries; sweep 'table1-pendulum' needs 2.")):
         make_jobs(tiny_sweep(), TASKS[:1])

@@ -17,6 +17,7 @@ from milpreach.errors import ValidationError
 __all__ = [
     "ENVS",
     "EXACT",
+    "EXACT_HORIZONS",
     "NAIVE",
     "PLANTS",
     "REACH",
@@ -133,6 +134,9 @@ class SweepConfig:
     method_episodes : tuple of (str, int)
         Per-method caps on the number of episodes, by ``Method.label``: a slow controller
         (``exact/highs``) runs on the first ``n`` tasks only.
+    method_horizons : tuple of (str, tuple of int)
+        Per-method horizons, by ``Method.label``, replacing ``horizons`` for that method
+        (the exact MILP step grows steeply with ``N``).
     """
 
     name: str
@@ -146,6 +150,7 @@ class SweepConfig:
     plants: tuple[str, ...] = ("nndm",)
     seed: int = 0
     method_episodes: tuple[tuple[str, int], ...] = ()
+    method_horizons: tuple[tuple[str, tuple[int, ...]], ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
@@ -171,21 +176,28 @@ class SweepConfig:
             (str(label), check_positive_int(f"method_episodes[{label!r}]", n)) for label, n in self.method_episodes
         )
         object.__setattr__(self, "method_episodes", caps)
+        per_method = tuple(
+            (str(label), _ints(f"method_horizons[{label!r}]", hs)) for label, hs in self.method_horizons
+        )
+        object.__setattr__(self, "method_horizons", per_method)
 
     def episodes_for(self, method: Method) -> int:
         """How many episodes ``method`` runs (its cap, or ``episodes``)."""
         cap = dict(self.method_episodes).get(method.label, self.episodes)
         return min(cap, self.episodes)
 
+    def horizons_for(self, method: Method) -> tuple[int, ...]:
+        """The horizons ``method`` runs (its own, or ``horizons``)."""
+        return dict(self.method_horizons).get(method.label, self.horizons)
+
     def without(self, method: Method) -> SweepConfig:
         """The same sweep without ``method`` (used when a controller is not available)."""
         return replace(self, methods=tuple(m for m in self.methods if m != method))
 
-    def scaled(self, episodes: int, **caps: int) -> SweepConfig:
-        """The same sweep on ``episodes`` tasks, with new per-method caps (``exact=2``)."""
-        labels = {m.formulation: m.label for m in self.methods}
-        method_episodes = tuple((labels[f], n) for f, n in caps.items() if f in labels)
-        return replace(self, episodes=episodes, method_episodes=method_episodes)
+    def scaled(self, episodes: int) -> SweepConfig:
+        """The same sweep on ``episodes`` tasks (per-method caps kept, and clipped to ``episodes``)."""
+        caps = tuple((label, min(n, episodes)) for label, n in self.method_episodes)
+        return replace(self, episodes=episodes, method_episodes=caps)
 
 
 @dataclass(frozen=True)
@@ -283,55 +295,62 @@ def episode_seed(sweep_seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([sweep_seed, episode]).generate_state(1)[0])
 
 
+#: The exact MILP step at N = 5 took 15-46 s (Pendulum) and 170-480 s (DubinsCar) per
+#: step on the development machine, against about 0.4 s and 1 s at N = 3: the horizon
+#: study runs ``exact`` at N = 1 and 3 only.
+EXACT_HORIZONS = (1, 3)
+
+
 def full_config() -> ReproductionConfig:
     """The paper's protocol (Section 5): 50 Pendulum and 20 DubinsCar episodes per setting."""
+    exact_horizons = (("exact/highs", EXACT_HORIZONS),)
     return ReproductionConfig(
         name="full",
         sweeps=(
             SweepConfig(
                 "table1-pendulum", "pendulum", episodes=50, steps=50, eps=(1.0, 0.1, 0.01),
-                methods=(TUBE, REACH, EXACT), seed=1, method_episodes=(("exact/highs", 20),),
+                methods=(TUBE, REACH, EXACT), seed=1,
             ),
             SweepConfig(
                 "table1-dubins", "dubins", episodes=20, steps=20, eps=(0.1, 0.01, 0.001),
-                methods=(TUBE, REACH, EXACT), seed=2, method_episodes=(("exact/highs", 10),),
+                methods=(TUBE, REACH, EXACT), seed=2,
             ),
             SweepConfig(
                 "table3", "dubins", episodes=20, steps=20, eps=(1.0, 0.1, 0.01),
                 methods=(NAIVE, REACH, EXACT), tasks="near-constraint", seed=3,
-                method_episodes=(("exact/highs", 10),),
             ),
             SweepConfig(
                 "horizon-pendulum", "pendulum", episodes=10, steps=50, eps=(0.1,),
                 methods=(REACH, EXACT), horizons=(1, 3, 5), seed=4, method_episodes=(("exact/highs", 5),),
+                method_horizons=exact_horizons,
             ),
             SweepConfig(
                 "horizon-dubins", "dubins", episodes=10, steps=20, eps=(0.1,),
                 methods=(REACH, EXACT), horizons=(1, 3, 5), seed=5, method_episodes=(("exact/highs", 5),),
+                method_horizons=exact_horizons,
             ),
             SweepConfig(
                 "mismatch-pendulum", "pendulum", episodes=20, steps=50, eps=(0.1,),
-                methods=(TUBE, REACH, EXACT), plants=("nndm", "true"), seed=1, method_episodes=(("exact/highs", 10),),
+                methods=(TUBE, REACH, EXACT), plants=("nndm", "true"), seed=1,
             ),
             SweepConfig(
                 "mismatch-dubins", "dubins", episodes=20, steps=20, eps=(0.1,),
-                methods=(TUBE, REACH, EXACT), plants=("nndm", "true"), seed=2, method_episodes=(("exact/highs", 10),),
+                methods=(TUBE, REACH, EXACT), plants=("nndm", "true"), seed=2,
             ),
         ),
     )
 
 
 def quick_config() -> ReproductionConfig:
-    """The same experiments on a few episodes each (about two minutes on two cores)."""
+    """The same experiments on a few episodes each (about two minutes on two idle cores)."""
     full = full_config()
     episodes = {
-        "table1-pendulum": (4, 2),
-        "table1-dubins": (3, 2),
-        "table3": (3, 2),
-        "horizon-pendulum": (2, 1),
-        "horizon-dubins": (2, 1),
-        "mismatch-pendulum": (2, 1),
-        "mismatch-dubins": (2, 1),
+        "table1-pendulum": 4,
+        "table1-dubins": 3,
+        "table3": 3,
+        "horizon-pendulum": 1,
+        "horizon-dubins": 1,
+        "mismatch-pendulum": 2,
+        "mismatch-dubins": 2,
     }
-    sweeps = tuple(s.scaled(episodes[s.name][0], exact=episodes[s.name][1]) for s in full.sweeps)
-    return replace(full, name="quick", sweeps=sweeps)
+    return replace(full, name="quick", sweeps=tuple(s.scaled(episodes[s.name]) for s in full.sweeps))

@@ -201,7 +201,7 @@ def make_jobs(sweep: SweepConfig, tasks: Sequence[Task] | None = None) -> list[J
     for plant in sweep.plants:
         for eps in sweep.eps:
             for method in sweep.methods:
-                for horizon in sweep.horizons:
+                for horizon in sweep.horizons_for(method):
                     for i in range(sweep.episodes_for(method)):
                         x0, target = tasks[i]
                         jobs.append(
