@@ -582,13 +582,17 @@ def figure_pendulum(
 
 def figure_dubins(
     path: Path, results: Sequence[EpisodeResult], sweep: str, eps: float, episodes: Sequence[int] = (0, 1, 2),
-    title: str = "DubinsCar",
+    title: str = "DubinsCar", ylim: tuple[float, float] = (-1.1, 1.1),
 ) -> Path | None:
-    """Car paths in the plane, one panel per method, colored by time (the paper's Figs. 7-8)."""
+    """Car paths in the plane, one panel per method, colored by time (the paper's Figs. 7-8).
+
+    ``ylim`` zooms on a band of ``p_y`` (the near-constraint tasks run along ``p_y = 1``).
+    """
     methods = _methods(results, sweep)
     if not methods:
         return None
-    fig, axes = _figure(1, len(methods), width=4.0, height=4.0)
+    square = ylim == (-1.1, 1.1)
+    fig, axes = _figure(1, len(methods), width=4.0, height=4.0 if square else 2.6)
     drawn = False
     for ax, m in zip(axes[0], methods, strict=True):
         for ep in episodes:
@@ -604,8 +608,9 @@ def figure_dubins(
                 ax.plot(r.job.target[0], r.job.target[1], "r*", ms=10)
         ax.plot([-1, 1, 1, -1, -1], [-1, -1, 1, 1, -1], "k-", lw=1)
         ax.set_xlim(-1.1, 1.1)
-        ax.set_ylim(-1.1, 1.1)
-        ax.set_aspect("equal")
+        ax.set_ylim(*ylim)
+        if square:
+            ax.set_aspect("equal")
         ax.set_title(f"{m}")
         ax.set_xlabel("p_x")
         ax.set_ylabel("p_y")
@@ -712,7 +717,7 @@ def write_figures(
         figure_dubins(out_dir / "trajectories_dubins.png", results, "table1-dubins", trajectory_eps),
         figure_dubins(
             out_dir / "trajectories_near_constraint.png", results, "table3", trajectory_eps,
-            title="DubinsCar near the constraint",
+            title="DubinsCar near the constraint p_y <= 1", ylim=(0.7, 1.05),
         ),
         figure_sets(out_dir / "sets_along_trajectory.png", results, set_panels),
         figure_horizon(out_dir / "horizon.png", rows),
