@@ -70,9 +70,10 @@ def test_every_subcommand_has_help():
         assert exc.value.code == 0
 
 
-def test_console_script_entry_point_runs():
+@pytest.mark.parametrize("module", ["milpreach.cli", "milpreach"])
+def test_module_entry_points_run(module):
     done = subprocess.run(
-        [sys.executable, "-m", "milpreach.cli", "--help"], capture_output=True, text=True, check=False, timeout=120
+        [sys.executable, "-m", module, "--help"], capture_output=True, text=True, check=False, timeout=120
     )
-    assert done.returncode == 0
+    assert done.returncode == 0, done.stderr
     assert "reproduce" in done.stdout
