@@ -159,18 +159,31 @@ def test_node_limit_is_sound_too() -> None:
 
 
 # ---------------------------------------------------------------------- invariant 4: re-checks
-def test_a_solution_that_does_not_resimulate_raises(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("condensed", [True, False])
+def test_a_solution_that_does_not_resimulate_raises(monkeypatch: pytest.MonkeyPatch, condensed: bool) -> None:
     dyn, x0, us, eps = three_layer_case(7, 2)
-    real_encode = exact_module.encode
+    name = "condense" if condensed else "encode"
+    real = getattr(exact_module, name)
 
-    def wrong_encode(d: NNDM, *args: object, **kwargs: object):  # type: ignore[no-untyped-def]
-        enc = real_encode(NNDM(d.net, d.state_dim, dt=2 * d.dt), *args, **kwargs)  # type: ignore[arg-type]
+    def wrong(d: NNDM, *args: object, **kwargs: object):  # type: ignore[no-untyped-def]
+        enc = real(NNDM(d.net, d.state_dim, dt=2 * d.dt), *args, **kwargs)  # type: ignore[arg-type]
         return replace(enc, dyn=d)  # the model now disagrees with the dynamics it claims
 
-    monkeypatch.setattr(exact_module, "encode", wrong_encode)
+    monkeypatch.setattr(exact_module, name, wrong)
     with pytest.raises(SolverError, match=re.escape("the MILP solution does not re-simulate: encoded x_")):
-        reach(dyn, x0, us, eps, method="exact")
-    assert reach(dyn, x0, us, eps, method="exact", recheck=False).sound  # nothing checked, nothing raised
+        reach(dyn, x0, us, eps, method="exact", condensed=condensed)
+    assert reach(dyn, x0, us, eps, method="exact", recheck=False, condensed=condensed).sound  # nothing checked
+
+
+def test_a_condensed_solution_off_the_rows_raises() -> None:
+    dyn, x0, us, eps = three_layer_case(7, 1)
+    ce = exact_module.condense(dyn, 1, x0, control_boxes(dyn, us, eps))
+    y = ce.assignment(x0.center, us)
+    exact_module.check_condensed_solution(ce, y)  # a forward pass is a feasible point
+    bent = np.array(y)
+    bent[ce.z_cols[0]] += 0.5  # the ReLU output no longer matches its pre-activation
+    with pytest.raises(SolverError, match=re.escape("the MILP solution violates the condensed encoding by")):
+        exact_module.check_condensed_solution(ce, bent, simulated=ce.states(bent))
 
 
 def test_recheck_solution_invariant() -> None:

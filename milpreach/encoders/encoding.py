@@ -409,14 +409,21 @@ def _net_controls(controls: Sequence[Box], eps: FloatArray | None) -> list[Box]:
     return [Box._trusted(U.lower - eps, U.upper + eps) for U in controls]
 
 
-def _crown_bounds(graph: HorizonGraph, bounds: dict[Node, Box], x0: Box, net_controls: list[Box]) -> dict[Node, Box]:
-    """IBP boxes tightened by per-step and recursion reach (states) and CROWN (pre-activations)."""
+def _crown_bounds(
+    graph: HorizonGraph, bounds: dict[Node, Box], x0: Box, net_controls: list[Box], final_state: bool = True
+) -> dict[Node, Box]:
+    """IBP boxes tightened by per-step and recursion reach (states) and CROWN (pre-activations).
+
+    Without ``final_state`` the box of ``x_N`` stays IBP's: no pre-activation depends on it,
+    so an encoding that needs no column bound for ``x_N`` skips its reach (all of it at N = 1).
+    """
     from milpreach.bounds.reach import reach_boxes
 
     dyn, N = graph.dyn, graph.horizon
-    per = reach_boxes(dyn, x0, net_controls, "per-step").boxes
-    rec = reach_boxes(dyn, x0, net_controls, "recursion").boxes
-    for i in range(1, N + 1):
+    last = N if final_state else N - 1
+    per = reach_boxes(dyn, x0, net_controls[:last], "per-step").boxes if last else ()
+    rec = reach_boxes(dyn, x0, net_controls[:last], "recursion").boxes if last else ()
+    for i in range(1, last + 1):
         s = _meet(bounds[("x", i)], per[i - 1].lower, per[i - 1].upper)
         bounds[("x", i)] = _meet(s, rec[i - 1].lower, rec[i - 1].upper)
     if dyn.net.n_layers > 1:
@@ -464,7 +471,12 @@ def _custom_bounds(graph: HorizonGraph, given: Mapping[Any, Any], bounds: dict[N
 
 
 def _node_bounds(
-    graph: HorizonGraph, method: Any, x0: Box, controls: list[Box], eps: FloatArray | None
+    graph: HorizonGraph,
+    method: Any,
+    x0: Box,
+    controls: list[Box],
+    eps: FloatArray | None,
+    final_state: bool = True,
 ) -> tuple[dict[Node, Box], str]:
     inputs = graph.input_boxes(x0, controls, eps)
     ibp = graph.interval_bounds(inputs)
@@ -475,7 +487,7 @@ def _node_bounds(
     if method == "ibp":
         return bounds, "ibp"
     net_controls = _net_controls(controls, eps)
-    bounds = _crown_bounds(graph, bounds, x0, net_controls)
+    bounds = _crown_bounds(graph, bounds, x0, net_controls, final_state)
     if method == "unrolled":
         bounds = _unrolled_bounds(graph, inputs, bounds)
     return bounds, str(method)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import heapq
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import highspy
@@ -21,9 +22,15 @@ from milpreach.solvers.highs import HighsSolver
 from milpreach.solvers.result import MILPResult, Sense, relative_gap
 from milpreach.solvers.status import SolveStatus
 
-__all__ = ["branch_and_bound"]
+__all__ = ["Branching", "Heuristic", "branch_and_bound"]
 
 _INT_TOL = 1e-9
+
+#: A primal heuristic: from a node's LP point, a feasible point of the MILP and its objective
+#: value (in the model's own sense, offset included), or None when it finds none.
+Heuristic = Callable[[FloatArray], "tuple[float, FloatArray] | None"]
+#: A branching score: from a node's LP point, a score per column (only integer ones are read).
+Branching = Callable[[FloatArray], ArrayLike]
 
 
 class _LPFailed(Exception):
@@ -40,6 +47,8 @@ def branch_and_bound(
     mip_abs_gap: float = 1e-7,
     node_limit: int | None = None,
     warm_start: ArrayLike | None = None,
+    heuristic: Heuristic | None = None,
+    branching: Branching | None = None,
 ) -> MILPResult:
     r"""Solve the solver's current MILP by best-first branch and bound over HiGHS LPs.
 
@@ -67,7 +76,19 @@ def branch_and_bound(
     node_limit : int, optional
         At most this many LPs after the root; ``NODE_LIMIT`` beyond.
     warm_start : array_like, shape ``(n_cols,)``, optional
-        Its integer part, rounded and fixed, is tried first as an incumbent.
+        Its integer part, rounded and fixed, is tried first as an incumbent (with a
+        ``heuristic``: the heuristic's point from it, no LP).
+    heuristic : callable, optional
+        ``heuristic(x) -> (value, point) | None``, called on every node's LP point: a
+        feasible point of the MILP and its objective value, offered as an incumbent (for a
+        ReLU encoding, the forward pass of the LP point's inputs: a trajectory, so always
+        feasible). Trusted: a point it returns must be feasible.
+    branching : callable, optional
+        ``branching(x) -> scores``, shape ``(n_cols,)``: the node branches on the
+        fractional integer column of highest positive score (for a ReLU encoding, how far
+        the LP's output exceeds the ReLU of its pre-activation, weighted by the
+        objective). Without one, or when no fractional column scores > 0, on the most
+        fractional column.
 
     Returns
     -------
@@ -105,7 +126,7 @@ def branch_and_bound(
             return None
         if status != highspy.HighsModelStatus.kOptimal:
             raise _LPFailed(h.modelStatusToString(status))
-        return sign * float(h.getInfo().objective_function_value), np.array(h.getSolution().col_value)
+        return sign * float(h.getObjectiveValue()), np.array(h.getSolution().col_value)
 
     best_val = math.inf
     best_x: FloatArray | None = None
@@ -117,17 +138,29 @@ def branch_and_bound(
     def gap_tol() -> float:
         return max(abs_, rel * abs(best_val)) if math.isfinite(best_val) else 0.0
 
+    def offer(x: FloatArray) -> None:
+        nonlocal best_val, best_x
+        if heuristic is None:
+            return
+        got = heuristic(x)
+        if got is not None and sign * got[0] < best_val:
+            best_val, best_x = sign * float(got[0]), np.array(got[1], dtype=np.float64)
+
     try:
         if warm_start is not None and ints.size:
             ws = np.asarray(warm_start, dtype=np.float64).reshape(-1)
             if ws.shape == (solver.n_cols,):
-                fixed = np.clip(np.round(ws[ints]), lo0, hi0)
-                got = lp(fixed, fixed)
-                if got is not None:
-                    best_val, best_x = got
-                    best_x[ints] = fixed
+                if heuristic is not None:
+                    offer(ws)
+                else:
+                    fixed = np.clip(np.round(ws[ints]), lo0, hi0)
+                    got = lp(fixed, fixed)
+                    if got is not None:
+                        best_val, best_x = got
+                        best_x[ints] = fixed
         root = lp(lo0, hi0)
         if root is not None:
+            offer(root[1])
             heapq.heappush(open_nodes, (root[0], 0, lo0, hi0))
             pending[0] = root[1]
         counter = 1
@@ -146,6 +179,10 @@ def branch_and_bound(
             v = x[ints]
             frac = np.abs(v - np.round(v))
             j = int(np.argmax(frac)) if frac.size else -1
+            if branching is not None and j >= 0 and frac[j] > _INT_TOL:
+                score = np.where(frac > _INT_TOL, np.asarray(branching(x), dtype=np.float64)[ints], -np.inf)
+                if score.max() > 0.0:
+                    j = int(np.argmax(score))
             if j < 0 or frac[j] <= _INT_TOL:
                 fixed = np.clip(np.round(v), lo, hi)
                 got = (bound, x) if not frac.any() else lp(fixed, fixed)
@@ -155,6 +192,8 @@ def branch_and_bound(
                 continue
             for child_lo, child_hi in _children(lo, hi, j, v[j]):
                 got = lp(child_lo, child_hi)
+                if got is not None:
+                    offer(got[1])
                 if got is None or got[0] >= best_val - gap_tol():
                     continue
                 heapq.heappush(open_nodes, (got[0], counter, child_lo, child_hi))

@@ -13,7 +13,7 @@ import sys
 import time
 from collections.abc import Mapping
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import highspy
 import numpy as np
@@ -25,6 +25,9 @@ from milpreach.encoders.model import MILPModel
 from milpreach.errors import ShapeError, SolverError, ValidationError
 from milpreach.solvers.result import MILPResult, Sense, relative_gap
 from milpreach.solvers.status import SolveStatus, from_highs
+
+if TYPE_CHECKING:  # pragma: no cover
+    from milpreach.solvers.bnb import Branching, Heuristic
 
 __all__ = [
     "HighsSolver",
@@ -318,6 +321,8 @@ class HighsSolver:
         warm_start: ArrayLike | None = None,
         relax: bool = False,
         method: str = "auto",
+        heuristic: Heuristic | None = None,
+        branching: Branching | None = None,
     ) -> MILPResult:
         """Solve the current model.
 
@@ -345,6 +350,9 @@ class HighsSolver:
             ``"auto"``: branch and bound for up to :data:`AUTO_BNB_NODES` LPs, then HiGHS's
             MIP warm-started from its incumbent (small ReLU MILPs close in a few LPs, far
             below HiGHS's ~10 ms set-up per MIP; large ones need HiGHS's cuts).
+        heuristic, branching : callable, optional
+            A primal heuristic and a branching score for the branch and bound (see
+            :func:`~milpreach.solvers.bnb.branch_and_bound`); unused by ``"mip"``.
 
         Returns
         -------
@@ -355,7 +363,17 @@ class HighsSolver:
             raise ValidationError(f"`method` must be 'mip', 'bnb' or 'auto'; got {method!r}.")
         if method != "mip" and self.is_mip and not relax:
             return self._solve_bnb(
-                objective, sense, offset, time_limit, mip_rel_gap, mip_abs_gap, node_limit, warm_start, method
+                objective,
+                sense,
+                offset,
+                time_limit,
+                mip_rel_gap,
+                mip_abs_gap,
+                node_limit,
+                warm_start,
+                method,
+                heuristic,
+                branching,
             )
         h = self._h
         if objective is not None:
@@ -397,6 +415,8 @@ class HighsSolver:
         node_limit: int | None,
         warm_start: ArrayLike | None,
         method: str,
+        heuristic: Heuristic | None = None,
+        branching: Branching | None = None,
     ) -> MILPResult:
         from milpreach.solvers.bnb import branch_and_bound
 
@@ -412,7 +432,14 @@ class HighsSolver:
         abs_ = 1e-9 if mip_abs_gap is None else mip_abs_gap
         budget = node_limit if method == "bnb" else min(node_limit or AUTO_BNB_NODES, AUTO_BNB_NODES)
         res = branch_and_bound(
-            self, time_limit=time_limit, node_limit=budget, warm_start=warm_start, mip_rel_gap=rel, mip_abs_gap=abs_
+            self,
+            time_limit=time_limit,
+            node_limit=budget,
+            warm_start=warm_start,
+            mip_rel_gap=rel,
+            mip_abs_gap=abs_,
+            heuristic=heuristic,
+            branching=branching,
         )
         if method == "bnb" or res.status in (SolveStatus.OPTIMAL, SolveStatus.INFEASIBLE):
             return res
