@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from milpreach.control.tube_sets import (
+    _openblas_libraries,
+    blas_single_threaded,
     disturbance_sum,
     dlqr,
     mrpi_alpha,
@@ -16,7 +18,7 @@ from milpreach.control.tube_sets import (
     mrpi_outer,
 )
 from milpreach.errors import ShapeError, SolverError, ValidationError
-from milpreach.sets import Box, Zonotope
+from milpreach.sets import Box, HPolytope, Zonotope
 
 # The example of Raković, Kerrigan, Kouramas, Mayne (2005), eq. (15): a double integrator
 # with the gain K = -[1.17, 1.03] and w in the unit infinity ball.
@@ -252,3 +254,77 @@ class TestMrpiErrors:
         msg = "mrpi_alpha needs a full-dimensional `W`; its generators do not span R^n."
         with pytest.raises(ValidationError, match=re.escape(msg)):
             mrpi_alpha(ACL_PAPER, Zonotope([0.0, 0.0], B_PAPER), 3)
+
+
+# ====================================================================== Algorithm 1 in batches
+def algorithm1_term_by_term(Acl: np.ndarray, G: np.ndarray, epsilon: float) -> tuple[int, float, np.ndarray]:
+    """The paper's loop, one term per iteration: ``s``, ``alpha`` and the generators of Z (centred W)."""
+    P = Zonotope(np.zeros(G.shape[0]), G).to_hpolytope()
+    power = np.eye(G.shape[0])
+    support = np.zeros(G.shape[0])
+    blocks = []
+    for s in range(1, 100_000):
+        blocks.append(power @ G)
+        support += np.abs(blocks[-1]).sum(axis=1)
+        power = Acl @ power
+        alpha = float((np.abs(P.H @ power @ G).sum(axis=1) / P.h).max())
+        if alpha < 1.0 and alpha / (1.0 - alpha) * support.max() <= epsilon:
+            return s, alpha, np.concatenate(blocks, axis=1) / (1.0 - alpha)
+    raise AssertionError("no convergence")
+
+
+@pytest.mark.parametrize(("rho", "seed"), [(0.5, 0), (0.9, 1), (0.97, 2), (0.995, 3)])
+def test_batched_algorithm_matches_the_term_by_term_loop(rho: float, seed: int) -> None:
+    # rho = 0.995 needs over 256 terms: the answer crosses several batches
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(3, 3))
+    Acl = rho * A / np.abs(np.linalg.eigvals(A)).max()
+    G = rng.normal(size=(3, 4))
+    s, alpha, gens = algorithm1_term_by_term(Acl, G, 1e-3)
+    r = mrpi_approximation(Acl, Zonotope(np.zeros(3), G), epsilon=1e-3, max_terms=5000)
+    assert r.s == s
+    assert r.alpha == pytest.approx(alpha, rel=1e-9)
+    np.testing.assert_allclose(r.zonotope.generators, gens, rtol=1e-9, atol=1e-12)
+    # the term limit is honoured exactly at s, also inside a batch
+    assert mrpi_approximation(Acl, Zonotope(np.zeros(3), G), epsilon=1e-3, max_terms=s).s == s
+    with pytest.raises(SolverError, match=re.escape(f"within `max_terms` = {s - 1} terms")):
+        mrpi_approximation(Acl, Zonotope(np.zeros(3), G), epsilon=1e-3, max_terms=s - 1)
+
+
+# ====================================================================== BLAS threads
+def test_blas_single_threaded_restores_the_thread_counts() -> None:
+    libs = _openblas_libraries()
+    if not libs:
+        pytest.skip("no OpenBLAS is loaded in this process (not Linux, or another BLAS)")
+    before = [get() for get, _ in libs]
+    K0, _ = dlqr(A_PAPER, B_PAPER, np.eye(2), np.eye(1))
+    with blas_single_threaded():
+        assert [get() for get, _ in libs] == [1] * len(libs)
+        with blas_single_threaded():
+            K1, _ = dlqr(A_PAPER, B_PAPER, np.eye(2), np.eye(1))
+        assert [get() for get, _ in libs] == [1] * len(libs)  # the inner exit keeps the outer limit
+    assert [get() for get, _ in libs] == before
+    np.testing.assert_array_equal(K0, K1)  # one thread, the same numbers
+    with pytest.raises(RuntimeError, match="inside"), blas_single_threaded():
+        raise RuntimeError("inside")
+    assert [get() for get, _ in libs] == before
+
+
+# ====================================================================== X ⊖ Z emptiness
+@pytest.mark.parametrize("seed", range(6))
+def test_tightened_emptiness_agrees_with_the_lp(seed: int) -> None:
+    from milpreach.control.tube import _tightened_empty
+
+    rng = np.random.default_rng(seed)
+    angles = np.arange(6) * np.pi / 3 + rng.uniform(-0.2, 0.2, size=6)
+    H = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    P = HPolytope(H, rng.uniform(0.5, 1.5, size=6))  # bounded, the origin in its interior
+    for scale in (0.0, 0.3, 0.8, 1.5, 3.0):  # from "origin is a witness" to empty
+        shrink = scale * rng.uniform(0.5, 1.5, size=6)
+        expected = HPolytope(H, P.h - shrink).is_empty()
+        assert _tightened_empty(P, shrink) is expected
+    assert not _tightened_empty(P, np.zeros(6))
+    one_row = np.zeros(6)
+    one_row[0] = P.h[0] + 0.1  # the origin fails this row, points on the far side do not
+    assert not _tightened_empty(P, one_row)
+    assert _tightened_empty(P, P.h + 10.0)  # every row pushed past the origin by 10: empty (an LP decides)

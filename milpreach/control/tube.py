@@ -24,9 +24,9 @@ from milpreach.control.mpc import (
     state_violation,
 )
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
-from milpreach.control.tube_sets import dlqr, mrpi_approximation
+from milpreach.control.tube_sets import blas_single_threaded, dlqr, mrpi_approximation
 from milpreach.errors import SolverError, ValidationError
-from milpreach.sets import Box, Zonotope, pontryagin_difference
+from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference
 
 __all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at"]
 
@@ -51,6 +51,18 @@ def linearize(prob: RobustTracking, x: ArrayLike, u: ArrayLike) -> tuple[FloatAr
     return readonly(np.eye(nx) + dt * J[:, :nx]), readonly(dt * J[:, nx:])
 
 
+def _tightened_empty(P: HPolytope, shrink: FloatArray) -> bool:
+    """Whether ``{x : H x <= h - shrink}`` (``P ⊖ Z``) is empty.
+
+    A witness first: when the origin satisfies every row (the usual case, ``X`` holds the
+    origin and ``Z`` is small) the set is not empty, without the feasibility LP that
+    ``pontryagin_difference`` solves (about 1 ms by HiGHS, 13 ms under load).
+    """
+    if np.all(shrink <= P.h):
+        return False
+    return HPolytope._trusted(P.H, P.h - shrink).is_empty()
+
+
 @dataclass(frozen=True, eq=False)
 class TubeSets:
     r"""The tube of one step: gain, invariant set and tightened constraints.
@@ -71,7 +83,7 @@ class TubeSets:
     state_empty : bool
         True when some ``X ⊖ Z`` (or ``X_f ⊖ Z``) is empty.
     set_time : float
-        Seconds for the linearization, the gain and ``Z``.
+        Seconds for the linearization, the gain, ``Z`` and the tightened constraints.
     info : dict
         ``mrpi_terms`` (``s``), ``mrpi_alpha``, ``spectral_radius`` of ``A + B K``.
     """
@@ -125,18 +137,24 @@ def tube_sets_at(
         When the mRPI accuracy is not reached within ``max_terms``.
     """
     t0 = time.perf_counter()
-    A, B = linearize(prob, x, u)
-    K, _ = dlqr(A, B, prob.Q, prob.R)
-    approx = mrpi_approximation(
-        A + B @ K, Zonotope.from_box(prob.W).linear_map(B), epsilon=epsilon, max_terms=max_terms, relative=relative
-    )
-    Z = approx.zonotope
-    set_time = time.perf_counter() - t0
-    shrink = tuple(readonly(np.atleast_1d(Z.support(P.H))) for P, _ in state_constraint_blocks(prob))
-    empty = any(pontryagin_difference(P, Z) is None for P, _ in state_constraint_blocks(prob))
-    U1 = pontryagin_difference(prob.U, Z.linear_map(K))
-    controls = None if U1 is None else pontryagin_difference(U1, prob.W)
+    with blas_single_threaded():
+        A, B = linearize(prob, x, u)
+        K, _ = dlqr(A, B, prob.Q, prob.R)
+        approx = mrpi_approximation(
+            A + B @ K,
+            Zonotope.from_box(prob.W).linear_map(B),
+            epsilon=epsilon,
+            max_terms=max_terms,
+            relative=relative,
+        )
+        Z = approx.zonotope
+        blocks = state_constraint_blocks(prob)
+        shrink = tuple(readonly(np.atleast_1d(Z.support(P.H))) for P, _ in blocks)
+        empty = any(_tightened_empty(P, s) for (P, _), s in zip(blocks, shrink, strict=True))
+        U1 = pontryagin_difference(prob.U, Z.linear_map(K))
+        controls = None if U1 is None else pontryagin_difference(U1, prob.W)
     assert controls is None or isinstance(controls, Box)
+    set_time = time.perf_counter() - t0
     info = {"mrpi_terms": approx.s, "mrpi_alpha": approx.alpha, "spectral_radius": approx.spectral_radius}
     return TubeSets(A, B, K, Z, shrink, controls, empty, set_time, info)
 

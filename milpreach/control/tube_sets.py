@@ -6,7 +6,13 @@ invariant set ``Z`` of the error dynamics ``e+ = (A + B K) e + w``; both are bui
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import sys
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -17,12 +23,92 @@ from milpreach.sets import Box, Zonotope
 
 __all__ = [
     "MRPIApproximation",
+    "blas_single_threaded",
     "disturbance_sum",
     "dlqr",
     "mrpi_alpha",
     "mrpi_approximation",
     "mrpi_outer",
 ]
+
+
+# ====================================================================== BLAS threads
+# (get, set) symbol names of OpenBLAS's thread count, as exported by the builds NumPy, SciPy
+# and CasADi ship (``scipy_`` prefix, ``64_`` suffix for the 64-bit integer builds).
+_OPENBLAS_SYMBOLS = (
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+)
+# Packages that load their own OpenBLAS; the libraries are listed again once one more is imported.
+_BLAS_PACKAGES = ("numpy", "scipy.linalg", "casadi")
+_blas_lock = threading.Lock()
+_blas_libraries: list[tuple[Any, Any]] = []
+_blas_scanned: frozenset[str] | None = None
+_blas_depth = 0
+_blas_saved: list[int] = []
+
+
+def _openblas_libraries() -> list[tuple[Any, Any]]:
+    """The (get, set) thread-count functions of every OpenBLAS loaded in this process.
+
+    Found by listing the shared libraries mapped into the process, once per set of
+    imported BLAS-carrying packages (SciPy's and CasADi's copies load with them).
+    """
+    global _blas_libraries, _blas_scanned
+    import scipy.linalg  # noqa: F401 - loads SciPy's OpenBLAS, which solve_discrete_are uses
+
+    present = frozenset(name for name in _BLAS_PACKAGES if name in sys.modules)
+    if present == _blas_scanned:
+        return _blas_libraries
+    found: list[tuple[Any, Any]] = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({line.split()[-1] for line in fh if "openblas" in line.rsplit("/", 1)[-1].lower()})
+    except OSError:  # not Linux: no way to list the loaded libraries, leave the threads alone
+        paths = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, set_ in _OPENBLAS_SYMBOLS:
+            if hasattr(lib, get) and hasattr(lib, set_):
+                found.append((getattr(lib, get), getattr(lib, set_)))
+                break
+    _blas_libraries, _blas_scanned = found, present
+    return found
+
+
+@contextlib.contextmanager
+def blas_single_threaded() -> Iterator[None]:
+    """Run the block with every loaded OpenBLAS limited to one thread, then restore the counts.
+
+    The tube's matrices are 2x2 to 5x5, where OpenBLAS's threads only cost: on a loaded
+    2-core machine, ``scipy.linalg.solve_discrete_are`` measured 12 ms per triangular solve
+    with the default two threads and 10 us with one, and the woken threads kept spinning
+    through the IPOPT solve that followed (tube step 41 ms -> 13 ms). The results are the
+    same numbers: only the thread count changes. Nested and concurrent uses share one
+    saved state; the last one out restores it. Without ``/proc/self/maps`` (not Linux)
+    it does nothing.
+    """
+    global _blas_depth, _blas_saved
+    with _blas_lock:
+        libs = _openblas_libraries()
+        if _blas_depth == 0:
+            _blas_saved = [int(get()) for get, _ in libs]
+            for _, set_ in libs:
+                set_(1)
+        _blas_depth += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_depth -= 1
+            if _blas_depth == 0:
+                for (_, set_), n in zip(libs, _blas_saved, strict=True):
+                    set_(n)
 
 
 # ====================================================================== LQR
@@ -178,6 +264,10 @@ def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
     return P.H, P.h
 
 
+#: Largest number of terms of Algorithm 1 tested in one batch.
+_MAX_CHUNK = 256
+
+
 def _alpha(power: FloatArray, G: FloatArray, normals: FloatArray, offsets: FloatArray) -> float:
     r"""Smallest :math:`\alpha` with :math:`A^s W_0 \subseteq \alpha W_0` (eq. (11) of Raković et al.).
 
@@ -187,29 +277,48 @@ def _alpha(power: FloatArray, G: FloatArray, normals: FloatArray, offsets: Float
     return float((np.abs(normals @ power @ G).sum(axis=1) / offsets).max())
 
 
-def _algorithm1(
-    A: FloatArray, G: FloatArray, epsilon: float, max_terms: int
-) -> tuple[int, float, list[FloatArray], float]:
+def _algorithm1(A: FloatArray, G: FloatArray, epsilon: float, max_terms: int) -> tuple[int, float, FloatArray, float]:
     """Algorithm 1 of Raković et al. (2005) for the centred, full-dimensional ``W_0 = G [-1, 1]^m``.
 
-    Returns ``s``, ``alpha``, the blocks ``A^i G`` for ``i < s`` and ``M(s)``.
+    Returns ``s``, ``alpha``, the generators ``[G, A G, ..., A^(s-1) G]`` of ``F_s``
+    (shape ``(n, s m)``) and ``M(s)``.
     """
-    n = A.shape[0]
+    n, m = G.shape
     normals, offsets = _facets(G)
-    power = np.eye(n)  # A^(s-1) at the top of the loop
+    # The test of eq. (14) runs on chunks of consecutive s at once: batched products
+    # instead of one small product per term (the car near rest needs over 1000 terms).
+    # The chunk doubles, so a set needing few terms wastes little. steps[i] = A^i.
+    steps = np.empty((_MAX_CHUNK + 1, n, n))
+    steps[0] = np.eye(n)
+    filled = 1
+    while filled <= _MAX_CHUNK:
+        take = min(filled, _MAX_CHUNK + 1 - filled)
+        steps[filled : filled + take] = steps[:take] @ np.linalg.matrix_power(A, filled)
+        filled += take
+    power = np.eye(n)  # A^done
     support_e = np.zeros(n)  # h_{F_s}(e_j) = h_{F_s}(-e_j): W_0 is symmetric
-    blocks: list[FloatArray] = []
+    chunks: list[FloatArray] = []
     alpha = np.inf
-    for s in range(1, max_terms + 1):
-        block = power @ G
-        blocks.append(block)
-        support_e += np.abs(block).sum(axis=1)
-        power = A @ power
-        alpha = _alpha(power, G, normals, offsets)
-        M = float(support_e.max())
+    done, chunk = 0, 16
+    while done < max_terms:
+        k = min(chunk, max_terms - done)
+        powers = steps[: k + 1] @ power  # A^(done + i), i = 0..k
+        blocks = powers[:k] @ G  # A^(s-1) G for s = done+1 .. done+k
+        support = support_e + np.cumsum(np.abs(blocks).sum(axis=2), axis=0)
+        M = support.max(axis=1)
+        # eq. (11) for every s of the chunk: alpha(s) = max_i ||f_i^T A^s G||_1 / g_i
+        alphas = (np.abs(normals @ powers[1:] @ G).sum(axis=2) / offsets).max(axis=1)
         # eq. (14): alpha / (1 - alpha) * M(s) <= epsilon, written without the division
-        if alpha <= epsilon / (epsilon + M):
-            return s, alpha, blocks, M
+        hit = np.flatnonzero(alphas <= epsilon / (epsilon + M))
+        if hit.size:
+            i = int(hit[0])
+            chunks.append(blocks[: i + 1])
+            gens = np.concatenate(chunks).transpose(1, 0, 2).reshape(n, (done + i + 1) * m)
+            return done + i + 1, float(alphas[i]), gens, float(M[i])
+        chunks.append(blocks)
+        support_e, power, alpha = support[-1], powers[-1], float(alphas[-1])
+        done += k
+        chunk = min(2 * chunk, _MAX_CHUNK)
     raise SolverError(
         f"mRPI approximation: the accuracy `epsilon` = {epsilon:g} was not reached within "
         f"`max_terms` = {max_terms} terms (alpha = {alpha:.3g} at s = {max_terms}); "
@@ -314,8 +423,8 @@ def mrpi_approximation(
         inflation = eps / (2.0 * nu * m_bar)
         G = np.concatenate([G, inflation * N], axis=1)
         target = eps / 2.0
-    s, alpha, blocks, _ = _algorithm1(A, G, target, terms)
-    gens = np.concatenate(blocks, axis=1) / (1.0 - alpha)
+    s, alpha, gens, _ = _algorithm1(A, G, target, terms)
+    gens = gens / (1.0 - alpha)
     return MRPIApproximation(Zonotope._trusted(center, gens), s, alpha, eps, inflation, rho)
 
 
