@@ -51,9 +51,19 @@ from milpreach.experiments.report import (
     write_runs_json,
     write_table,
 )
-from milpreach.experiments.runner import EpisodeResult, Job, SerialExecutor, make_jobs, run_jobs
+from milpreach.experiments.runner import (
+    EpisodeResult,
+    Job,
+    SerialExecutor,
+    boundary_margin,
+    episode_tasks,
+    make_jobs,
+    run_jobs,
+)
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
+from milpreach.sets import Box
+from milpreach.systems.base import dubins_near_constraint_tasks, dubins_tasks, pendulum_initial_states
 
 PAPER_CSV = Path("/work/shared/paper_tables.csv")
 
@@ -109,6 +119,46 @@ def test_full_config_is_the_papers_protocol():
     assert cfg.sweep("mismatch-dubins").plants == ("nndm", "true")
     assert (cfg.feedback.steps, cfg.feedback.eps) == (35, 0.01)
     assert cfg.timing_eps == 0.1
+
+
+def test_edge_sweep_is_table3_with_targets_on_the_boundary():
+    cfg = full_config()
+    t3, edge = cfg.sweep("table3"), cfg.sweep("table3-edge")
+    assert edge.tasks == "near-constraint-edge"
+    assert (edge.episodes, edge.steps, edge.eps, edge.methods, edge.seed) == (
+        t3.episodes, t3.steps, t3.eps, t3.methods, t3.seed
+    )
+    # paired with table3: the same starts, target p_x and perturbation seeds
+    (s3, g3), (se, ge) = (
+        zip(*[(np.array(x0), np.array(t)) for x0, t in episode_tasks(sweep)], strict=True) for sweep in (t3, edge)
+    )
+    np.testing.assert_array_equal(np.array(s3), np.array(se))
+    np.testing.assert_array_equal(np.array(g3)[:, 0], np.array(ge)[:, 0])
+    assert np.all(np.array(ge)[:, 1] == 1.0) and np.all(np.array(g3)[:, 1] <= 0.95)
+    with pytest.raises(ValidationError, match=re.escape("`tasks` 'near-constraint-edge' exists for env 'dubins' only")):
+        tiny_sweep(tasks="near-constraint-edge")
+
+
+def test_quick_runs_the_first_tasks_of_the_full_run():
+    full, quick = full_config(), quick_config()
+    for q, f in zip(quick.sweeps, full.sweeps, strict=True):
+        assert episode_tasks(q) == episode_tasks(f)[: q.episodes], q.name
+
+
+def test_task_generators_are_prefix_stable():
+    for n in (1, 3, 7):
+        for draw in (dubins_tasks, dubins_near_constraint_tasks):
+            small, large = draw(n, seed=5), draw(20, seed=5)
+            np.testing.assert_array_equal(small[0], large[0][:n])
+            np.testing.assert_array_equal(small[1], large[1][:n])
+        np.testing.assert_array_equal(pendulum_initial_states(n, seed=5), pendulum_initial_states(20, seed=5)[:n])
+    starts, targets = dubins_near_constraint_tasks(20, seed=5, target_on_boundary=True)
+    base_starts, base_targets = dubins_near_constraint_tasks(20, seed=5)
+    np.testing.assert_array_equal(starts, base_starts)
+    np.testing.assert_array_equal(targets[:, [0, 2]], base_targets[:, [0, 2]])
+    assert np.all(targets[:, 1] == 1.0)
+    with pytest.raises(ValidationError, match=re.escape("`target_on_boundary` must be True or False; got 1.")):
+        dubins_near_constraint_tasks(2, target_on_boundary=1)  # type: ignore[arg-type]
 
 
 def test_quick_config_runs_the_same_sweeps_on_fewer_episodes():
@@ -244,6 +294,33 @@ def test_aggregate_by_hand():
     assert reach_row.steps == 6
 
 
+def test_boundary_margin():
+    X = Box([-1.0, -2.0], [1.0, 2.0])
+    assert boundary_margin(X, np.array([[0.0, 0.0], [0.5, 1.9]])) == pytest.approx(0.1)
+    assert boundary_margin(X, np.array([[1.0, 0.0]])) == 0.0
+    assert boundary_margin(X, np.array([[0.0, 0.0], [0.0, -2.25]])) == pytest.approx(-0.25)
+    assert np.isnan(boundary_margin(X, np.zeros((0, 2))))
+    assert np.isnan(boundary_margin(None, np.zeros((1, 2))))
+
+
+def test_aggregate_margin_median_and_iteration_limits():
+    jobs = make_jobs(tiny_sweep(episodes=2), TASKS)
+    results = [
+        replace(
+            fake_episode(j), boundary_margin=0.3 - 0.1 * i, iteration_limit_steps=i % 2,
+            solve_time=np.array([0.01, 0.02, 1.0]), solver_iterations=np.array([3.0, 4.0, np.nan]),
+        )
+        for i, j in enumerate(jobs)
+    ]
+    tube, reach_row = aggregate(results)
+    assert tube.boundary_margin == pytest.approx(0.2) and reach_row.boundary_margin == pytest.approx(0.0)
+    assert (tube.iteration_limit_steps, reach_row.iteration_limit_steps) == (1, 1)
+    assert tube.solve_time_median == pytest.approx(0.02) and tube.solve_time == pytest.approx(1.03 / 3)
+    assert tube.iterations == pytest.approx(3.5)  # the step without a count is left out
+    missing = aggregate([replace(r, boundary_margin=float("nan")) for r in results[:2]])[0]
+    assert np.isnan(missing.boundary_margin)
+
+
 def test_area_curves_mean_and_std_per_step():
     jobs = make_jobs(tiny_sweep(episodes=2, eps=(0.5,)), TASKS)
     results = [fake_episode(j) for j in jobs]
@@ -317,6 +394,23 @@ def test_check_qualitative_passes_and_fails_on_synthetic_rows():
     assert not err.passed and err.detail == "reach 0.6 vs tube 0.5"
     assert not claims["table3/eps=1: reach has no violation"].passed
     assert not claims["table3/eps=1: naive violates the constraint"].passed
+    assert not any(name.startswith("table3-edge") for name in claims)  # not run: no check
+
+
+def test_table3_claims_are_checked_per_task_set():
+    rows = [
+        synthetic_row(sweep="table3", env="dubins", eps=0.1, method="naive", violations=0, boundary_margin=0.04),
+        synthetic_row(sweep="table3", env="dubins", eps=0.1, method="reach", violations=0),
+        synthetic_row(sweep="table3-edge", env="dubins", eps=0.1, method="naive", violations=3, boundary_margin=-0.01),
+        synthetic_row(sweep="table3-edge", env="dubins", eps=0.1, method="reach", violations=0, cost=0.3),
+    ]
+    claims = _claims(rows)
+    plain = claims["table3/eps=0.1: naive violates the constraint"]
+    assert not plain.passed
+    assert plain.detail == "0 violations in 2 episodes; closest approach to the boundary of X 0.04"
+    assert claims["table3-edge/eps=0.1: naive violates the constraint"].passed
+    assert claims["table3-edge/eps=0.1: reach has no violation"].passed
+    assert not claims["table3-edge/eps=0.1: reach cost <= naive cost"].passed
 
 
 def test_check_qualitative_reports_missing_results_as_failed():
@@ -429,6 +523,10 @@ def tiny_config() -> ReproductionConfig:
                 tasks="near-constraint", seed=3,
             ),
             SweepConfig(
+                "table3-edge", "dubins", episodes=1, steps=2, eps=(0.1,), methods=(NAIVE,),
+                tasks="near-constraint-edge", seed=3,
+            ),
+            SweepConfig(
                 "mismatch-dubins", "dubins", episodes=1, steps=2, eps=(0.1,), methods=(REACH,),
                 plants=("nndm", "true"), seed=2,
             ),
@@ -481,6 +579,25 @@ def test_run_all_writes_every_file_with_the_right_columns(tiny_run):
     assert tiny_run.failed_episodes == 0
     plants = {(r.sweep, r.plant) for r in tiny_run.rows}
     assert ("mismatch-dubins", "true") in plants and ("mismatch-dubins", "nndm") in plants
+    with (out / "table3.csv").open() as fh:
+        t3 = list(csv.DictReader(fh))
+    cells = [(r["sweep"], r["method"]) for r in t3]
+    assert cells == [("table3", "naive"), ("table3", "reach"), ("table3-edge", "naive")]
+    assert (out / "trajectories_near_constraint_edge.png").stat().st_size > 0
+
+
+def test_episodes_record_the_boundary_margin_and_solver_iterations(tiny_run):
+    from milpreach import systems
+
+    X = systems.dubins_car().X
+    for e in tiny_run.episodes:
+        assert e.solver_iterations.shape == (e.job.steps,)
+        assert np.all(e.solver_iterations >= 1)  # every step here is an IPOPT solve
+        if e.job.env == "dubins" and e.job.plant == "nndm":
+            lower, upper = np.asarray(X.lower), np.asarray(X.upper)
+            want = float(np.min(np.minimum(e.states[1:] - lower, upper - e.states[1:])))
+            assert e.boundary_margin == pytest.approx(want)
+            assert (e.boundary_margin < 0) == (e.violations > 0)
 
 
 def test_run_all_summary_lists_cells_and_claims(tiny_run):

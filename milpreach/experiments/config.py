@@ -37,8 +37,11 @@ ENVS = ("pendulum", "dubins")
 #: ``"nndm"``: the closed loop runs on the NNDM itself (the paper); ``"true"``: on the
 #: RobotZoo ODE integrated with RK4 (model mismatch).
 PLANTS = ("nndm", "true")
-#: ``"paper"``: the paper's random tasks; ``"near-constraint"``: DubinsCar tasks near ``p_y = 1`` (Table 3).
-TASK_KINDS = ("paper", "near-constraint")
+#: ``"paper"``: the paper's random tasks; ``"near-constraint"``: DubinsCar tasks near ``p_y = 1``
+#: (Table 3, the reading of the issue: start and target ``p_y`` in ``[0.85, 0.95]``);
+#: ``"near-constraint-edge"``: the same starts with every target on ``p_y = 1`` (ours: with the
+#: first kind no state can come within 0.04 of the boundary, see ``table3-edge``).
+TASK_KINDS = ("paper", "near-constraint", "near-constraint-edge")
 
 
 @dataclass(frozen=True)
@@ -125,7 +128,7 @@ class SweepConfig:
         Controllers to compare; every one runs on the same tasks and perturbation seeds.
     horizons : tuple of int
         MPC horizons ``N`` (the paper: 1).
-    tasks : {"paper", "near-constraint"}
+    tasks : {"paper", "near-constraint", "near-constraint-edge"}
     plants : tuple of {"nndm", "true"}
         Simulated plants; with both, every controller runs on the NNDM and on the true
         ODE from the same tasks and perturbation seeds (the model-mismatch comparison).
@@ -157,8 +160,8 @@ class SweepConfig:
             raise ValidationError(f"`name` must be a non-empty string; got {self.name!r}.")
         _choice("env", self.env, ENVS)
         _choice("tasks", self.tasks, TASK_KINDS)
-        if self.tasks == "near-constraint" and self.env != "dubins":
-            raise ValidationError(f"`tasks` 'near-constraint' exists for env 'dubins' only; got env {self.env!r}.")
+        if self.tasks != "paper" and self.env != "dubins":
+            raise ValidationError(f"`tasks` {self.tasks!r} exists for env 'dubins' only; got env {self.env!r}.")
         plants = tuple(self.plants) if isinstance(self.plants, (tuple, list)) else (self.plants,)
         if not plants:
             raise ValidationError("`plants` must hold at least one of 'nndm', 'true'; got an empty sequence.")
@@ -256,7 +259,8 @@ class ReproductionConfig:
         ``"full"`` or ``"quick"`` (or a user's name).
     sweeps : tuple of SweepConfig
         Table 1 (``table1-pendulum``, ``table1-dubins``; Table 2 and the set-area and
-        trajectory figures are read from them), Table 3 (``table3``), the horizon study
+        trajectory figures are read from them), Table 3 (``table3``, and ``table3-edge`` on
+        the targets moved onto the boundary), the horizon study
         (``horizon-*``) and the model-mismatch runs (``mismatch-*``).
     feedback : FeedbackConfig
     timing_eps : float
@@ -319,6 +323,12 @@ def full_config() -> ReproductionConfig:
                 "table3", "dubins", episodes=20, steps=20, eps=(1.0, 0.1, 0.01),
                 methods=(NAIVE, REACH, EXACT), tasks="near-constraint", seed=3,
             ),
+            # Ours, beside Table 3: the same starts, target p_x and perturbations (seed 3),
+            # every target moved onto the boundary p_y = 1.
+            SweepConfig(
+                "table3-edge", "dubins", episodes=20, steps=20, eps=(1.0, 0.1, 0.01),
+                methods=(NAIVE, REACH, EXACT), tasks="near-constraint-edge", seed=3,
+            ),
             SweepConfig(
                 "horizon-pendulum", "pendulum", episodes=10, steps=50, eps=(0.1,),
                 methods=(REACH, EXACT), horizons=(1, 3, 5), seed=4, method_episodes=(("exact/highs", 5),),
@@ -348,6 +358,7 @@ def quick_config() -> ReproductionConfig:
         "table1-pendulum": 4,
         "table1-dubins": 3,
         "table3": 3,
+        "table3-edge": 3,
         "horizon-pendulum": 1,
         "horizon-dubins": 1,
         "mismatch-pendulum": 2,

@@ -49,6 +49,16 @@ class Row:
         Seconds per step: mean and standard deviation.
     set_area : float
         Mean set area per step (NaN for methods without sets).
+    solve_time_median : float
+        Median seconds per step in the solver (robust to the rare step that runs to the
+        solver's iteration limit, which dominates a 20-step mean).
+    iterations : float
+        Mean solver iterations per step (NaN when the solver reports none).
+    iteration_limit_steps : int
+        Steps whose IPOPT solve stopped at its iteration limit, summed over episodes.
+    boundary_margin : float
+        Closest approach of any visited state to the boundary of ``X`` (the smallest
+        :attr:`EpisodeResult.boundary_margin`; negative once a state left ``X``).
     """
 
     sweep: str
@@ -74,6 +84,10 @@ class Row:
     solve_time: float
     solve_time_std: float
     set_area: float
+    solve_time_median: float = float("nan")
+    iterations: float = float("nan")
+    iteration_limit_steps: int = 0
+    boundary_margin: float = float("nan")
 
     @property
     def label(self) -> str:
@@ -115,6 +129,11 @@ def aggregate(results: Iterable[EpisodeResult]) -> tuple[Row, ...]:
         set_time = _mean_std(_concat([r.set_time for r in good]))
         solve_time = _mean_std(_concat([r.solve_time for r in good]))
         area = _mean_std(_concat([r.set_area for r in good]))
+        solve_all = _concat([r.solve_time for r in good])
+        solve_all = solve_all[np.isfinite(solve_all)]
+        iterations = _mean_std(_concat([r.solver_iterations for r in good]))
+        margins = np.array([r.boundary_margin for r in good], dtype=np.float64)
+        margins = margins[np.isfinite(margins)]
         rows.append(
             Row(
                 sweep=sweep, env=env, eps=eps, method=method, solver=solver, horizon=horizon, plant=plant,
@@ -127,6 +146,10 @@ def aggregate(results: Iterable[EpisodeResult]) -> tuple[Row, ...]:
                 fallback_steps=int(sum(r.fallback_steps for r in eps_results)),
                 set_time=set_time[0], set_time_std=set_time[1],
                 solve_time=solve_time[0], solve_time_std=solve_time[1], set_area=area[0],
+                solve_time_median=float(np.median(solve_all)) if solve_all.size else float("nan"),
+                iterations=iterations[0],
+                iteration_limit_steps=int(sum(r.iteration_limit_steps for r in good)),
+                boundary_margin=float(margins.min()) if margins.size else float("nan"),
             )
         )
     return tuple(rows)

@@ -97,7 +97,9 @@ def table_rows(table: str, rows: Sequence[Row], paper: Mapping[PaperKey, float])
                 "plant": r.plant, "episodes": r.episodes, "failed_episodes": r.failed_episodes,
                 "fallback_steps": r.fallback_steps, "violating_episodes": r.violating_episodes,
                 "cost_std": r.cost_std, "error_std": r.error_std, "set_time_std": r.set_time_std,
-                "solve_time_std": r.solve_time_std, "set_area": r.set_area,
+                "solve_time_std": r.solve_time_std, "set_area": r.set_area, "sweep": r.sweep,
+                "solve_time_median": r.solve_time_median, "iterations": r.iterations,
+                "iteration_limit_steps": r.iteration_limit_steps, "boundary_margin": r.boundary_margin,
             }
         )
         if number in (1, 3):
@@ -134,13 +136,16 @@ _MD_COLUMNS: dict[str, tuple[tuple[str, str, int], ...]] = {
         ("paper_set_time_mean", "paper set mean", 3), ("paper_set_time_std", "paper set std", 3),
         ("solve_time", "solve time mean (s)", 4), ("solve_time_std", "solve time std", 4),
         ("paper_solve_time_mean", "paper solve mean", 3), ("paper_solve_time_std", "paper solve std", 3),
+        ("solve_time_median", "solve time median (s)", 4), ("iterations", "solver iterations per step", 2),
+        ("iteration_limit_steps", "steps at IPOPT's iteration limit", 0),
     ),
     "table3": (
-        ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0), ("episodes", "episodes", 0),
+        ("sweep", "tasks", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
+        ("episodes", "episodes", 0),
         ("cost", "cost", 3), ("paper_cost", "paper cost", 3), ("error", "error", 3),
         ("paper_error", "paper error", 2), ("violations", "violations", 0),
         ("violating_episodes", "episodes with violations", 0), ("infeasible_steps", "infeasible steps", 0),
-        ("fallback_steps", "fallback steps", 0),
+        ("fallback_steps", "fallback steps", 0), ("boundary_margin", "closest approach to the boundary of X", 4),
     ),
     "horizon": (
         ("env", "env", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
@@ -173,9 +178,18 @@ _NOTES = {
     "table2": (
         "Seconds per step on this machine (Python, CasADi/IPOPT, HiGHS); the paper's times are from its Julia "
         "implementation. Tube set time: linearization, LQR gain and the mRPI set; reach set time: one evaluation "
-        "of the recursion at the solution."
+        "of the recursion at the solution (the solver evaluates the same sets, as CasADi expressions, inside "
+        "its solve time). Both are wall-clock `time.perf_counter` around the same calls. A step that runs "
+        "to IPOPT's iteration limit costs about 50 ordinary steps, so the mean follows how many such steps "
+        "a sweep hit (last column); the median does not."
     ),
-    "table3": "Violations: visited states outside X, summed over episodes. The paper reports no violation counts.",
+    "table3": (
+        "Violations: visited states outside X, summed over episodes. The paper reports no violation counts. "
+        "Closest approach: the smallest distance of a visited state x_1..x_T to the boundary of X over the "
+        "episodes (negative: outside). Tasks `table3` are the reading of the paper's task (start and target "
+        "p_y in [0.85, 0.95]); `table3-edge` (ours) are the same starts, target p_x and perturbations with "
+        "every target moved onto the boundary p_y = 1."
+    ),
     "horizon": "Not in the paper (its N = 1); the same tasks and seeds for every N.",
     "mismatch": (
         "Not in the paper; plant 'true' integrates the ground-truth ODE with RK4 while the controller keeps "
@@ -295,6 +309,33 @@ def growth_acceleration(areas: np.ndarray) -> float:
     return float(last / middle)
 
 
+def _table3_checks(rows: Sequence[Row], sweep: str) -> list[Check]:
+    """Table 3's claims on one task set: no reach violation, some naive ones, reach cost <= naive."""
+    checks: list[Check] = []
+    for eps in sorted({r.eps for r in rows}, reverse=True):
+        reach, naive = _find(rows, sweep, None, eps, "reach"), _find(rows, sweep, None, eps, "naive")
+        tag = f"{sweep}/eps={eps:g}"
+        if _valid(reach):
+            assert reach is not None
+            checks.append(
+                Check(f"{tag}: reach has no violation", reach.violations == 0,
+                      f"{reach.violations} violations in {reach.episodes} episodes")
+            )
+        else:
+            checks.append(Check(f"{tag}: reach has no violation", False, "missing result"))
+        if _valid(naive):
+            assert naive is not None
+            checks.append(
+                Check(f"{tag}: naive violates the constraint", naive.violations > 0,
+                      f"{naive.violations} violations in {naive.episodes} episodes; closest approach to the "
+                      f"boundary of X {naive.boundary_margin:.3g}")
+            )
+        else:
+            checks.append(Check(f"{tag}: naive violates the constraint", False, "missing result"))
+        checks.append(_compare(f"{tag}: reach cost <= naive cost", reach, naive, "cost", "reach", "naive"))
+    return checks
+
+
 def check_qualitative(
     results: Any, feedback: tuple[FeedbackReach, FeedbackReach] | None = None
 ) -> tuple[Check, ...]:
@@ -303,7 +344,8 @@ def check_qualitative(
     Claims: reach cost and error <= tube in every Table 1 cell; reach set area below the
     tube set area (Fig. 4); reach faster than tube for sets and solver (Table 2); no
     violation with reach, some with naive, and a reach cost no higher than naive's near
-    the constraint (Table 3); the reachable
+    the constraint (Table 3, on the paper's task set ``table3`` and on ``table3-edge``, whose
+    targets lie on the boundary; a task set that was not run gives no check); the reachable
     set bounded with feedback and growing without (Fig. 6). "Bounded" is read as: both
     linear-bound systems :math:`\overline W_x + \overline W_u G_k` and
     :math:`\underline W_x + \underline W_u G_k` are Schur stable (the Remark's condition)
@@ -344,27 +386,8 @@ def check_qualitative(
         checks.append(
             _compare(f"{tag}: reach solve time <= tube solve time", reach, tube, "solve_time", "reach", "tube")
         )
-    t3 = sorted({r.eps for r in rows if r.sweep == "table3"}, reverse=True)
-    for eps in t3:
-        reach, naive = _find(rows, "table3", None, eps, "reach"), _find(rows, "table3", None, eps, "naive")
-        tag = f"table3/eps={eps:g}"
-        if _valid(reach):
-            assert reach is not None
-            checks.append(
-                Check(f"{tag}: reach has no violation", reach.violations == 0,
-                      f"{reach.violations} violations in {reach.episodes} episodes")
-            )
-        else:
-            checks.append(Check(f"{tag}: reach has no violation", False, "missing result"))
-        if _valid(naive):
-            assert naive is not None
-            checks.append(
-                Check(f"{tag}: naive violates the constraint", naive.violations > 0,
-                      f"{naive.violations} violations in {naive.episodes} episodes")
-            )
-        else:
-            checks.append(Check(f"{tag}: naive violates the constraint", False, "missing result"))
-        checks.append(_compare(f"{tag}: reach cost <= naive cost", reach, naive, "cost", "reach", "naive"))
+    for sweep in ("table3", "table3-edge"):
+        checks.extend(_table3_checks([r for r in rows if r.sweep == sweep], sweep))
     if feedback is not None:
         with_fb, without = feedback
         a_fb, a_no = with_fb.areas(), without.areas()
@@ -447,6 +470,8 @@ def episode_record(r: EpisodeResult) -> dict[str, Any]:
         "fallback_steps": r.fallback_steps,
         "wall_time": r.wall_time,
         "cpu_time": r.cpu_time,
+        "boundary_margin": r.boundary_margin,
+        "iteration_limit_steps": r.iteration_limit_steps,
         "per_step": {
             "states": r.states,
             "controls": r.controls,
@@ -460,6 +485,7 @@ def episode_record(r: EpisodeResult) -> dict[str, Any]:
             "set_upper": r.set_upper,
             "status": list(r.status),
             "fallback_reason": list(r.fallback_reason),
+            "solver_iterations": r.solver_iterations,
         },
     }
 
@@ -718,6 +744,10 @@ def write_figures(
         figure_dubins(
             out_dir / "trajectories_near_constraint.png", results, "table3", trajectory_eps,
             title="DubinsCar near the constraint p_y <= 1", ylim=(0.7, 1.05),
+        ),
+        figure_dubins(
+            out_dir / "trajectories_near_constraint_edge.png", results, "table3-edge", trajectory_eps,
+            title="DubinsCar, targets on the constraint p_y = 1", ylim=(0.7, 1.05),
         ),
         figure_sets(out_dir / "sets_along_trajectory.png", results, set_panels),
         figure_horizon(out_dir / "horizon.png", rows),

@@ -124,7 +124,7 @@ def _tables(out_dir: Path, config: ReproductionConfig, rows: tuple[Row, ...]) ->
     selections = {
         "table1": t1,
         "table2": [r for r in t1 if r.eps == config.timing_eps],
-        "table3": [r for r in rows if r.sweep == "table3"],
+        "table3": [r for r in rows if r.sweep in ("table3", "table3-edge")],
         "horizon": [r for r in rows if r.sweep.startswith("horizon")],
         "mismatch": [r for r in rows if r.sweep.startswith("mismatch")],
     }

@@ -13,7 +13,7 @@ import traceback
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from threading import Lock
 from typing import Any
@@ -28,6 +28,7 @@ __all__ = [
     "EpisodeResult",
     "Job",
     "SerialExecutor",
+    "boundary_margin",
     "default_executor",
     "episode_tasks",
     "machine_info",
@@ -130,6 +131,16 @@ class EpisodeResult:
         Seconds for the whole episode, controller construction included.
     cpu_time : float
         CPU seconds of the thread that ran the episode (unaffected by other load on the machine).
+    boundary_margin : float
+        How close the visited states ``x_1..x_T`` came to the boundary of the box ``X``:
+        the smallest ``min(x - lower, upper - x)`` over steps and coordinates (negative for
+        a state outside ``X``; NaN when ``X`` is not a box or no step ran).
+    solver_iterations : ndarray, shape ``(steps,)``
+        The solver's iteration count per step (IPOPT's ``iter_count``); NaN where the
+        solver reports none (HiGHS, fallback steps).
+    iteration_limit_steps : int
+        Steps whose IPOPT solve stopped at its iteration limit (``Maximum_Iterations_Exceeded``);
+        such a solution is still applied when its re-check passes.
     """
 
     job: Job
@@ -151,6 +162,9 @@ class EpisodeResult:
     error: str | None
     wall_time: float
     cpu_time: float = float("nan")
+    boundary_margin: float = float("nan")
+    solver_iterations: FloatArray = field(default_factory=lambda: readonly(np.zeros(0)))
+    iteration_limit_steps: int = 0
 
     @property
     def ok(self) -> bool:
@@ -180,8 +194,12 @@ def episode_tasks(sweep: SweepConfig) -> list[Task]:
     if sweep.env == "pendulum":
         starts = systems.pendulum_initial_states(sweep.episodes, seed=sweep.seed)
         return [(tuple(map(float, x)), None) for x in starts]
-    draw = systems.dubins_tasks if sweep.tasks == "paper" else systems.dubins_near_constraint_tasks
-    starts, targets = draw(sweep.episodes, seed=sweep.seed)
+    if sweep.tasks == "paper":
+        starts, targets = systems.dubins_tasks(sweep.episodes, seed=sweep.seed)
+    else:
+        starts, targets = systems.dubins_near_constraint_tasks(
+            sweep.episodes, seed=sweep.seed, target_on_boundary=sweep.tasks == "near-constraint-edge"
+        )
     return [(tuple(map(float, x)), tuple(map(float, t))) for x, t in zip(starts, targets, strict=True)]
 
 
@@ -277,7 +295,30 @@ def run_episode(job: Job) -> EpisodeResult:
             status=(), fallback_reason=(), error=_last_line(exc), wall_time=time.perf_counter() - start,
             cpu_time=time.thread_time() - cpu,
         )
-    return _from_trajectory(job, traj, nx, time.perf_counter() - start, time.thread_time() - cpu)
+    margin = boundary_margin(system.X, np.asarray(traj.states)[1:])
+    return _from_trajectory(job, traj, nx, time.perf_counter() - start, time.thread_time() - cpu, margin)
+
+
+def boundary_margin(X: Any, states: FloatArray) -> float:
+    """Smallest ``min(x - X.lower, X.upper - x)`` over the rows of ``states`` (NaN for no row or a non-box ``X``).
+
+    Positive: every state strictly inside; zero: one on the boundary; negative: one outside.
+    """
+    from milpreach.sets import Box
+
+    S = np.asarray(states, dtype=np.float64)
+    if not isinstance(X, Box) or S.size == 0:
+        return float("nan")
+    return float(np.min(np.minimum(S - X.lower, X.upper - S)))
+
+
+#: IPOPT's return status when it stopped at ``max_iter``.
+_ITERATION_LIMIT = "Maximum_Iterations_Exceeded"
+
+
+def _iterations(step: Any) -> float:
+    value = step.info.get("iterations")
+    return float(value) if isinstance(value, (int, np.integer)) and value >= 0 else float("nan")
 
 
 def _reason(step: Any) -> str | None:
@@ -286,7 +327,9 @@ def _reason(step: Any) -> str | None:
     return f"{step.fallback}: {step.info.get('reason', 'no reason recorded')}"
 
 
-def _from_trajectory(job: Job, traj: Any, nx: int, wall: float, cpu: float) -> EpisodeResult:
+def _from_trajectory(
+    job: Job, traj: Any, nx: int, wall: float, cpu: float, margin: float = float("nan")
+) -> EpisodeResult:
     steps = traj.steps
     hulls = [_set_hull(s, nx) for s in steps]
     lows = np.array([h[0] for h in hulls]).reshape(len(steps), nx)
@@ -315,6 +358,9 @@ def _from_trajectory(job: Job, traj: Any, nx: int, wall: float, cpu: float) -> E
         error=None,
         wall_time=wall,
         cpu_time=cpu,
+        boundary_margin=margin,
+        solver_iterations=arr([_iterations(s) for s in steps]),
+        iteration_limit_steps=sum(s.info.get("return_status") == _ITERATION_LIMIT for s in steps),
     )
 
 

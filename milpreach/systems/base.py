@@ -484,6 +484,10 @@ def pendulum_initial_states(n: int, seed: int = 0) -> FloatArray:
 def dubins_tasks(n: int, seed: int = 0) -> tuple[FloatArray, FloatArray]:
     """Random start/target pairs of the paper: positions uniform in ``[-1, 1]²``, ``α = 0``.
 
+    Task ``j`` depends on ``seed`` and ``j`` only, not on ``n``: the first ``m`` tasks of
+    ``dubins_tasks(n, seed)`` are ``dubins_tasks(m, seed)``, so a run on fewer episodes
+    (the quick reproduction) runs the first tasks of the full one.
+
     Returns
     -------
     starts, targets : ndarray, shape ``(n, 3)``
@@ -491,25 +495,44 @@ def dubins_tasks(n: int, seed: int = 0) -> tuple[FloatArray, FloatArray]:
     """
     n = check_positive_int("n", n)
     rng = _rng(seed)
-    pos = rng.uniform(-1.0, 1.0, size=(2, n, 2))
+    # one row [start p_x, start p_y, target p_x, target p_y] per task, drawn in task order
+    draws = rng.uniform(-1.0, 1.0, size=(n, 4))
     zeros = np.zeros((n, 1))
-    return np.hstack([pos[0], zeros]), np.hstack([pos[1], zeros])
+    return np.hstack([draws[:, :2], zeros]), np.hstack([draws[:, 2:], zeros])
 
 
-def dubins_near_constraint_tasks(n: int, seed: int = 0) -> tuple[FloatArray, FloatArray]:
+def dubins_near_constraint_tasks(
+    n: int, seed: int = 0, *, target_on_boundary: bool = False
+) -> tuple[FloatArray, FloatArray]:
     """Tasks along the top edge ``p_y = 1`` of ``X`` (the paper's near-constraint comparison).
 
     Start ``p_x ~ U[-0.9, -0.5]``, target ``p_x ~ U[0.5, 0.9]``, both ``p_y ~ U[0.85, 0.95]``
     (drawn independently), ``α = 0``: the straight path runs within 0.15 of the constraint.
+    Task ``j`` depends on ``seed`` and ``j`` only (as in :func:`dubins_tasks`).
+
+    Parameters
+    ----------
+    n : int
+        Number of tasks.
+    seed : int
+    target_on_boundary : bool
+        Put every target on the constraint, ``p_y^r = 1``, keeping the same starts and
+        target ``p_x`` (the same draws): the planner's reference then climbs towards
+        the boundary instead of staying at least 0.05 below it.
 
     Returns
     -------
     starts, targets : ndarray, shape ``(n, 3)``
     """
     n = check_positive_int("n", n)
+    if not isinstance(target_on_boundary, (bool, np.bool_)):
+        raise ValidationError(f"`target_on_boundary` must be True or False; got {target_on_boundary!r}.")
     rng = _rng(seed)
-    start_x = rng.uniform(-0.9, -0.5, size=n)
-    target_x = rng.uniform(0.5, 0.9, size=n)
-    ys = rng.uniform(0.85, 0.95, size=(2, n))
+    # one row [start p_x, start p_y, target p_x, target p_y] in [0, 1) per task, in task order
+    u = rng.uniform(0.0, 1.0, size=(n, 4))
+    start_x, target_x = -0.9 + 0.4 * u[:, 0], 0.5 + 0.4 * u[:, 2]
+    start_y, target_y = 0.85 + 0.1 * u[:, 1], 0.85 + 0.1 * u[:, 3]
+    if target_on_boundary:
+        target_y = np.full(n, float(_DUBINS.X.upper[1]))
     zeros = np.zeros(n)
-    return np.stack([start_x, ys[0], zeros], axis=1), np.stack([target_x, ys[1], zeros], axis=1)
+    return np.stack([start_x, start_y, zeros], axis=1), np.stack([target_x, target_y, zeros], axis=1)
