@@ -118,4 +118,5 @@ nav:
       - milpreach.systems: reference/systems.md
       - milpreach.experiments: reference/experiments.md
       - milpreach.errors: reference/errors.md
+      - milpreach.cli: reference/cli.md
   - Benchmarks: benchmarks.md

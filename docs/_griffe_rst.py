@@ -8,6 +8,10 @@ target is a public object of the package (otherwise inline code), so a reference
 page that is missing from the API reference fails the strict build instead of rendering
 as dead text.
 
+It also gives the docstring of a ``#:`` comment (the Sphinx convention the package uses
+for module constants and enum members: comment lines starting ``#:`` right above the
+assignment) to an attribute that has no docstring, which griffe alone does not read.
+
 Loaded by mkdocstrings through ``extensions: [docs/_griffe_rst.py]`` in ``mkdocs.yml``.
 """
 
@@ -63,10 +67,37 @@ def _canonical(obj: griffe.Object | griffe.Alias) -> str:
     return obj.path
 
 
+_DOC_COMMENT = re.compile(r"^[ \t]*#:[ ]?(.*)$")
+
+
+def comment_docstring(obj: griffe.Object) -> str | None:
+    """The text of the ``#:`` comment lines right above ``obj``'s assignment, or None.
+
+    For ``#: Largest allowed error.`` on the line above ``TOL = 1e-6``, the docstring of
+    ``TOL`` is ``Largest allowed error.``; several ``#:`` lines make several lines.
+    """
+    if obj.lineno is None or obj.filepath is None or isinstance(obj.filepath, list):
+        return None
+    try:
+        lines = obj.lines_collection[obj.filepath]
+    except KeyError:
+        return None
+    found: list[str] = []
+    i = obj.lineno - 2  # the line above the assignment, 0-based
+    while i >= 0:
+        m = _DOC_COMMENT.match(lines[i])
+        if m is None:
+            break
+        found.append(m.group(1).rstrip())
+        i -= 1
+    return "\n".join(reversed(found)).strip() or None
+
+
 class RstToMarkdown(griffe.Extension):
     """Rewrite reST roles and math blocks in every docstring of the loaded package.
 
-    Also hides plumbing dunders (``__post_init__``, ``__repr__``, ...) from the reference.
+    Also hides plumbing dunders (``__post_init__``, ``__repr__``, ...) from the reference,
+    and reads the ``#:`` comment of an attribute without a docstring as its docstring.
     """
 
     def on_package(self, *, pkg: griffe.Module, **kwargs: Any) -> None:
@@ -76,6 +107,10 @@ class RstToMarkdown(griffe.Extension):
     def _walk(self, package: griffe.Module, obj: griffe.Object) -> None:
         if obj.name in _PLUMBING:
             obj.public = False
+        if obj.docstring is None and obj.is_attribute:
+            text = comment_docstring(obj)
+            if text:
+                obj.docstring = griffe.Docstring(text, parent=obj, lineno=obj.lineno)
         if obj.docstring is not None:
             obj.docstring.value = self._convert(package, obj, obj.docstring.value)
         for member in obj.members.values():

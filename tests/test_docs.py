@@ -196,6 +196,85 @@ def test_every_public_name_is_in_the_reference() -> None:
     )
 
 
+# A ``::: path`` directive with its indented options block.
+_DIRECTIVE_BLOCK = re.compile(r"^:::\s+([\w.]+)[ \t]*\n((?:[ \t]+.*\n|[ \t]*\n)*)", re.M)
+
+
+def _rendered_modules() -> dict[str, ModuleType]:
+    """The modules whose members the reference renders (directives without ``members: false``)."""
+    out = {}
+    for page in (DOCS / "reference").glob("*.md"):
+        for path, options in _DIRECTIVE_BLOCK.findall(page.read_text(encoding="utf-8")):
+            if re.search(r"^\s+members:\s*false\b", options, re.M):
+                continue
+            try:
+                out[path] = importlib.import_module(path)
+            except ModuleNotFoundError:  # a block for one object, not a module
+                continue
+    return out
+
+
+def _public_modules() -> list[str]:
+    import pkgutil
+
+    import milpreach
+
+    names = [m.name for m in pkgutil.walk_packages(milpreach.__path__, "milpreach.")]
+    return [n for n in names if not any(part.startswith("_") for part in n.split("."))]
+
+
+def test_every_public_module_is_in_the_reference() -> None:
+    """Each module without a private part in its path has a ``::: module`` block."""
+    documented = _documented_paths()
+    missing = [name for name in _public_modules() if name not in documented]
+    assert not missing, f"public modules without a `::: module` block in docs/reference/: {missing}"
+
+
+def test_every_subpackage_all_name_is_rendered() -> None:
+    """Each name in the ``__all__`` of a public subpackage or module is rendered by the reference.
+
+    A name counts as rendered when a module whose members the reference renders lists
+    the same object in its ``__all__`` (mkdocstrings renders ``__all__``, re-exports
+    included), or when it is a module with its own block. The root package's names are
+    checked by test_every_public_name_is_in_the_reference.
+    """
+    rendered = _rendered_modules()
+    documented = _documented_paths()
+    missing = []
+    for name in _public_modules():
+        module = importlib.import_module(name)
+        for member in getattr(module, "__all__", ()):
+            obj = getattr(module, member)
+            if inspect.ismodule(obj):
+                ok = obj.__name__ in documented
+            else:
+                ok = any(
+                    member in getattr(m, "__all__", ()) and getattr(m, member, None) is obj for m in rendered.values()
+                )
+            if not ok:
+                missing.append(f"{name}.{member}")
+    assert not missing, f"names in a subpackage's __all__ that the API reference does not render: {missing}"
+
+
+def test_doc_comments_become_docstrings() -> None:
+    """An attribute documented by ``#:`` comments gets them as its docstring (reST converted)."""
+    import griffe
+
+    ext = _load(DOCS / "_griffe_rst.py", "_docs_griffe_rst")
+    pkg = griffe.load("milpreach", extensions=griffe.load_extensions(ext.RstToMarkdown))
+    tol = pkg["control.crossval.RESIMULATION_TOL"].docstring
+    assert tol is not None and tol.value.startswith("Largest allowed ``|encoded - NNDM.rollout|``")
+    member = pkg["control.results.StepStatus.OPTIMAL"].docstring
+    assert member is not None and "global optimum" in member.value
+    # Several lines stay several lines, and their reST roles are converted.
+    methods = pkg["bounds.reach.REACH_METHODS"].docstring
+    assert methods is not None and methods.value.splitlines()[-1] == "A new method is one entry here."
+    registry = pkg["control.mpc.FORMULATIONS"].docstring
+    assert registry is not None and "[`register`][milpreach.control.mpc.register]" in registry.value
+    # An attribute without a comment keeps no docstring.
+    assert pkg["control.mpc._PLUGIN_MODULES"].docstring is None
+
+
 def test_reference_directives_name_real_objects() -> None:
     for path in sorted(_documented_paths()):
         obj = importlib.import_module(path.split(".")[0])
