@@ -85,6 +85,9 @@ class CondensedEncoding:
     pre_A : ndarray, shape ``(n_unstable, n_cols)``
     pre_b : ndarray, shape ``(n_unstable,)``
         The pre-activation :math:`\hat z_n = a_n^\top y + c_n` of each unstable neuron.
+    upper_rows : ndarray of int, shape ``(n_unstable, 2)``
+        The rows :math:`z \le u\delta` and :math:`z \le \hat z - l(1 - \delta)` of each
+        unstable neuron (the two that relax the ReLU from above).
     node_bounds : dict of Node to Box
         Pre-activation bounds used (and state bounds ``("x", k)`` where computed).
     stats : EncodingStats
@@ -108,6 +111,7 @@ class CondensedEncoding:
     delta_cols: NDArray[np.intp]
     pre_A: FloatArray
     pre_b: FloatArray
+    upper_rows: NDArray[np.intp]
     node_bounds: Mapping[Node, Box]
     stats: EncodingStats
 
@@ -299,6 +303,14 @@ def condense(
     return _assemble(dyn, N, box0, ctrl, node_bounds, name, stable_rows, limit, t_bounds, t0)
 
 
+def _csr(dense: FloatArray) -> sp.csr_array:
+    """The canonical CSR of a dense matrix (int32 sorted indices, no stored zeros)."""
+    rows, cols = np.nonzero(dense)
+    indptr = np.zeros(dense.shape[0] + 1, dtype=np.int32)
+    np.cumsum(np.bincount(rows, minlength=dense.shape[0]), out=indptr[1:])
+    return sp.csr_array((dense[rows, cols], cols.astype(np.int32), indptr), shape=dense.shape)
+
+
 def _assemble(
     dyn: NNDM,
     N: int,
@@ -350,6 +362,7 @@ def _assemble(
     neurons: list[NDArray[np.intp]] = []
     z_lo_hi: list[FloatArray] = []
     pre_rows: list[FloatArray] = []
+    upper: list[NDArray[np.intp]] = []
     pre_rhs: list[FloatArray] = []
     pos = 0
     for i in range(N):
@@ -372,6 +385,8 @@ def _assemble(
                 rlo_blocks.append(lo[stable] - H_b[stable])
                 rhi_blocks.append(hi[stable] - H_b[stable])
             if k.size:
+                n_rows = sum(r.shape[0] for r in row_blocks)
+                upper.append(n_rows + np.column_stack([k.size + np.arange(k.size), 2 * k.size + np.arange(k.size)]))
                 zc = z_cols[pos : pos + k.size]
                 dc = delta_cols[pos : pos + k.size]
                 a = H_A[k]
@@ -409,18 +424,24 @@ def _assemble(
         X_b = X_b + dyn.dt * H_b
         state_A[i + 1], state_b[i + 1] = X_A, X_b
 
-    if row_blocks:
-        dense = np.concatenate(row_blocks)
-        A = sp.csr_array(dense)
-        rlo = np.concatenate(rlo_blocks)
-        rhi = np.concatenate(rhi_blocks)
-    else:
-        A = sp.csr_array((0, n))
-        rlo = rhi = np.zeros(0)
+    dense = np.concatenate(row_blocks) if row_blocks else np.zeros((0, n))
+    rlo = np.concatenate(rlo_blocks) if rlo_blocks else np.zeros(0)
+    rhi = np.concatenate(rhi_blocks) if rhi_blocks else np.zeros(0)
     col_lo = np.concatenate([in_lo[free], np.zeros(2 * m)])
     col_hi = np.concatenate([in_hi[free], np.concatenate(z_lo_hi) if z_lo_hi else np.zeros(0), np.ones(m)])
     integrality = np.concatenate([np.zeros(n_free + m, dtype=np.int8), np.ones(m, dtype=np.int8)])
-    model = MILPModel(np.zeros(n), A, rlo, rhi, col_lo, col_hi, integrality)
+    # Canonical arrays by construction (finite, ordered bounds; sorted CSR): no re-validation.
+    model = MILPModel._trusted(
+        c=np.zeros(n),
+        A=_csr(dense),
+        row_lower=rlo,
+        row_upper=rhi,
+        col_lower=col_lo,
+        col_upper=col_hi,
+        integrality=integrality,
+        P=None,
+        offset=0.0,
+    )
     t_build = time.perf_counter() - t0 - t_bounds
     stats = EncodingStats(
         n_cols=model.n_cols,
@@ -454,6 +475,7 @@ def _assemble(
         delta_cols=readonly(delta_cols),  # type: ignore[arg-type]
         pre_A=readonly(np.concatenate(pre_rows) if pre_rows else np.zeros((0, n))),
         pre_b=readonly(np.concatenate(pre_rhs) if pre_rhs else np.zeros(0)),
+        upper_rows=readonly(np.concatenate(upper) if upper else np.zeros((0, 2), dtype=np.intp)),  # type: ignore[arg-type]
         node_bounds=node_bounds,
         stats=stats,
     )

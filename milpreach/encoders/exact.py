@@ -152,23 +152,26 @@ class _Exact:
         return self.assignment(*self.inputs(x))
 
     def branching(self, c: FloatArray) -> Branching | None:
-        """Branching scores for objective ``c``: how far each unstable ReLU's LP output exceeds the ReLU
-        of its pre-activation, times the objective's weight on it (the condensed encoding only).
+        """Branching scores for objective ``c`` (the condensed encoding only): how far each
+        unstable ReLU's LP output exceeds the ReLU of its pre-activation, times the duals of
+        its two upper rows (what the LP gains from relaxing it), plus a little of the
+        objective's own weight on it to break ties.
 
-        Measured on the shipped DubinsCar (N = 1, 2) and random 3-12-12-2 NNDMs: 25-60% fewer
-        LPs than branching on the most fractional binary.
+        Measured against the most fractional binary: 25% fewer LPs on the shipped DubinsCar
+        (N = 1, 2), 2.5-4x fewer on random 3-12-12-2 NNDMs.
         """
         enc = self.enc
         if not isinstance(enc, CondensedEncoding) or enc.n_binaries == 0:
             return None
         w = np.abs(c[enc.z_cols])
-        # every unstable neuron keeps some weight: its effect may go through later neurons
-        w = w + 1e-3 * (float(w.max()) if w.max() > 0 else 1.0)
+        tie = 1e-3 * w + 1e-9 * (float(w.max()) if w.max() > 0 else 1.0)
         pre_A, pre_b, zc, dc, n = enc.pre_A, enc.pre_b, enc.z_cols, enc.delta_cols, self.n_cols
+        r1, r2 = enc.upper_rows[:, 0], enc.upper_rows[:, 1]
 
-        def score(x: FloatArray) -> FloatArray:
+        def score(x: FloatArray, duals: FloatArray) -> FloatArray:
             out = np.zeros(n)
-            out[dc] = (x[zc] - np.maximum(pre_A @ x + pre_b, 0.0)) * w
+            weight = np.abs(duals[r1]) + np.abs(duals[r2]) + tie if duals.size else w + tie
+            out[dc] = (x[zc] - np.maximum(pre_A @ x + pre_b, 0.0)) * weight
             return out
 
         return score
@@ -347,6 +350,7 @@ def reach_exact(
     recheck_error = 0.0
     solve_time = 0.0
     open_bounds: list[tuple[int, int, str, MILPResult]] = []
+    solutions: list[tuple[int, int, str, FloatArray]] = []
     for k in range(N, 0, -1):
         for i in range(N):
             if ex.deltas[i].size:
@@ -401,13 +405,17 @@ def reach_exact(
                     open_bounds.append((k, j, sense, res))
                 (lower if sense == "min" else upper)[k - 1, j] = bound
                 if res.x is not None:
-                    x0_w, us_w = ex.inputs(res.x)
-                    sim = dyn.rollout(x0_w, us_w)
-                    if recheck:
-                        recheck_error = max(recheck_error, ex.check(res.x, sim, k, rtol))
-                    (inner_lo if sense == "min" else inner_hi)[k - 1, j] = sim[k, j]
-                    witnesses[(k, j, sense)] = (x0_w, us_w)
-                    remember(np.array(res.x), ex.states(res.x))
+                    solutions.append((k, j, sense, np.array(res.x)))
+                    remember(solutions[-1][3], ex.states(res.x))
+    if solutions:
+        # Every solution re-simulated by NNDM.rollout (net.forward), in one batch.
+        ins = [ex.inputs(x) for _, _, _, x in solutions]
+        sims = dyn.rollout(np.stack([a for a, _ in ins]), np.stack([b for _, b in ins]))
+        for (k, j, sense, x), (x0_w, us_w), sim in zip(solutions, ins, sims, strict=True):
+            if recheck:
+                recheck_error = max(recheck_error, ex.check(x, sim, k, rtol))
+            (inner_lo if sense == "min" else inner_hi)[k - 1, j] = sim[k, j]
+            witnesses[(k, j, sense)] = (x0_w, us_w)
     # A MILP stopped early gives its dual bound, never looser than the relaxed box.
     for k, j, sense, res in open_bounds:
         box_lo, box_hi = ex.relaxed_box(k)

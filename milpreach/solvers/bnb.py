@@ -29,8 +29,9 @@ _INT_TOL = 1e-9
 #: A primal heuristic: from a node's LP point, a feasible point of the MILP and its objective
 #: value (in the model's own sense, offset included), or None when it finds none.
 Heuristic = Callable[[FloatArray], "tuple[float, FloatArray] | None"]
-#: A branching score: from a node's LP point, a score per column (only integer ones are read).
-Branching = Callable[[FloatArray], ArrayLike]
+#: A branching score: from a node's LP point and row duals, a score per column (only
+#: integer ones are read).
+Branching = Callable[[FloatArray, FloatArray], ArrayLike]
 
 
 class _LPFailed(Exception):
@@ -84,11 +85,11 @@ def branch_and_bound(
         ReLU encoding, the forward pass of the LP point's inputs: a trajectory, so always
         feasible). Trusted: a point it returns must be feasible.
     branching : callable, optional
-        ``branching(x) -> scores``, shape ``(n_cols,)``: the node branches on the
-        fractional integer column of highest positive score (for a ReLU encoding, how far
-        the LP's output exceeds the ReLU of its pre-activation, weighted by the
-        objective). Without one, or when no fractional column scores > 0, on the most
-        fractional column.
+        ``branching(x, row_duals) -> scores``, shape ``(n_cols,)``, from a node's LP
+        point and row duals: the node branches on the fractional integer column of
+        highest positive score (for a ReLU encoding, how far the LP's output exceeds the
+        ReLU of its pre-activation, weighted by the duals of its relaxed rows). Without
+        one, or when no fractional column scores > 0, on the most fractional column.
 
     Returns
     -------
@@ -108,35 +109,42 @@ def branch_and_bound(
     sign = -1.0 if maximize else 1.0  # work with  sign * objective  to be minimized
 
     ints = np.flatnonzero(solver._integrality).astype(np.int32)
+    n_int = int(ints.size)
     lo0 = solver._col_lower[ints].copy()
     hi0 = solver._col_upper[ints].copy()
-    h.changeColsIntegrality(ints.size, ints, np.zeros(ints.size, dtype=np.uint8))
+    h.changeColsIntegrality(n_int, ints, np.zeros(n_int, dtype=np.uint8))
     h.setOptionValue("time_limit", math.inf)  # a limit left by an earlier solve must not cut an LP short
     t0 = time.perf_counter()
     lps = 0
+    optimal, infeasible = highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kInfeasible
+    want_duals = branching is not None
+    no_duals = np.zeros(0)
 
-    def lp(lo: FloatArray, hi: FloatArray) -> tuple[float, FloatArray] | None:
-        """Solve the LP with the integer columns in [lo, hi]: (sign * value, x) or None if infeasible."""
+    def lp(lo: FloatArray, hi: FloatArray) -> tuple[float, FloatArray, FloatArray] | None:
+        """The LP with the integer columns in [lo, hi]: (sign * value, x, row duals) or None if infeasible."""
         nonlocal lps
         lps += 1
-        h.changeColsBounds(ints.size, ints, lo, hi)
+        h.changeColsBounds(n_int, ints, lo, hi)
         h.run()
         status = h.getModelStatus()
-        if status == highspy.HighsModelStatus.kInfeasible:
-            return None
-        if status != highspy.HighsModelStatus.kOptimal:
+        if status != optimal:
+            if status == infeasible:
+                return None
             raise _LPFailed(h.modelStatusToString(status))
-        return sign * float(h.getObjectiveValue()), np.array(h.getSolution().col_value)
+        sol = h.getSolution()
+        duals = np.array(sol.row_dual) if want_duals else no_duals
+        return sign * float(h.getObjectiveValue()), np.array(sol.col_value), duals
 
     best_val = math.inf
     best_x: FloatArray | None = None
     status = SolveStatus.OPTIMAL
     message = "branch and bound closed"
     open_nodes: list[tuple[float, int, FloatArray, FloatArray]] = []
-    pending: dict[int, FloatArray] = {}  # LP point of each open node, by key
+    pending: dict[int, tuple[FloatArray, FloatArray]] = {}  # LP point and row duals of each open node, by key
 
-    def gap_tol() -> float:
-        return max(abs_, rel * abs(best_val)) if math.isfinite(best_val) else 0.0
+    def cutoff() -> float:
+        """Nodes whose bound reaches this cannot improve on the incumbent by more than the gap."""
+        return best_val - max(abs_, rel * abs(best_val)) if best_val < math.inf else math.inf
 
     def offer(x: FloatArray) -> None:
         nonlocal best_val, best_x
@@ -147,7 +155,7 @@ def branch_and_bound(
             best_val, best_x = sign * float(got[0]), np.array(got[1], dtype=np.float64)
 
     try:
-        if warm_start is not None and ints.size:
+        if warm_start is not None and n_int:
             ws = np.asarray(warm_start, dtype=np.float64).reshape(-1)
             if ws.shape == (solver.n_cols,):
                 if heuristic is not None:
@@ -156,17 +164,17 @@ def branch_and_bound(
                     fixed = np.clip(np.round(ws[ints]), lo0, hi0)
                     got = lp(fixed, fixed)
                     if got is not None:
-                        best_val, best_x = got
+                        best_val, best_x = got[0], got[1]
                         best_x[ints] = fixed
         root = lp(lo0, hi0)
         if root is not None:
             offer(root[1])
             heapq.heappush(open_nodes, (root[0], 0, lo0, hi0))
-            pending[0] = root[1]
+            pending[0] = (root[1], root[2])
         counter = 1
         while open_nodes:
             bound, key, lo, hi = open_nodes[0]
-            if bound >= best_val - gap_tol():
+            if bound >= cutoff():
                 break  # no open node can improve on the incumbent by more than the gap
             if lps > max_nodes:
                 status, message = SolveStatus.NODE_LIMIT, f"node limit {node_limit} reached"
@@ -175,35 +183,39 @@ def branch_and_bound(
                 status, message = SolveStatus.TIME_LIMIT, f"time limit {time_limit} s reached"
                 break
             heapq.heappop(open_nodes)
-            x = pending.pop(key)
+            x, duals = pending.pop(key)
             v = x[ints]
             frac = np.abs(v - np.round(v))
-            j = int(np.argmax(frac)) if frac.size else -1
-            if branching is not None and j >= 0 and frac[j] > _INT_TOL:
-                score = np.where(frac > _INT_TOL, np.asarray(branching(x), dtype=np.float64)[ints], -np.inf)
-                if score.max() > 0.0:
-                    j = int(np.argmax(score))
+            j = int(np.argmax(frac)) if n_int else -1
             if j < 0 or frac[j] <= _INT_TOL:
                 fixed = np.clip(np.round(v), lo, hi)
-                got = (bound, x) if not frac.any() else lp(fixed, fixed)
+                got = (bound, x, duals) if not frac.any() else lp(fixed, fixed)
                 if got is not None and got[0] < best_val:
-                    best_val, best_x = got
+                    best_val, best_x = got[0], got[1]
                     best_x[ints] = fixed  # columns fixed at lo = hi: their value is the bound
                 continue
+            if branching is not None:
+                score = np.asarray(branching(x, duals), dtype=np.float64)[ints]
+                score[frac <= _INT_TOL] = -np.inf
+                k = int(np.argmax(score))
+                if score[k] > 0.0:
+                    j = k
             for child_lo, child_hi in _children(lo, hi, j, v[j]):
                 got = lp(child_lo, child_hi)
-                if got is not None:
-                    offer(got[1])
-                if got is None or got[0] >= best_val - gap_tol():
+                if got is None or got[0] >= cutoff():
+                    # pruned; a heuristic point of this node could not beat its LP bound either
+                    continue
+                offer(got[1])
+                if got[0] >= cutoff():
                     continue
                 heapq.heappush(open_nodes, (got[0], counter, child_lo, child_hi))
-                pending[counter] = got[1]
+                pending[counter] = (got[1], got[2])
                 counter += 1
     except _LPFailed as exc:
         status, message = SolveStatus.ERROR, f"a node LP ended with status {exc}"
     finally:
-        h.changeColsBounds(ints.size, ints, lo0, hi0)
-        h.changeColsIntegrality(ints.size, ints, solver._integrality[ints].astype(np.uint8))
+        h.changeColsBounds(n_int, ints, lo0, hi0)
+        h.changeColsIntegrality(n_int, ints, solver._integrality[ints].astype(np.uint8))
     elapsed = time.perf_counter() - t0
     return _result(status, message, best_val, best_x, open_nodes, sign, out_sense, lps, elapsed)
 
