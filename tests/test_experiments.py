@@ -359,6 +359,7 @@ def test_write_tables_columns_and_paper_numbers(tmp_path):
     assert md.startswith("# Table 1") and "| pendulum | 0.100 | reach |" in md
     t2 = table_rows("table2", rows[:2], paper)
     assert t2[0]["paper_solve_time_mean"] == 0.018 and t2[1]["paper_set_time_std"] == 0.004
+    assert t2[0]["step_time"] == pytest.approx(rows[0].set_time + rows[0].solve_time)
 
 
 def test_runs_json_is_strict_json(tmp_path):

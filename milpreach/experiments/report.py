@@ -106,6 +106,8 @@ def table_rows(table: str, rows: Sequence[Row], paper: Mapping[PaperKey, float])
             rec["paper_cost"] = _paper(paper, number, r, "cost")
             rec["paper_error"] = _paper(paper, number, r, "error")
         elif number == 2:
+            # the sets of reach are evaluated inside its solve; the sum compares like with like
+            rec["step_time"] = r.set_time + r.solve_time
             for metric in ("set_time_mean", "set_time_std", "solve_time_mean", "solve_time_std"):
                 rec[f"paper_{metric}"] = _paper(paper, 2, r, metric)
         out.append(rec)
@@ -137,7 +139,7 @@ _MD_COLUMNS: dict[str, tuple[tuple[str, str, int], ...]] = {
         ("solve_time", "solve time mean (s)", 4), ("solve_time_std", "solve time std", 4),
         ("paper_solve_time_mean", "paper solve mean", 3), ("paper_solve_time_std", "paper solve std", 3),
         ("solve_time_median", "solve time median (s)", 4), ("iterations", "solver iterations per step", 2),
-        ("iteration_limit_steps", "steps at IPOPT's iteration limit", 0),
+        ("iteration_limit_steps", "steps at IPOPT's iteration limit", 0), ("step_time", "set + solve mean (s)", 4),
     ),
     "table3": (
         ("sweep", "tasks", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
