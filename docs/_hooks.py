@@ -7,6 +7,10 @@
 - ``reference/index.md``: the marker ``<!-- public-api -->`` becomes a table of every
   name in ``milpreach.__all__``, each linked to its entry in the reference. A name whose
   entry is missing leaves a dangling link, which fails the strict build.
+- ``reference/index.md``: the marker ``<!-- module-constants -->`` becomes a table of the
+  module constants of the public modules that are documented by ``#:`` comments (name,
+  value, the comment), each linked to its entry when the reference renders it (its
+  module's ``__all__`` lists it).
 
 Loaded through ``hooks: [docs/_hooks.py]`` in ``mkdocs.yml``.
 """
@@ -16,6 +20,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -25,6 +30,8 @@ BENCHMARK_MARKER = "<!-- benchmark-results -->"
 BENCHMARK_FIGURES = "benchmark-figures"
 _IMAGE = re.compile(r"(!\[[^\]]*\]\()([^)\s]+)(\))")
 API_MARKER = "<!-- public-api -->"
+CONSTANTS_MARKER = "<!-- module-constants -->"
+_DOC_COMMENT = re.compile(r"^#:[ ]?(.*)$")
 
 MISSING_RESULTS = """\
 !!! note "No results yet"
@@ -131,6 +138,92 @@ def public_api_table(package: str = "milpreach") -> str:
     return "\n".join(rows) + "\n"
 
 
+_CODE_SPAN = re.compile(r"``(.+?)``|`([^`]+)`")
+
+
+def _roles_to_markdown(text: str) -> str:
+    """One line of reST for a table cell: roles as in :func:`_summary`, pipes escaped.
+
+    A ``|`` inside inline code cannot be escaped in Markdown (the backslash would show),
+    so such a span becomes an HTML ``<code>`` element with the pipe as an entity.
+    """
+    import html
+
+    text = re.sub(r":math:`([^`]+)`", r"$\1$", text)
+    text = re.sub(r":[a-z]+:`~?(?:[\w.]*\.)?([^`.]+)`", r"`\1`", text)
+    out, last = [], 0
+    for m in _CODE_SPAN.finditer(text):
+        out.append(text[last : m.start()].replace("|", "\\|"))
+        code = m.group(1) if m.group(1) is not None else m.group(2)
+        if "|" in code:
+            out.append("<code>" + html.escape(code).replace("|", "&#124;") + "</code>")
+        else:
+            out.append(f"`{code}`")
+        last = m.end()
+    out.append(text[last:].replace("|", "\\|"))
+    return "".join(out)
+
+
+def module_constants(package: str = "milpreach") -> list[tuple[str, str, Any, str, bool]]:
+    """``(module, name, value, comment, rendered)`` of every ``#:``-documented module constant.
+
+    Public modules only (no ``_`` in the path) and public names; ``rendered`` says whether
+    the module's ``__all__`` lists the name (then the reference has an entry for it).
+    """
+    import ast
+    import pkgutil
+
+    root = importlib.import_module(package)
+    names = [package] + [m.name for m in pkgutil.walk_packages(root.__path__, package + ".")]
+    out = []
+    for modname in names:
+        if any(part.startswith("_") for part in modname.split(".")):
+            continue
+        module = importlib.import_module(modname)
+        source = Path(inspect.getsourcefile(module) or "").read_text(encoding="utf-8")
+        lines = source.splitlines()
+        exported = set(getattr(module, "__all__", ()))
+        for node in ast.parse(source).body:
+            if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+                name = node.targets[0].id
+            elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                name = node.target.id
+            else:
+                continue
+            comment = []
+            i = node.lineno - 2
+            while i >= 0 and (m := _DOC_COMMENT.match(lines[i])) is not None:
+                comment.append(m.group(1).strip())
+                i -= 1
+            if name.startswith("_") or not comment or not hasattr(module, name):
+                continue
+            value = getattr(module, name)
+            if callable(value):  # a type alias (``Heuristic = Callable[...]``), not a constant
+                continue
+            text = " ".join(reversed(comment))
+            out.append((modname, name, value, text, name in exported))
+    return out
+
+
+def _shown_value(value: Any) -> str:
+    # A registry's values are functions or classes, whose reprs carry memory addresses.
+    registry = isinstance(value, Mapping) and any(callable(v) for v in value.values())
+    text = "keys " + ", ".join(repr(k) for k in value) if registry else repr(value)
+    if len(text) > 60:
+        text = text[:57] + "..."
+    return _roles_to_markdown("`" + text.replace("`", "'") + "`")
+
+
+def module_constants_table(package: str = "milpreach") -> str:
+    """A Markdown table of :func:`module_constants`: name (linked when rendered), value, description."""
+    rows = ["| constant | value | description |", "| --- | --- | --- |"]
+    for modname, name, value, comment, rendered in module_constants(package):
+        path = f"{modname}.{name}"
+        cell = f"[`{path}`][{path}]" if rendered else f"`{path}`"
+        rows.append(f"| {cell} | {_shown_value(value)} | {_roles_to_markdown(comment)} |")
+    return "\n".join(rows) + "\n"
+
+
 def on_files(files: Any, config: Any, **kwargs: Any) -> Any:
     """Publish the figures of ``benchmarks/results.md`` beside the Benchmarks page."""
     from mkdocs.structure.files import File
@@ -148,4 +241,6 @@ def on_page_markdown(markdown: str, page: Any, config: Any, files: Any, **kwargs
         markdown = markdown.replace(BENCHMARK_MARKER, benchmark_results(root / "benchmarks" / "results.md"))
     if API_MARKER in markdown:
         markdown = markdown.replace(API_MARKER, public_api_table())
+    if CONSTANTS_MARKER in markdown:
+        markdown = markdown.replace(CONSTANTS_MARKER, module_constants_table())
     return markdown

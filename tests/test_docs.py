@@ -139,6 +139,32 @@ def test_public_api_table_lists_every_name() -> None:
         assert f"| [`{name}`][" in table or f"| `{name}` |" in table, name
 
 
+def test_module_constants_table() -> None:
+    """Every ``#:``-documented constant of a public module, with its value and comment."""
+    from milpreach.control import crossval, highs_steps
+
+    hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
+    table = hooks.module_constants_table()
+    # Not exported: named in code, with its value; a pipe inside code becomes an entity.
+    row = next(line for line in table.splitlines() if "RESIMULATION_TOL" in line)
+    assert row.startswith("| `milpreach.control.crossval.RESIMULATION_TOL` |")
+    assert f"`{crossval.RESIMULATION_TOL!r}`" in row
+    assert "Largest allowed <code>&#124;encoded - NNDM.rollout&#124;</code>" in row
+    # Exported: linked to its reference entry.
+    methods = "milpreach.control.highs_steps.METHODS"
+    assert f"| [`{methods}`][{methods}] | `{highs_steps.METHODS!r}` |" in table
+    # A registry shows its keys, not the reprs (with addresses) of its functions.
+    assert "`keys 'highs', 'scipy'" in table and " at 0x" not in table
+    # Type aliases are not constants; private modules and names are left out.
+    assert "bnb.Heuristic" not in table and "_highs_adversary" not in table and "._" not in table
+
+
+def test_table_cells_keep_pipes_out_of_the_layout() -> None:
+    hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
+    cell = hooks._roles_to_markdown("a | b, ``|x|`` and :math:`|y|`, see :func:`~milpreach.reach`")
+    assert cell == "a \\| b, <code>&#124;x&#124;</code> and $\\|y\\|$, see `reach`"
+
+
 def test_rst_roles_become_markdown() -> None:
     import griffe
 
