@@ -44,6 +44,9 @@ def _load(path: Path, name: str) -> ModuleType:
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
+    # The subprocesses (builds, pages, tutorials) import the checkout under test, as this
+    # process does (pytest's pythonpath), not whichever milpreach happens to be installed.
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
     env["MPLBACKEND"] = "Agg"
     env["NO_MKDOCS_2_WARNING"] = "1"
     return env
