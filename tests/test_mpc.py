@@ -15,8 +15,10 @@ from milpreach.control.mpc import (
     MPC,
     StepContext,
     StepSolver,
+    affine_piece,
     available_formulations,
     fallback_controls,
+    polish_piecewise,
     register,
     shift_controls,
 )
@@ -239,11 +241,14 @@ def test_options_are_validated() -> None:
     prob = near_bound_problem()
     with pytest.raises(TypeError, match=re.escape(
         "the ('reach', 'ipopt') formulation got unexpected option(s) foo; its options are "
-        "check_tol, hessian, ipopt, max_iter, warm_start."
+        "check_tol, hessian, ipopt, max_iter, polish, warm_start."
     )):
         MPC(prob, "reach", "ipopt", foo=1)
-    with pytest.raises(ValidationError, match=re.escape("`hessian` must be 'limited-memory' or 'exact'; got 'bfgs'.")):
+    msg = "`hessian` must be one of 'limited-memory', 'exact', 'objective'; got 'bfgs'."
+    with pytest.raises(ValidationError, match=re.escape(msg)):
         MPC(prob, "naive", hessian="bfgs")
+    with pytest.raises(ValidationError, match=re.escape("`polish` must be True or False; got 'yes'.")):
+        MPC(prob, "naive", polish="yes")
     with pytest.raises(ValidationError, match=re.escape("`max_iter` must be an integer >= 1; got 0.")):
         MPC(prob, "naive", max_iter=0)
     with pytest.raises(ValidationError, match=re.escape("`warm_start` must be True or False; got 1.")):
@@ -365,10 +370,91 @@ def test_reach_solution_is_rechecked_by_numpy_on_a_nonlinear_model() -> None:
     assert np.all(np.abs(traj[:, 1:]) <= 1.0 + 1e-9)
 
 
-def test_exact_hessian_gives_the_same_answer() -> None:
+@pytest.mark.parametrize("hessian", ["objective", "limited-memory", "exact"])
+def test_every_hessian_gives_the_same_answer(hessian: str) -> None:
     prob = near_bound_problem()
-    step = MPC(prob, "reach", hessian="exact").solve(X_NEAR, REFS_NEAR)
+    step = MPC(prob, "reach", hessian=hessian).solve(X_NEAR, REFS_NEAR)
     np.testing.assert_allclose(step.u, [0.5], atol=1e-6)
+    rng = np.random.default_rng(4)
+    dyn = random_nndm(rng, 2, 1, [16, 16])
+    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1.0, -1.0], [1.0, 1.0]), U=Box([-3], [3]), eps=0.2,
+                          horizon=2)
+    refs = np.tile([0.4, -0.3], (3, 1))
+    steps = [MPC(prob, "reach", hessian=h).solve([0.3, -0.2], refs) for h in (hessian, "limited-memory")]
+    assert all(st.status is StepStatus.LOCAL for st in steps)
+    np.testing.assert_allclose(steps[0].u_nominal, steps[1].u_nominal, atol=1e-6)
+
+
+# ====================================================================== kinks: the polish
+def kink_problem() -> RobustTracking:
+    """x+ = x + dt |u - 1|: from x = 1 toward r = 0 the best control is u = 1, at the ReLU kink."""
+    net = ReLUNetwork([np.array([[0.0, 1.0], [0.0, -1.0]]), np.array([[1.0, 1.0]])],
+                      [np.array([-1.0, 1.0]), np.zeros(1)])
+    return RobustTracking(NNDM(net, 1, DT), Q=np.eye(1), R=0.01, X=Box([-10], [10]), U=Box([-5], [5]), eps=0.01)
+
+
+KINK_X, KINK_REFS = np.array([1.0]), np.array([[1.0], [0.0]])
+
+
+@pytest.mark.parametrize("formulation", ["naive", "reach", "reach-linear"])
+def test_polish_finishes_a_step_stuck_at_a_kink(formulation: str) -> None:
+    # J(u) = (1 + dt|u - 1|)^2 + 0.01 u^2 + const: the gradient jumps at u = 1, where IPOPT
+    # oscillates (measured: 100 iterations); the region QPs land on the kink exactly
+    prob = kink_problem()
+    step = MPC(prob, formulation).solve(KINK_X, KINK_REFS)
+    np.testing.assert_allclose(step.u, [1.0], atol=1e-9)
+    assert step.status is StepStatus.LOCAL and step.info["verified"]
+    assert step.cost == pytest.approx(prob.objective([[1.0], [1.0]], [[1.0]], KINK_REFS), rel=1e-12)
+    if step.info["return_status"] != "Solve_Succeeded":
+        assert step.info["polish"]["taken"]
+        assert step.info["polish"]["objective_after"] <= step.info["polish"]["objective_before"]
+
+
+def test_polish_piecewise_walks_to_the_kink_and_stops() -> None:
+    prob = kink_problem()
+    u, obj, pieces, stationary = polish_piecewise(prob, KINK_X, KINK_REFS, np.array([[0.3]]), prob.U)
+    np.testing.assert_allclose(u, [[1.0]], atol=1e-12)
+    assert stationary and pieces == 2  # the piece u <= 1 ends on the kink; the piece u >= 1 pushes back
+    assert obj == pytest.approx(prob.objective(prob.dyn.rollout(KINK_X, u), u, KINK_REFS), rel=1e-15)
+    # from the kink itself nothing improves
+    again = polish_piecewise(prob, KINK_X, KINK_REFS, u, prob.U)
+    np.testing.assert_allclose(again[0], u, atol=1e-12)
+    # a box that keeps u off the kink: its bound binds instead
+    box = Box([-5.0], [0.7])
+    u_box, _, _, stationary = polish_piecewise(prob, KINK_X, KINK_REFS, np.array([[0.0]]), box)
+    np.testing.assert_allclose(u_box, [[0.7]], atol=1e-12)
+    assert stationary
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_affine_piece_is_the_rollout_on_its_region(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    dyn = random_nndm(rng, 2, 2, [8, 8])
+    prob = RobustTracking(dyn, Q=np.eye(2), R=0.1 * np.eye(2), X=Box([-5, -5], [5, 5]), U=Box([-3, -3], [3, 3]),
+                          eps=0.1, horizon=3)
+    x, u = rng.normal(size=2), rng.normal(size=(3, 2))
+    piece = affine_piece(prob, x, u)
+    assert piece.A.shape == (3 * 16, 6) and piece.active.shape == (48,)
+    flat = u.reshape(-1)
+    np.testing.assert_allclose(np.einsum("ijk,k->ij", piece.F, flat) + piece.f, dyn.rollout(x, u), atol=1e-12)
+    assert np.all(piece.A @ flat <= piece.b + 1e-12)
+    # nearby controls in the same region: still exact; leaving the region breaks a row
+    inside = 0
+    for _ in range(200):
+        v = flat + rng.normal(scale=0.05, size=6)
+        if np.all(piece.A @ v <= piece.b):
+            inside += 1
+            want = dyn.rollout(x, v.reshape(3, 2))
+            np.testing.assert_allclose(np.einsum("ijk,k->ij", piece.F, v) + piece.f, want, atol=1e-12)
+        else:
+            assert not np.array_equal(affine_piece(prob, x, v.reshape(3, 2)).active, piece.active)
+    assert 0 < inside < 200
+    # a forced pattern: neuron 0 flipped, its row now fails at u (u is not on that kink)
+    flipped = piece.active.copy()
+    flipped[0] = not flipped[0]
+    forced = affine_piece(prob, x, u, flipped)
+    np.testing.assert_array_equal(forced.active, flipped)
+    assert forced.A[0] @ flat > forced.b[0]
 
 
 # ====================================================================== reach-linear
@@ -503,9 +589,15 @@ def test_empty_tightened_controls_is_infeasible() -> None:
 
 def test_iteration_limit_is_not_reported_as_converged() -> None:
     prob = near_bound_problem()
-    step = MPC(prob, "reach", max_iter=1).solve(X_NEAR, REFS_NEAR)
+    step = MPC(prob, "reach", max_iter=1, polish=False).solve(X_NEAR, REFS_NEAR)
     assert step.info["return_status"] == "Maximum_Iterations_Exceeded"
     assert step.status is (StepStatus.FEASIBLE if step.info["verified"] else StepStatus.FALLBACK)
+    assert "polish" not in step.info
+    # with the polish (the default) the unfinished step is finished by the region QPs
+    polished = MPC(prob, "reach", max_iter=1).solve(X_NEAR, REFS_NEAR)
+    assert polished.info["polish"]["pieces"] >= 1
+    if polished.status is StepStatus.LOCAL:
+        assert polished.info["polish"]["taken"]
 
 
 # ====================================================================== warm start and state
@@ -583,3 +675,24 @@ def test_dubins_car_steps_are_verified() -> None:
     tube_step = MPC(prob, "tube").solve(x, refs)
     assert tube_step.status is StepStatus.LOCAL, tube_step.info.get("reason")
     assert tube_step.info["mrpi_terms"] > 1000
+
+
+def test_reach_objective_is_the_global_one_when_its_sets_do_not_bind() -> None:
+    # At eps = 0.001, R_1 ⊆ X is far from binding at these states: reach's step is the nominal
+    # problem on U ⊖ W, whose global optimum HiGHS certifies. Episodes 1 and 17 start at a
+    # ReLU kink, where IPOPT alone stops 6e-7 and 4e-6 (relative) above the optimum.
+    systems = pytest.importorskip("milpreach.systems")
+    car = systems.dubins_car()
+    prob = RobustTracking(car.dyn, Q=car.Q, R=car.R, Qf=car.Qf, X=car.X, U=car.U, eps=0.001)
+    tight = prob.tightened_controls()
+    assert tight is not None
+    nominal = RobustTracking(car.dyn, Q=car.Q, R=car.R, Qf=car.Qf, X=car.X, U=tight, eps=0.0)
+    starts, targets = systems.dubins_tasks(18, 0)
+    for e in (1, 2, 4, 17):
+        refs = car.planner(targets[e], horizon=1)(0, starts[e])
+        step = MPC(prob, "reach").solve(starts[e], refs)
+        best = MPC(nominal, "naive", "highs").solve(starts[e], refs)
+        R1 = step.sets[0]
+        assert box_in_polytope_violation(prob.state_polytope(), R1.lower, R1.upper).max() < -1e-2
+        assert step.status is StepStatus.LOCAL
+        assert step.cost == pytest.approx(best.cost, rel=1e-9, abs=1e-12), e

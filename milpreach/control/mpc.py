@@ -32,6 +32,7 @@ from milpreach.sets import Box
 __all__ = [
     "FORMULATIONS",
     "MPC",
+    "AffinePiece",
     "Check",
     "IpoptStep",
     "NaiveIpopt",
@@ -40,11 +41,14 @@ __all__ = [
     "ReachLinearIpopt",
     "StepContext",
     "StepSolver",
+    "affine_piece",
     "available_formulations",
     "bounds_violation",
     "fallback_controls",
+    "polish_piecewise",
     "register",
     "shift_controls",
+    "state_rows_on_piece",
     "state_violation",
 ]
 
@@ -285,11 +289,16 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
 }
 
 
+_HESSIANS = ("limited-memory", "exact", "objective")
+
+#: IPOPT iterations beyond which a converged step is polished too (typical steps take 1-4).
+_POLISH_AFTER = 10
+
 _IPOPT_WARM: dict[str, Any] = {
     "warm_start_init_point": "yes",
-    "mu_init": 1e-3,
-    "warm_start_bound_push": 1e-6,
-    "warm_start_mult_bound_push": 1e-6,
+    "mu_init": 1e-9,
+    "warm_start_bound_push": 1e-9,
+    "warm_start_mult_bound_push": 1e-9,
 }
 
 
@@ -346,30 +355,44 @@ class IpoptStep(StepSolver):
     Parameters
     ----------
     prob : RobustTracking
-    hessian : {"limited-memory", "exact"}
-        IPOPT's Hessian: L-BFGS (default, fastest here) or CasADi's exact Hessian.
+    hessian : {"objective", "limited-memory", "exact"}
+        IPOPT's Hessian of the Lagrangian. ``"objective"`` (default): the cost's own
+        Hessian, exact almost everywhere since the rollout is piecewise affine in ``û``;
+        the constraints' curvature is left out (none for naive and tube, whose constraints
+        are piecewise affine too; the CROWN boxes of reach have some). With the warm start
+        at ``mu_init = 1e-9`` it takes 1-2 iterations a step, against 2-3 for L-BFGS
+        (``"limited-memory"``), whose every iteration also costs more. ``"exact"``: CasADi's
+        full Hessian (slow on the reach sets).
     max_iter : int
         IPOPT iteration limit (default 100).
     warm_start : bool
         Start from the previous solution shifted by one step, with the previous
-        multipliers (IPOPT ``warm_start_init_point``, ``mu_init = 1e-3``); default True.
+        multipliers (IPOPT ``warm_start_init_point``, ``mu_init = 1e-9``: the barrier
+        starts at its final value, so a step whose active set does not change converges in
+        one Newton step); default True.
     check_tol : float
         Tolerance of the numpy re-check of the constraints (default 1e-7).
+    polish : bool
+        When IPOPT stops without converging or after more than 10 iterations (a ReLU kink
+        at the optimum: the gradient jumps there and IPOPT oscillates), finish the step by
+        :func:`polish_piecewise` and take its point when it is better and passes the
+        re-check (default True). ``info["polish"]`` records what happened.
     ipopt : dict
         More IPOPT options by name (``{"mu_init": 1e-3}``); unknown names are errors.
     """
 
     #: Names of the options the class accepts (subclasses extend it).
-    options: ClassVar[tuple[str, ...]] = ("check_tol", "hessian", "ipopt", "max_iter", "warm_start")
+    options: ClassVar[tuple[str, ...]] = ("check_tol", "hessian", "ipopt", "max_iter", "polish", "warm_start")
 
     def __init__(
         self,
         prob: RobustTracking,
         *,
-        hessian: str = "limited-memory",
+        hessian: str = "objective",
         max_iter: int = 100,
         warm_start: bool = True,
         check_tol: float = 1e-7,
+        polish: bool = True,
         ipopt: dict[str, Any] | None = None,
         **unknown: Any,
     ) -> None:
@@ -381,10 +404,13 @@ class IpoptStep(StepSolver):
                 f"{', '.join(sorted(unknown))}; its options are {', '.join(self.options)}."
             )
         super().__init__(prob)
-        if hessian not in ("limited-memory", "exact"):
-            raise ValidationError(f"`hessian` must be 'limited-memory' or 'exact'; got {hessian!r}.")
+        if hessian not in _HESSIANS:
+            raise ValidationError(f"`hessian` must be one of {', '.join(map(repr, _HESSIANS))}; got {hessian!r}.")
         if not isinstance(warm_start, bool):
             raise ValidationError(f"`warm_start` must be True or False; got {warm_start!r}.")
+        if not isinstance(polish, bool):
+            raise ValidationError(f"`polish` must be True or False; got {polish!r}.")
+        self.polish = polish
         if ipopt is not None and not isinstance(ipopt, dict):
             raise TypeError(f"`ipopt` must be a dict of IPOPT options; got {type(ipopt).__name__}.")
         self.hessian = hessian
@@ -417,15 +443,24 @@ class IpoptStep(StepSolver):
         opts: dict[str, Any] = {"print_time": False}
         ipopt_opts = {**_IPOPT_DEFAULTS, "max_iter": self.max_iter}
         if warm_start:
-            # Restart from the previous primal-dual point, close to the bounds it ended at
-            # (measured: about 5 -> 3 IPOPT iterations per step on the shipped pendulum).
+            # Restart from the previous primal-dual point, close to the bounds it ended at,
+            # with the barrier at its final value (measured, shipped models, N = 1: mean
+            # 1.1 iterations per step on the pendulum, 1.3 on the car, against 2.2 and 3.1
+            # with L-BFGS and mu_init = 1e-3; cold first steps 1-7 iterations).
             ipopt_opts.update(_IPOPT_WARM)
         if hessian == "limited-memory":
             ipopt_opts["hessian_approximation"] = "limited-memory"
         ipopt_opts.update(ipopt or {})
         self._warm_duals = str(ipopt_opts.get("warm_start_init_point", "no")) == "yes"
         opts.update({f"ipopt.{k}": v for k, v in ipopt_opts.items()})
-        nlp = {"x": u, "p": ca.vertcat(x, r, q), "f": cost, "g": g}
+        params = ca.vertcat(x, r, q)
+        nlp = {"x": u, "p": params, "f": cost, "g": g}
+        if hessian == "objective":
+            # IPOPT's Hessian of the Lagrangian without the constraints' curvature: the
+            # cost's own Hessian (exact a.e.: the rollout is piecewise affine in û)
+            sigma, lam = SX.sym("sigma"), SX.sym("lam", g.shape[0])
+            H = ca.triu(sigma * ca.hessian(cost, u)[0])
+            opts["hess_lag"] = ca.Function("nlp_hess_l", [u, params, sigma, lam], [H])
         try:
             self._nlp = ca.nlpsol(f"{type(self).__name__}", "ipopt", nlp, opts)
         except RuntimeError as exc:
@@ -434,6 +469,7 @@ class IpoptStep(StepSolver):
         self._n_g = int(g.shape[0])
         self._lam_x: FloatArray | None = None
         self._lam_g: FloatArray | None = None
+        self._qp: Any = None  # the polish's HiGHS instance, made on first use
 
     # ------------------------------------------------------------------ formulation hooks
     def _n_extra(self) -> int:
@@ -451,6 +487,14 @@ class IpoptStep(StepSolver):
     @abstractmethod
     def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
         """Re-check candidate controls ``u`` ``(N, n_u)`` in numpy against the formulation."""
+
+    def _polish_rows(self, piece: AffinePiece, prep: PreparedStep) -> tuple[FloatArray, FloatArray] | None:
+        """The formulation's constraints as ``A û <= b`` on an activation region (None: box only).
+
+        Used by the polish (:func:`polish_piecewise`); constraints left out are enforced by
+        the re-check, which rejects a polished point that breaks them.
+        """
+        return None
 
     def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: PreparedStep) -> FloatArray:
         """The control applied at ``x`` given the nominal solution (default: ``û_0``)."""
@@ -496,6 +540,11 @@ class IpoptStep(StepSolver):
             "initial_guess": x0.reshape(N, nu).copy(),
         }
         check = self._check(x, u, prep)
+        stationary = ret in _IPOPT_CONVERGED
+        if self.polish and (ret != "Solve_Succeeded" or info["iterations"] > _POLISH_AFTER):
+            t1 = time.perf_counter()
+            u, check, stationary = self._polished(x, refs, u, check, box, prep, stationary, info)
+            solve_time += time.perf_counter() - t1
         info.update(check.info)
         info["violation"] = check.violation
         info["verified"] = bool(check.violation <= self.check_tol)
@@ -509,7 +558,7 @@ class IpoptStep(StepSolver):
             return self._fallback(x, refs, context, prep, status, info, solve_time)
         self._lam_x = np.asarray(sol["lam_x"]).reshape(-1)
         self._lam_g = np.asarray(sol["lam_g"]).reshape(-1)
-        status = StepStatus.LOCAL if ret in _IPOPT_CONVERGED else StepStatus.FEASIBLE
+        status = StepStatus.LOCAL if stationary else StepStatus.FEASIBLE
         xs = prob.dyn.rollout(x, u)
         return StepResult(
             u=self._applied(x, u, xs, prep),
@@ -524,6 +573,43 @@ class IpoptStep(StepSolver):
             solver=self.solver,
             info=info,
         )
+
+    def _polished(
+        self,
+        x: FloatArray,
+        refs: FloatArray,
+        u: FloatArray,
+        check: Check,
+        box: Box,
+        prep: PreparedStep,
+        stationary: bool,
+        info: dict[str, Any],
+    ) -> tuple[FloatArray, Check, bool]:
+        """IPOPT's answer or, when it is better and passes the re-check, :func:`polish_piecewise`'s.
+
+        Records ``info["polish"]``: QPs solved, objective before and after, and whether the
+        polished point was taken.
+        """
+        n = u.size
+
+        def rows(piece: AffinePiece) -> tuple[FloatArray, FloatArray]:
+            out = self._polish_rows(piece, prep)
+            return (np.zeros((0, n)), np.zeros(0)) if out is None else out
+
+        before = self.prob.objective(self.prob.dyn.rollout(x, u), u, refs)
+        if self._qp is None:
+            self._qp = _qp_highs()
+        cand, obj, pieces, local = polish_piecewise(self.prob, x, refs, u, box, rows, highs=self._qp)
+        record: dict[str, Any] = {"pieces": pieces, "objective_before": before, "objective_after": obj, "taken": False}
+        info["polish"] = record
+        if obj > before or (obj == before and not local):
+            return u, check, stationary
+        cand_check = self._check(x, cand, prep)
+        if not cand_check.violation <= self.check_tol:
+            record["rejected_violation"] = cand_check.violation
+            return u, check, stationary
+        record["taken"] = True
+        return cand, cand_check, local
 
     def _fallback(
         self,
@@ -560,6 +646,232 @@ class IpoptStep(StepSolver):
             fallback=name,
             info=info,
         )
+
+
+# ====================================================================== polish at a kink
+@dataclass(frozen=True, eq=False)
+class AffinePiece:
+    r"""The nominal rollout on one activation region: affine in the stacked controls ``û``.
+
+    On the region ``{û : A û <= b}`` (every hidden neuron of every step keeps its sign),
+    :math:`\hat x_i = F_i \hat u + f_i` exactly.
+
+    Attributes
+    ----------
+    F : ndarray, shape ``(N + 1, n_x, N n_u)``
+    f : ndarray, shape ``(N + 1, n_x)``
+    A : ndarray, shape ``(m, N n_u)``
+    b : ndarray, shape ``(m,)``
+        One row per hidden neuron and step: ``z <= 0`` for an inactive neuron, ``-z <= 0``
+        for an active one (``z`` its pre-activation, affine in ``û``).
+    active : ndarray of bool, shape ``(m,)``
+        The pattern the piece was built for.
+    """
+
+    F: FloatArray
+    f: FloatArray
+    A: FloatArray
+    b: FloatArray
+    active: FloatArray
+
+
+def affine_piece(prob: RobustTracking, x: FloatArray, u: FloatArray, active: FloatArray | None = None) -> AffinePiece:
+    """The :class:`AffinePiece` of the rollout from ``x`` ``(n_x,)`` at controls ``u`` ``(N, n_u)``.
+
+    ``active`` (bool, one entry per hidden neuron and step, step-major) forces a pattern;
+    by default it is the pattern at ``u`` (a neuron at exactly 0 counts as inactive, as in
+    :meth:`ReLUNetwork.jacobian`).
+    """
+    dyn = prob.dyn
+    net, dt = dyn.net, dyn.dt
+    N, nu = u.shape
+    nx, n = prob.state_dim, u.size
+    F = np.zeros((N + 1, nx, n))
+    f = np.zeros((N + 1, nx))
+    f[0] = x
+    rows_A: list[FloatArray] = []
+    rows_b: list[FloatArray] = []
+    pattern: list[FloatArray] = []
+    start = 0
+    value = np.asarray(x, dtype=np.float64)
+    for i in range(N):
+        Az = np.zeros((nx + nu, n))
+        Az[:nx] = F[i]
+        Az[nx:, i * nu : (i + 1) * nu] = np.eye(nu)
+        az = np.concatenate([f[i], np.zeros(nu)])
+        z = np.concatenate([value, u[i]])
+        for j, (W, bias) in enumerate(zip(net.weights, net.biases, strict=True)):
+            Az, az, z = W @ Az, W @ az + bias, W @ z + bias
+            if j == net.n_layers - 1:
+                break
+            width = W.shape[0]
+            on = (z > 0) if active is None else np.asarray(active[start : start + width], dtype=bool)
+            start += width
+            sign = np.where(on, -1.0, 1.0)
+            rows_A.append(sign[:, None] * Az)
+            rows_b.append(-sign * az)
+            pattern.append(on)
+            Az, az, z = Az * on[:, None], az * on, z * on
+        F[i + 1] = F[i] + dt * Az
+        f[i + 1] = f[i] + dt * az
+        value = f[i + 1] + F[i + 1] @ u.reshape(-1)
+    return AffinePiece(F, f, np.concatenate(rows_A), np.concatenate(rows_b), np.concatenate(pattern))
+
+
+def _piece_cost(prob: RobustTracking, piece: AffinePiece, refs: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+    """``(H, g, c)`` with the step objective ``û' H û + g' û + c`` on ``piece`` (H symmetric PSD)."""
+    N, nu = prob.horizon, prob.control_dim
+    n = N * nu
+    H = np.kron(np.eye(N), prob.R)
+    g = np.zeros(n)
+    c = 0.0
+    for i in range(N + 1):
+        M = prob.Qf if i == N else prob.Q
+        F, e = piece.F[i], piece.f[i] - refs[i]
+        H += F.T @ M @ F
+        g += 2.0 * F.T @ M @ e
+        c += float(e @ M @ e)
+    return (H + H.T) / 2.0, g, c
+
+
+def _qp_highs() -> Any:
+    """A silent HiGHS instance for the polish QPs."""
+    from milpreach.solvers.highs import new_highs
+
+    h = new_highs()
+    h.setOptionValue("primal_feasibility_tolerance", 1e-10)
+    h.setOptionValue("dual_feasibility_tolerance", 1e-10)
+    return h
+
+
+def _solve_qp(
+    h: Any, H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """``min u'Hu + g'u`` s.t. ``lo <= u <= hi``, ``A u <= b`` on HiGHS ``h``: ``(u, row multipliers >= 0)`` or None."""
+    import highspy
+    import scipy.sparse as sp
+
+    h.clearModel()
+    d, m = H.shape[0], A.shape[0]
+    M = sp.csr_array(A)
+    h.passModel(
+        d,
+        m,
+        int(M.nnz),
+        int(highspy.MatrixFormat.kRowwise),
+        int(highspy.ObjSense.kMinimize),
+        0.0,
+        np.ascontiguousarray(g),
+        np.ascontiguousarray(lo),
+        np.ascontiguousarray(hi),
+        np.full(m, -np.inf),
+        np.ascontiguousarray(b),
+        M.indptr.astype(np.int32),
+        M.indices.astype(np.int32),
+        np.ascontiguousarray(M.data),
+        np.zeros(d, dtype=np.int32),
+    )
+    # HiGHS minimizes g'u + 1/2 u'Qu from the lower triangle, column-wise: Q = 2H
+    Q = sp.csc_array(np.tril(2.0 * H))
+    h.passHessian(
+        d,
+        int(Q.nnz),
+        int(highspy.HessianFormat.kTriangular),
+        Q.indptr.astype(np.int32),
+        Q.indices.astype(np.int32),
+        np.ascontiguousarray(Q.data),
+    )
+    h.run()
+    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+        return None
+    sol = h.getSolution()
+    u = np.clip(np.array(sol.col_value, dtype=np.float64), lo, hi)
+    # HiGHS's row dual of an active upper bound is <= 0: the multiplier is its negation
+    return u, -np.array(sol.row_dual, dtype=np.float64)
+
+
+def polish_piecewise(
+    prob: RobustTracking,
+    x: FloatArray,
+    refs: FloatArray,
+    u: FloatArray,
+    box: Box,
+    rows: Callable[[AffinePiece], tuple[FloatArray, FloatArray]] | None = None,
+    max_pieces: int = 12,
+    highs: Any = None,
+) -> tuple[FloatArray, float, int, bool]:
+    r"""Descend the step objective over activation regions, from ``u`` ``(N, n_u)``.
+
+    On one activation region the rollout is affine and the objective a convex quadratic
+    (:func:`affine_piece`), so its minimum over ``box`` ∩ region ∩ ``rows`` is a QP
+    (HiGHS). When that minimum presses on a region face (a neuron at its kink), the
+    neuron with the largest multiplier is flipped and the neighbouring region solved,
+    while the objective decreases. IPOPT stalls at such kinks (the gradient jumps there:
+    100 iterations at a dual infeasibility of 1e-3); this finishes the job.
+
+    Parameters
+    ----------
+    rows : callable, optional
+        ``rows(piece) -> (A, b)``: the formulation's constraints, affine in ``û`` on the
+        piece (e.g. ``H x̂_i <= h``). None: the box only.
+    max_pieces : int
+        At most this many QPs.
+    highs : highspy.Highs, optional
+        The instance to solve the QPs on (reused across calls by the controllers).
+
+    Returns
+    -------
+    u : ndarray, shape ``(N, n_u)``
+        The best controls found (``u`` itself when nothing improved).
+    objective : float
+    pieces : int
+        QPs solved.
+    stationary : bool
+        True when the last QP's region faces held no multiplier: the point is a local
+        minimum of the objective over the constraints (not only of one piece).
+    """
+    N, nu = u.shape
+    lo, hi = np.tile(box.lower, N), np.tile(box.upper, N)
+    best = np.array(u, dtype=np.float64)
+    best_obj = prob.objective(prob.dyn.rollout(x, best), best, refs)
+    active = affine_piece(prob, x, best).active
+    h = _qp_highs() if highs is None else highs
+    for count in range(1, max_pieces + 1):
+        piece = affine_piece(prob, x, best, active)
+        H, g, _ = _piece_cost(prob, piece, refs)
+        A, b = piece.A, piece.b
+        if rows is not None:
+            A_f, b_f = rows(piece)
+            A, b = np.concatenate([A, A_f]), np.concatenate([b, b_f])
+        out = _solve_qp(h, H, g, lo, hi, A, b)
+        if out is None:
+            return best, best_obj, count, False
+        cand, lam = out
+        cand = cand.reshape(N, nu)
+        obj = prob.objective(prob.dyn.rollout(x, cand), cand, refs)
+        improved = obj < best_obj - 1e-13 * (1.0 + abs(best_obj))
+        if improved:
+            best, best_obj = cand, obj
+        faces = lam[: piece.A.shape[0]]
+        j = int(np.argmax(faces)) if faces.size else -1
+        scale = 1e-9 * (1.0 + float(np.abs(g).max()))
+        if j < 0 or faces[j] <= scale:
+            return best, best_obj, count, True
+        if not improved and count > 1:
+            # the neighbour gives nothing either: the point on the face is a kink minimum
+            return best, best_obj, count, True
+        active = active.copy()
+        active[j] = not active[j]
+    return best, best_obj, max_pieces, False
+
+
+def state_rows_on_piece(
+    blocks: list[tuple[Any, int]], piece: AffinePiece, ubg: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The rows ``H x̂_i <= ubg`` of every block as ``A û <= b`` on ``piece`` (naive and tube)."""
+    A = np.concatenate([P.H @ piece.F[i] for P, i in blocks])
+    offset = np.concatenate([P.H @ piece.f[i] for P, i in blocks])
+    return A, ubg - offset
 
 
 def _n_state_rows(prob: RobustTracking) -> int:
@@ -663,6 +975,9 @@ class ReachLinearIpopt(IpoptStep):
         data = {"G": G, "g": g, "lin": lin}
         return PreparedStep(self.tight_controls, g, G.reshape(-1), set_time, data=data)
 
+    def _polish_rows(self, piece: AffinePiece, prep: PreparedStep) -> tuple[FloatArray, FloatArray] | None:
+        return prep.data["G"], prep.data["g"]
+
     def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
         G, g, lin = prep.data["G"], prep.data["g"], prep.data["lin"]
         lo, hi = lin.boxes(u)
@@ -686,6 +1001,9 @@ class NaiveIpopt(IpoptStep):
 
     def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
         return PreparedStep(self.prob.U, self.h, np.zeros(0))
+
+    def _polish_rows(self, piece: AffinePiece, prep: PreparedStep) -> tuple[FloatArray, FloatArray] | None:
+        return state_rows_on_piece(self.blocks, piece, prep.ubg)
 
     def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
         xs = self.prob.dyn.rollout(x, u)

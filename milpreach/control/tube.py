@@ -15,12 +15,14 @@ from numpy.typing import ArrayLike
 
 from milpreach._validation import FloatArray, as_vector, check_positive_float, check_positive_int, readonly
 from milpreach.control.mpc import (
+    AffinePiece,
     Check,
     IpoptStep,
     PreparedStep,
     StepContext,
     bounds_violation,
     register,
+    state_rows_on_piece,
     state_violation,
 )
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
@@ -236,6 +238,9 @@ class TubeIpopt(IpoptStep):
         elif tube.controls is None:
             infeasible = "U ⊖ K Z_k ⊖ W is empty"
         return PreparedStep(tube.controls, ubg, np.zeros(0), tube.set_time, infeasible, data={"tube": tube})
+
+    def _polish_rows(self, piece: AffinePiece, prep: PreparedStep) -> tuple[FloatArray, FloatArray] | None:
+        return state_rows_on_piece(self.blocks, piece, prep.ubg)
 
     def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
         tube: TubeSets | None = prep.data.get("tube")
