@@ -36,6 +36,7 @@ print(f"  {info['nodes']} cells, {info['leaves']} leaves, {info['qps']} QPs; "
       f"{info['binaries']} unstable ReLUs; {info['scenarios']} scenario(s); "
       f"re-simulation error {info['state_error']:.1e}")
 print(" ", info["adversary"])
+assert exact.status == "optimal" and info["adversary"].certified
 # --8<-- [end:exact]
 
 # --8<-- [start:milp]
@@ -49,6 +50,7 @@ stopped = mr.MPC(prob, "exact", "highs", node_limit=2).solve(x, refs)
 print(stopped, stopped.info["message"])
 print(f"  lower {stopped.lower_bound:.4f} <= optimum <= upper "
       f"{stopped.upper_bound:.4f}")
+assert stopped.status == "feasible" and stopped.lower_bound <= exact.cost
 # --8<-- [end:milp]
 
 # --8<-- [start:reach]
@@ -75,11 +77,14 @@ for name, box in hulls.items():
           f"top speed {box.upper[1]:.4f}")
 print("exact hull inside the relaxed box:",
       relaxed.sets[0].contains_box(hulls["reach"], tol=1e-7))
+# What the page says of these numbers, checked whenever the tests run the script:
+assert exact.cost < relaxed.cost and hulls["exact"].upper[1] <= 1.0 + 1e-7
 # --8<-- [end:compare]
 
 # --8<-- [start:crossval]
 cv = mr.cross_validate(prob, x, refs)
 print(cv.table())
+assert cv.ok, cv.failures
 # --8<-- [end:crossval]
 
 # --8<-- [start:car]
@@ -99,7 +104,9 @@ car_hulls = {
     name: mr.reach(car.dyn, car_x, step.u_nominal, 1.0, method="exact").boxes[0]
     for name, step in car_steps.items()
 }
-print("car:", mr.cross_validate(car_prob, car_x, car_refs))
+car_cv = mr.cross_validate(car_prob, car_x, car_refs)
+print("car:", car_cv)
+assert car_cv.ok and car_steps["exact"].cost < car_steps["reach"].cost
 # --8<-- [end:car]
 
 # --8<-- [start:plot]
