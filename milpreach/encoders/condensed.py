@@ -58,6 +58,25 @@ class CondensedEncoding:
     neurons of hidden layers after the first (the column bounds of the full encoding; they
     are implied by the MILP but can tighten its LP relaxation).
 
+    With ``ideal_inputs = K > 0``, every unstable neuron whose pre-activation depends on
+    ``2..K`` columns also gets rows of the ideal formulation of a ReLU over the box of
+    those columns (Anderson, Huchette, Ma, Tjandraatmadja, Vielma, "Strong mixed-integer
+    programming formulations for trained neural networks", Math. Programming 2020,
+    Theorem 1): with :math:`\breve L_i, \breve U_i` the bounds of column :math:`i` ordered
+    by the sign of :math:`a_i` (:math:`\breve L_i = L_i` when :math:`a_i \ge 0`, else
+    :math:`U_i`, and the other way round for :math:`\breve U_i`),
+
+    .. math::
+        z_n \le \sum_{i \in I} a_i \big(y_i - \breve L_i (1 - \delta_n)\big)
+        + \Big(c_n + \sum_{i \notin I} a_i \breve U_i\Big) \delta_n
+
+    for the subsets :math:`I = \{i\}` and :math:`I = \operatorname{supp}(a_n) \setminus \{i\}`
+    (the empty and the full subset are the big-M rows, with interval bounds): ``2 K`` rows
+    at most per neuron, within a total budget. They hold at every point of the MILP (its
+    columns lie in their boxes) and cut its LP relaxation: on the shipped DubinsCar
+    (N = 1) the branch and bound needs 16 LPs instead of 36. The other subsets of the
+    ideal formulation cut no further LPs there and slow every LP down.
+
     Attributes
     ----------
     dyn : NNDM
@@ -85,9 +104,10 @@ class CondensedEncoding:
     pre_A : ndarray, shape ``(n_unstable, n_cols)``
     pre_b : ndarray, shape ``(n_unstable,)``
         The pre-activation :math:`\hat z_n = a_n^\top y + c_n` of each unstable neuron.
-    upper_rows : ndarray of int, shape ``(n_unstable, 2)``
-        The rows :math:`z \le u\delta` and :math:`z \le \hat z - l(1 - \delta)` of each
-        unstable neuron (the two that relax the ReLU from above).
+    row_neuron : ndarray of int, shape ``(n_rows,)``
+        For each row that bounds an unstable neuron's output from above
+        (:math:`z \le u\delta`, :math:`z \le \hat z - l(1 - \delta)` and its ideal rows),
+        the neuron's index; -1 for the other rows.
     node_bounds : dict of Node to Box
         Pre-activation bounds used (and state bounds ``("x", k)`` where computed).
     stats : EncodingStats
@@ -111,7 +131,7 @@ class CondensedEncoding:
     delta_cols: NDArray[np.intp]
     pre_A: FloatArray
     pre_b: FloatArray
-    upper_rows: NDArray[np.intp]
+    row_neuron: NDArray[np.intp]
     node_bounds: Mapping[Node, Box]
     stats: EncodingStats
 
@@ -256,6 +276,7 @@ def condense(
     bounds: str | Mapping[Node, Any] = "crown",
     *,
     stable_rows: bool = False,
+    ideal_inputs: int = 0,
     big_m_limit: float = DEFAULT_BIG_M_LIMIT,
 ) -> CondensedEncoding:
     r"""The big-M encoding of ``dyn`` over ``horizon`` steps with its equalities eliminated.
@@ -263,7 +284,8 @@ def condense(
     Same arguments and bounds as :func:`~milpreach.encoders.encode` (with ``eps=None``:
     ``controls`` are the boxes of ``u_i + w_i``); see :class:`CondensedEncoding` for the
     formulation. ``stable_rows`` adds the range rows of stable neurons past the first
-    hidden layer.
+    hidden layer; ``ideal_inputs`` (an int >= 0) the ideal-formulation rows of neurons with
+    at most that many input columns (0: none).
 
     Returns
     -------
@@ -300,7 +322,57 @@ def condense(
         # The state x_N is not an input of any neuron: its relaxed box is not needed here.
         node_bounds, name = _node_bounds(build_graph(dyn, N), bounds, box0, ctrl, None, final_state=False)
     t_bounds = time.perf_counter() - t0
-    return _assemble(dyn, N, box0, ctrl, node_bounds, name, stable_rows, limit, t_bounds, t0)
+    if isinstance(ideal_inputs, bool) or not isinstance(ideal_inputs, (int, np.integer)) or ideal_inputs < 0:
+        raise ValidationError(f"`ideal_inputs` must be an integer >= 0; got {ideal_inputs!r}.")
+    return _assemble(dyn, N, box0, ctrl, node_bounds, name, stable_rows, int(ideal_inputs), limit, t_bounds, t0)
+
+
+_IDEAL_BUDGET_BASE = 200
+_IDEAL_BUDGET_PER_NEURON = 12
+
+
+def _ideal_rows(
+    pre_A: FloatArray,
+    pre_b: FloatArray,
+    z_cols: NDArray[np.intp],
+    delta_cols: NDArray[np.intp],
+    col_lo: FloatArray,
+    col_hi: FloatArray,
+    max_inputs: int,
+) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
+    """Rows ``R y <= rhs`` of the ideal ReLU formulation (see :class:`CondensedEncoding`), dense,
+    and the neuron of each row."""
+    rows: list[FloatArray] = []
+    rhs: list[FloatArray] = []
+    owner: list[NDArray[np.intp]] = []
+    n = pre_A.shape[1]
+    # Past this many rows the LPs slow down more than the cuts save (measured on random NNDMs).
+    budget = _IDEAL_BUDGET_BASE + _IDEAL_BUDGET_PER_NEURON * pre_A.shape[0]
+    for k in range(pre_A.shape[0]):
+        support = np.flatnonzero(pre_A[k])
+        s = support.size
+        if s < 2 or s > max_inputs or 2 * s > budget:
+            continue  # with one input the two big-M rows are already the whole ideal formulation
+        budget -= 2 * s
+        a = pre_A[k, support]
+        lo_b = np.where(a >= 0, col_lo[support], col_hi[support])
+        hi_b = np.where(a >= 0, col_hi[support], col_lo[support])
+        # every subset I but the empty and the full one (those are the big-M rows)
+        # the subsets of one input and of all inputs but one: 2 s rows (the whole family has
+        # 2^s - 2; on the shipped models the rest cut no further LPs and slow every LP down)
+        eye = np.eye(s)
+        masks = eye if s == 2 else np.concatenate([eye, 1.0 - eye])
+        block = np.zeros((masks.shape[0], n))
+        block[:, z_cols[k]] = 1.0
+        block[:, support] = -masks * a
+        inside = masks @ (a * lo_b)
+        block[:, delta_cols[k]] = -(inside + pre_b[k] + (1.0 - masks) @ (a * hi_b))
+        rows.append(block)
+        rhs.append(-inside)
+        owner.append(np.full(masks.shape[0], k, dtype=np.intp))
+    if not rows:
+        return np.zeros((0, n)), np.zeros(0), np.zeros(0, dtype=np.intp)
+    return np.concatenate(rows), np.concatenate(rhs), np.concatenate(owner)
 
 
 def _csr(dense: FloatArray) -> sp.csr_array:
@@ -319,6 +391,7 @@ def _assemble(
     node_bounds: dict[Node, Box],
     name: str,
     stable_rows: bool,
+    ideal_inputs: int,
     limit: float,
     t_bounds: float,
     t0: float,
@@ -362,7 +435,7 @@ def _assemble(
     neurons: list[NDArray[np.intp]] = []
     z_lo_hi: list[FloatArray] = []
     pre_rows: list[FloatArray] = []
-    upper: list[NDArray[np.intp]] = []
+    owners: list[NDArray[np.intp]] = []  # row_neuron of each block of row_blocks
     pre_rhs: list[FloatArray] = []
     pos = 0
     for i in range(N):
@@ -382,11 +455,12 @@ def _assemble(
             if stable_rows and layer > 0:
                 stable = np.concatenate([s.active, s.inactive])
                 row_blocks.append(H_A[stable])
+                owners.append(np.full(stable.size, -1))
                 rlo_blocks.append(lo[stable] - H_b[stable])
                 rhi_blocks.append(hi[stable] - H_b[stable])
             if k.size:
-                n_rows = sum(r.shape[0] for r in row_blocks)
-                upper.append(n_rows + np.column_stack([k.size + np.arange(k.size), 2 * k.size + np.arange(k.size)]))
+                ids = pos + np.arange(k.size)
+                owners += [np.full(k.size, -1), ids, ids]
                 zc = z_cols[pos : pos + k.size]
                 dc = delta_cols[pos : pos + k.size]
                 a = H_A[k]
@@ -424,11 +498,19 @@ def _assemble(
         X_b = X_b + dyn.dt * H_b
         state_A[i + 1], state_b[i + 1] = X_A, X_b
 
+    col_lo = np.concatenate([in_lo[free], np.zeros(2 * m)])
+    col_hi = np.concatenate([in_hi[free], np.concatenate(z_lo_hi) if z_lo_hi else np.zeros(0), np.ones(m)])
+    if ideal_inputs and pre_rows:
+        rows, rhs, owner = _ideal_rows(
+            np.concatenate(pre_rows), np.concatenate(pre_rhs), z_cols, delta_cols, col_lo, col_hi, ideal_inputs
+        )
+        row_blocks.append(rows)
+        owners.append(owner)
+        rlo_blocks.append(np.full(rhs.size, -np.inf))
+        rhi_blocks.append(rhs)
     dense = np.concatenate(row_blocks) if row_blocks else np.zeros((0, n))
     rlo = np.concatenate(rlo_blocks) if rlo_blocks else np.zeros(0)
     rhi = np.concatenate(rhi_blocks) if rhi_blocks else np.zeros(0)
-    col_lo = np.concatenate([in_lo[free], np.zeros(2 * m)])
-    col_hi = np.concatenate([in_hi[free], np.concatenate(z_lo_hi) if z_lo_hi else np.zeros(0), np.ones(m)])
     integrality = np.concatenate([np.zeros(n_free + m, dtype=np.int8), np.ones(m, dtype=np.int8)])
     # Canonical arrays by construction (finite, ordered bounds; sorted CSR): no re-validation.
     model = MILPModel._trusted(
@@ -475,7 +557,7 @@ def _assemble(
         delta_cols=readonly(delta_cols),  # type: ignore[arg-type]
         pre_A=readonly(np.concatenate(pre_rows) if pre_rows else np.zeros((0, n))),
         pre_b=readonly(np.concatenate(pre_rhs) if pre_rhs else np.zeros(0)),
-        upper_rows=readonly(np.concatenate(upper) if upper else np.zeros((0, 2), dtype=np.intp)),  # type: ignore[arg-type]
+        row_neuron=readonly(np.concatenate(owners).astype(np.intp) if owners else np.zeros(0, dtype=np.intp)),  # type: ignore[arg-type]
         node_bounds=node_bounds,
         stats=stats,
     )

@@ -38,6 +38,10 @@ _EXACT_OPTIONS: dict[str, Any] = {
 }
 
 
+#: ``reach_exact(ideal_inputs=...)``: at 6 (up to 62 rows a neuron) the shipped DubinsCar's
+#: one-step hull takes 16 LPs instead of 36; larger sets add rows faster than they cut LPs.
+DEFAULT_IDEAL_INPUTS = 6
+
 #: Statuses after which a MILP is solved once more, without the warm start.
 _RETRY = frozenset({SolveStatus.ERROR, SolveStatus.UNKNOWN, SolveStatus.NOT_SOLVED})
 
@@ -154,8 +158,8 @@ class _Exact:
     def branching(self, c: FloatArray) -> Branching | None:
         """Branching scores for objective ``c`` (the condensed encoding only): how far each
         unstable ReLU's LP output exceeds the ReLU of its pre-activation, times the duals of
-        its two upper rows (what the LP gains from relaxing it), plus a little of the
-        objective's own weight on it to break ties.
+        the rows that bound it from above (what the LP gains from relaxing it), plus a little
+        of the objective's own weight on it to break ties.
 
         Measured against the most fractional binary: 25% fewer LPs on the shipped DubinsCar
         (N = 1, 2), 2.5-4x fewer on random 3-12-12-2 NNDMs.
@@ -165,12 +169,16 @@ class _Exact:
             return None
         w = np.abs(c[enc.z_cols])
         tie = 1e-3 * w + 1e-9 * (float(w.max()) if w.max() > 0 else 1.0)
-        pre_A, pre_b, zc, dc, n = enc.pre_A, enc.pre_b, enc.z_cols, enc.delta_cols, self.n_cols
-        r1, r2 = enc.upper_rows[:, 0], enc.upper_rows[:, 1]
+        pre_A, pre_b, zc, dc, n, m = enc.pre_A, enc.pre_b, enc.z_cols, enc.delta_cols, self.n_cols, enc.n_binaries
+        owned = enc.row_neuron >= 0
+        owner = enc.row_neuron[owned]
 
         def score(x: FloatArray, duals: FloatArray) -> FloatArray:
             out = np.zeros(n)
-            weight = np.abs(duals[r1]) + np.abs(duals[r2]) + tie if duals.size else w + tie
+            if duals.size:
+                weight = np.bincount(owner, np.abs(duals[owned]), minlength=m) + tie
+            else:
+                weight = w + tie
             out[dc] = (x[zc] - np.maximum(pre_A @ x + pre_b, 0.0)) * weight
             return out
 
@@ -222,6 +230,7 @@ def reach_exact(
     options: Mapping[str, Any] | None = None,
     milp_method: str = "auto",
     condensed: bool = True,
+    ideal_inputs: int = DEFAULT_IDEAL_INPUTS,
 ) -> ReachResult:
     r"""The box hull of the states reachable from ``x0`` under ``u_i + w_i`` in ``controls[i]``.
 
@@ -277,6 +286,10 @@ def reach_exact(
         ``"auto"`` branches over HiGHS LPs first and hands hard MILPs to HiGHS's MIP.
     condensed : bool
         Solve the condensed encoding (default) or the full one of :func:`encode`.
+    ideal_inputs : int
+        With ``condensed``: neurons whose pre-activation depends on at most this many
+        columns also get the ideal-formulation rows (see
+        :class:`~milpreach.encoders.condensed.CondensedEncoding`); 0 for none.
 
     Returns
     -------
@@ -308,7 +321,7 @@ def reach_exact(
     ctrl = list(controls)
     built: Encoding | CondensedEncoding
     if condensed:
-        built = condense(dyn, len(ctrl), x0, ctrl, bounds=bounds, big_m_limit=big_m_limit)
+        built = condense(dyn, len(ctrl), x0, ctrl, bounds=bounds, ideal_inputs=ideal_inputs, big_m_limit=big_m_limit)
     else:
         built = encode(dyn, len(ctrl), x0, ctrl, bounds=bounds, big_m_limit=big_m_limit)
     ex = _Exact(built, {**_EXACT_OPTIONS, **(options or {})})
