@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from milpreach._validation import FloatArray, check_positive_float, check_positive_int
-from milpreach.bounds.reach import reach
+from milpreach.bounds.reach import reach_boxes
 from milpreach.control.problem import (
     RobustTracking,
     box_in_polytope_violation,
@@ -283,6 +283,10 @@ _IPOPT_INFEASIBLE = frozenset({"Infeasible_Problem_Detected"})
 _IPOPT_DEFAULTS: dict[str, Any] = {
     "print_level": 0,
     "sb": "yes",
+    # IPOPT's gradient-based scaling evaluates the Jacobian once more per solve only to
+    # find that no gradient exceeds 100 on the shipped models (then it scales by 1):
+    # measured 7-8% of a reach step
+    "nlp_scaling_method": "none",
     # the re-check is at 1e-7; leave IPOPT's own feasibility far below it
     "constr_viol_tol": 1e-9,
     "tol": 1e-8,
@@ -440,7 +444,10 @@ class IpoptStep(StepSolver):
         e = xs[N] - refs[N]
         cost += ca.bilin(Qf, e, e)
         g = self._constraints(x, us, xs, q)
-        opts: dict[str, Any] = {"print_time": False}
+        # No multipliers of the parameters: CasADi would compute them after every solve by
+        # one more reverse sweep of the whole graph (measured 0.35 ms on a 30k-node graph;
+        # the pendulum's reach NLP has 30k).
+        opts: dict[str, Any] = {"print_time": False, "calc_lam_p": False}
         ipopt_opts = {**_IPOPT_DEFAULTS, "max_iter": self.max_iter}
         if warm_start:
             # Restart from the previous primal-dual point, close to the bounds it ended at,
@@ -931,7 +938,10 @@ class ReachIpopt(IpoptStep):
     def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
         prob = self.prob
         t0 = time.perf_counter()
-        boxes = reach(prob.dyn, x, u, prob.eps, method="recursion").boxes
+        # reach(..., method="recursion") without re-validating numbers already checked
+        eps = prob.eps
+        controls = [Box._trusted(row - eps, row + eps) for row in u]
+        boxes = reach_boxes(prob.dyn, Box._trusted(x, x), controls, method="recursion").boxes
         set_time = time.perf_counter() - t0
         lo = np.stack([b.lower for b in boxes])
         hi = np.stack([b.upper for b in boxes])
