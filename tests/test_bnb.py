@@ -120,3 +120,72 @@ def test_auto_falls_back_to_highs_mip_past_its_budget() -> None:
 def test_method_is_checked() -> None:
     with pytest.raises(ValidationError, match=re.escape("`method` must be 'mip', 'bnb' or 'auto'; got 'cplex'.")):
         HighsSolver(BANK[1].model).solve(method="cplex")
+
+
+# ---------------------------------------------------------------------- heuristic and branching hooks
+def _forward_heuristic(enc, c: np.ndarray):  # type: ignore[no-untyped-def]
+    """The trajectory of an LP point's inputs: a feasible point and its objective value."""
+    calls: list[int] = []
+
+    def heuristic(x: np.ndarray) -> tuple[float, np.ndarray]:
+        calls.append(1)
+        x0, us, ws = enc.inputs(x)
+        x0 = np.clip(x0, enc.x0.lower, enc.x0.upper)
+        us = np.stack([np.clip(u, b.lower, b.upper) for u, b in zip(us, enc.controls, strict=True)])
+        point = enc.assignment(x0, us, ws)
+        return float(c @ point), point
+
+    return heuristic, calls
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_heuristic_and_branching_keep_the_optimum(seed: int) -> None:
+    enc = _random_encoding(seed)
+    solver = HighsSolver(enc.model)
+    c = enc.state_objective(enc.horizon, 1)
+    delta = enc.map.of_role("delta")
+    for sense in ("min", "max"):
+        plain = branch_and_bound(solver, c, sense=sense, mip_rel_gap=1e-9, mip_abs_gap=1e-9)
+        heuristic, calls = _forward_heuristic(enc, c)
+        picked: list[int] = []
+
+        def last_fractional(x: np.ndarray, duals: np.ndarray) -> np.ndarray:
+            # a deliberately odd rule: the highest-index binary; the result must not depend on it
+            assert duals.shape == (enc.model.n_rows,)
+            score = np.zeros(enc.model.n_cols)
+            score[delta] = 1.0 + np.arange(delta.size)
+            picked.append(1)
+            return score
+
+        hooked = branch_and_bound(
+            solver, c, sense=sense, mip_rel_gap=1e-9, mip_abs_gap=1e-9, heuristic=heuristic, branching=last_fractional
+        )
+        assert hooked.status is SolveStatus.OPTIMAL and plain.status is SolveStatus.OPTIMAL
+        assert hooked.objective == pytest.approx(plain.objective, abs=2e-6)
+        assert calls, "the heuristic is offered the root LP point"
+        # the incumbent is the heuristic's point or an integral LP vertex: feasible either way
+        assert hooked.x is not None and max(enc.model.violation(hooked.x).values()) <= 1e-7
+        assert enc.state_error(hooked.x) <= 1e-6
+        if plain.nodes > 1:
+            assert picked, "a branching node asks the rule"
+
+
+def test_heuristic_replaces_the_warm_start_lp() -> None:
+    enc = _random_encoding(5)
+    solver = HighsSolver(enc.model)
+    c = enc.state_objective(enc.horizon, 0)
+    start = enc.assignment(enc.x0.center, np.stack([b.center for b in enc.controls]))
+    heuristic, calls = _forward_heuristic(enc, c)
+    res = branch_and_bound(solver, c, sense="max", warm_start=start, heuristic=heuristic)
+    assert res.status is SolveStatus.OPTIMAL and len(calls) >= 2  # the warm start and the root
+    assert res.objective >= float(c @ start) - 1e-12
+
+
+def test_highs_solver_passes_the_hooks_to_its_branch_and_bound() -> None:
+    enc = _random_encoding(2)
+    solver = HighsSolver(enc.model)
+    c = enc.state_objective(enc.horizon, 0)
+    heuristic, calls = _forward_heuristic(enc, c)
+    auto = solver.solve(c, sense="min", heuristic=heuristic, mip_rel_gap=1e-9, mip_abs_gap=1e-9)
+    mip = solver.solve(c, sense="min", method="mip", mip_rel_gap=1e-9, mip_abs_gap=1e-9)
+    assert calls and auto.objective == pytest.approx(mip.objective, abs=2e-6)

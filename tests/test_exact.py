@@ -61,6 +61,26 @@ def test_exact_hull_inside_every_relaxed_box(seed: int, horizon: int) -> None:
         np.testing.assert_allclose(inner.upper, ex.boxes[k].upper, atol=1e-5)
 
 
+@pytest.mark.parametrize(("seed", "horizon"), [(10, 2), (11, 3)])
+def test_condensed_full_and_highs_mip_give_the_same_hull(seed: int, horizon: int) -> None:
+    """The default path (condensed model, ideal rows, own branch and bound) against the full
+    encoding solved by HiGHS's MIP with no ideal rows: independent models and solvers."""
+    dyn, x0, us, eps = three_layer_case(seed, horizon)
+    controls = control_boxes(dyn, us, eps)
+    fast = reach_exact(dyn, x0, controls, mip_rel_gap=1e-9, mip_abs_gap=1e-9)
+    full = reach_exact(dyn, x0, controls, condensed=False, milp_method="mip", mip_rel_gap=1e-9, mip_abs_gap=1e-9)
+    plain = reach_exact(dyn, x0, controls, ideal_inputs=0, mip_rel_gap=1e-9, mip_abs_gap=1e-9)
+    assert fast.info["exact"] and full.info["exact"] and plain.info["exact"]
+    assert fast.info["condensed"] and not full.info["condensed"]
+    assert fast.info["encoding"].n_binaries == full.info["encoding"].n_binaries
+    for a, b, c in zip(fast.boxes, full.boxes, plain.boxes, strict=True):
+        np.testing.assert_allclose(a.lower, b.lower, atol=1e-6)
+        np.testing.assert_allclose(a.upper, b.upper, atol=1e-6)
+        np.testing.assert_allclose(a.lower, c.lower, atol=1e-6)
+        np.testing.assert_allclose(a.upper, c.upper, atol=1e-6)
+    assert fast.info["recheck_error"] <= 1e-6
+
+
 def test_exact_hull_check_catches_a_box_that_is_too_small(monkeypatch: pytest.MonkeyPatch) -> None:
     def shrunk(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
         good = REACH_METHODS["recursion"](dyn, x0, controls)
