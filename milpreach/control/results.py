@@ -40,7 +40,8 @@ class StepStatus(StrEnum):
 
     #: A global optimum, certified by an exact solver (HiGHS) within its gap.
     OPTIMAL = "optimal"
-    #: A local optimum (IPOPT converged), its constraints re-checked.
+    #: A local optimum (IPOPT converged, or its point was polished to a stationary point of
+    #: the ReLU piece it lies on), its constraints re-checked.
     LOCAL = "local"
     #: A re-checked feasible point without an optimality claim (the solver hit a limit).
     FEASIBLE = "feasible"
@@ -91,7 +92,9 @@ class StepResult:
         The step objective (Problems 2/3) at ``(x_nominal, u_nominal)``, re-evaluated in numpy.
     status : StepStatus
     sets : tuple
-        ``reach``-type formulations: the boxes ``R_1..R_N`` (Box) at ``u_nominal``; ``tube``:
+        ``reach``: the recursion boxes ``R_1..R_N`` (Box) at ``u_nominal``; ``reach-linear``:
+        the affine boxes ``R_i(û)``; ``exact``: the recursion boxes at the solution tightened
+        by the adversary's bounds (sound outer boxes of the perturbed states); ``tube``:
         ``(Z_k,)``, the tube cross-section (Zonotope); ``naive``: empty.
     set_time : float
         Seconds spent on the sets (``reach``: one evaluation of ``R_1..R_N`` at the
@@ -104,7 +107,9 @@ class StepResult:
         The fallback rule applied (``"shifted"``, ``"zero"``), None when the solver's
         solution was applied.
     lower_bound, upper_bound : float or None
-        Exact solvers: the certified bounds on the step optimum; None for IPOPT.
+        Exact solvers: the certified bounds on the step optimum; None for IPOPT. A HiGHS step
+        proven infeasible has ``lower_bound = inf``; a HiGHS step that fell back keeps the
+        search's lower bound (or None) and has ``upper_bound = None``.
     info : dict
         Solver and check details (``return_status``, ``iterations``, ``verified``,
         ``violation``, ``casadi_numpy_gap``, ...).
