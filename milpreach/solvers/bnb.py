@@ -114,6 +114,10 @@ def branch_and_bound(
     hi0 = solver._col_upper[ints].copy()
     h.changeColsIntegrality(n_int, ints, np.zeros(n_int, dtype=np.uint8))
     h.setOptionValue("time_limit", math.inf)  # a limit left by an earlier solve must not cut an LP short
+    # Node LPs re-solve from the previous basis, where HiGHS skips presolve anyway; off, it is
+    # skipped on the first LP of a fresh model too (measured ~0.1 ms of a ~0.3 ms first LP).
+    presolve = h.getOptionValue("presolve")[1]
+    h.setOptionValue("presolve", "off")
     t0 = time.perf_counter()
     lps = 0
     optimal, infeasible = highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kInfeasible
@@ -216,6 +220,7 @@ def branch_and_bound(
     finally:
         h.changeColsBounds(n_int, ints, lo0, hi0)
         h.changeColsIntegrality(n_int, ints, solver._integrality[ints].astype(np.uint8))
+        h.setOptionValue("presolve", presolve)
     elapsed = time.perf_counter() - t0
     return _result(status, message, best_val, best_x, open_nodes, sign, out_sense, lps, elapsed)
 
