@@ -31,7 +31,7 @@ from milpreach.control.problem import (
     state_constraint_blocks,
 )
 from milpreach.control.results import StepResult, StepStatus, set_area
-from milpreach.control.tube import linearize, tube_sets_at
+from milpreach.control.tube import linearize, tube_sets_at, tube_sets_from_linearization
 from milpreach.errors import ShapeError, ValidationError
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
@@ -535,6 +535,50 @@ def test_tube_step_solves_problem_2() -> None:
     x1 = prob.dyn.step(X_NEAR, step.u)
     step2 = ctl.solve(x1, REFS_NEAR)
     assert step2.status in (StepStatus.LOCAL, StepStatus.FEASIBLE)
+
+
+def test_tube_set_cache_gives_the_same_steps() -> None:
+    # the double integrator is linear: every step has the same (A, B), so every step after
+    # the first reuses the sets, and the steps are those computed afresh, bit for bit
+    prob = near_bound_problem(eps=0.2)
+    cached, fresh = MPC(prob, "tube"), MPC(prob, "tube", set_cache=0)
+    x = X_NEAR.copy()
+    for k in range(4):
+        a, b = cached.solve(x, REFS_NEAR), fresh.solve(x, REFS_NEAR)
+        assert a.info["sets_cached"] is (k > 0) and b.info["sets_cached"] is False
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.info["K"], b.info["K"])
+        np.testing.assert_array_equal(a.sets[0].generators, b.sets[0].generators)
+        x = prob.dyn.step(x, a.u, [0.1])
+    with pytest.raises(ValidationError, match=re.escape("`set_cache` must be an integer >= 0; got -1.")):
+        MPC(prob, "tube", set_cache=-1)
+    msg = "`A` and `B` have shapes (2, 2) and (2, 2); expected (2, 2) and (2, 1)."
+    with pytest.raises(ShapeError, match=re.escape(msg)):
+        tube_sets_from_linearization(prob, np.eye(2), np.eye(2))
+
+
+def test_tube_set_cache_tells_linearizations_apart() -> None:
+    # a nonlinear model: the cache must hit exactly when (A, B) repeats bytewise
+    rng = np.random.default_rng(2)
+    prob = RobustTracking(random_nndm(rng, 2, 1, [8]), Q=np.eye(2), R=0.1, X=Box([-3, -3], [3, 3]),
+                          U=Box([-2], [2]), eps=0.05)
+    ctl = MPC(prob, "tube")
+    x, seen, hits = np.array([0.2, -0.1]), set(), []
+    refs = np.array([[0.0, 0.0], [0.5, 0.5]])
+    for _ in range(8):
+        u_prev = ctl._u_prev.copy()
+        A, B = linearize(prob, x, u_prev)
+        step = ctl.solve(x, refs)
+        key = A.tobytes() + B.tobytes()
+        if "K" in step.info:  # the step had sets (no fallback): cached iff seen, equal to fresh ones
+            assert step.info["sets_cached"] is (key in seen)
+            hits.append(step.info["sets_cached"])
+            fresh = tube_sets_at(prob, x, u_prev)
+            np.testing.assert_array_equal(step.info["K"], fresh.K)
+            np.testing.assert_array_equal(step.sets[0].generators, fresh.Z.generators)
+        seen.add(key)
+        x = prob.dyn.step(x, step.u)
+    assert 0 < sum(hits) < len(hits)  # both kinds of step were seen
 
 
 def test_tube_with_singular_R_falls_back() -> None:

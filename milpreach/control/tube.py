@@ -7,13 +7,21 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_vector, check_positive_float, check_positive_int, readonly
+from milpreach._validation import (
+    FloatArray,
+    as_matrix,
+    as_vector,
+    check_positive_float,
+    check_positive_int,
+    readonly,
+)
 from milpreach.control.mpc import (
     AffinePiece,
     Check,
@@ -27,10 +35,10 @@ from milpreach.control.mpc import (
 )
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.tube_sets import blas_single_threaded, dlqr, mrpi_approximation
-from milpreach.errors import SolverError, ValidationError
+from milpreach.errors import ShapeError, SolverError, ValidationError
 from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference
 
-__all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at"]
+__all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at", "tube_sets_from_linearization"]
 
 
 def linearize(prob: RobustTracking, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -139,8 +147,33 @@ def tube_sets_at(
         When the mRPI accuracy is not reached within ``max_terms``.
     """
     t0 = time.perf_counter()
+    A, B = linearize(prob, x, u)
+    tube = tube_sets_from_linearization(prob, A, B, epsilon=epsilon, relative=relative, max_terms=max_terms)
+    return replace(tube, set_time=time.perf_counter() - t0)
+
+
+def tube_sets_from_linearization(
+    prob: RobustTracking,
+    A: FloatArray,
+    B: FloatArray,
+    *,
+    epsilon: float = 1e-2,
+    relative: bool = True,
+    max_terms: int = 5000,
+) -> TubeSets:
+    r"""Steps 2-4 of :func:`tube_sets_at` for a given linearization ``A`` ``(n_x, n_x)``, ``B`` ``(n_x, n_u)``.
+
+    A deterministic function of ``(A, B)`` and the problem: the ReLU network's Jacobian is
+    constant on each activation region, so consecutive steps often have the very same
+    ``(A, B)`` and :class:`TubeIpopt` reuses the sets (keyed by their exact bytes).
+    ``set_time`` is the time of these steps only. Raises as :func:`tube_sets_at`.
+    """
+    t0 = time.perf_counter()
+    nx, nu = prob.state_dim, prob.control_dim
+    A, B = readonly(as_matrix("A", A)), readonly(as_matrix("B", B))
+    if A.shape != (nx, nx) or B.shape != (nx, nu):
+        raise ShapeError(f"`A` and `B` have shapes {A.shape} and {B.shape}; expected ({nx}, {nx}) and ({nx}, {nu}).")
     with blas_single_threaded():
-        A, B = linearize(prob, x, u)
         K, _ = dlqr(A, B, prob.Q, prob.R)
         approx = mrpi_approximation(
             A + B @ K,
@@ -185,6 +218,12 @@ class TubeIpopt(IpoptStep):
     mrpi_max_terms : int
         Limit on the number of Minkowski terms (default 5000; a nearly uncontrollable
         linearization, e.g. the car at rest, needs over 1000).
+    set_cache : int
+        How many linearizations' sets to keep (default 64; 0: none). The sets are a
+        deterministic function of ``(A, B)``, which is constant on each activation region
+        of the network, so a step whose ``(A, B)`` is bytewise one already seen reuses its
+        sets: the same numbers, without the DARE and the mRPI sum.
+        ``info["sets_cached"]`` says which steps did.
     **options
         Those of :class:`~milpreach.control.mpc.IpoptStep`.
 
@@ -194,7 +233,13 @@ class TubeIpopt(IpoptStep):
     ``U ⊖ K Z_k ⊖ W``: status INFEASIBLE. Both apply the documented fallback.
     """
 
-    options: ClassVar[tuple[str, ...]] = (*IpoptStep.options, "mrpi_epsilon", "mrpi_max_terms", "mrpi_relative")
+    options: ClassVar[tuple[str, ...]] = (
+        *IpoptStep.options,
+        "mrpi_epsilon",
+        "mrpi_max_terms",
+        "mrpi_relative",
+        "set_cache",
+    )
 
     def __init__(
         self,
@@ -203,9 +248,15 @@ class TubeIpopt(IpoptStep):
         mrpi_epsilon: float = 1e-2,
         mrpi_relative: bool = True,
         mrpi_max_terms: int = 5000,
+        set_cache: int = 64,
         **options: Any,
     ) -> None:
         self.mrpi_epsilon = check_positive_float("mrpi_epsilon", mrpi_epsilon)
+        if isinstance(set_cache, bool) or not isinstance(set_cache, int) or set_cache < 0:
+            raise ValidationError(f"`set_cache` must be an integer >= 0; got {set_cache!r}.")
+        self.set_cache = set_cache
+        # (A, B) bytes -> TubeSets, or the message of the error they raised
+        self._sets: OrderedDict[bytes, TubeSets | str] = OrderedDict()
         if not isinstance(mrpi_relative, bool):
             raise ValidationError(f"`mrpi_relative` must be True or False; got {mrpi_relative!r}.")
         self.mrpi_relative = mrpi_relative
@@ -219,17 +270,32 @@ class TubeIpopt(IpoptStep):
 
     def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
         t0 = time.perf_counter()
-        try:
-            tube = tube_sets_at(
-                self.prob,
-                x,
-                context.u_prev,
-                epsilon=self.mrpi_epsilon,
-                relative=self.mrpi_relative,
-                max_terms=self.mrpi_max_terms,
-            )
-        except (ValidationError, SolverError) as exc:
-            return PreparedStep(None, np.zeros(0), np.zeros(0), time.perf_counter() - t0, failed=f"tube sets: {exc}")
+        A, B = linearize(self.prob, x, context.u_prev)
+        key = A.tobytes() + B.tobytes()
+        found = self._sets.get(key)
+        cached = found is not None
+        if found is None:
+            try:
+                found = tube_sets_from_linearization(
+                    self.prob,
+                    A,
+                    B,
+                    epsilon=self.mrpi_epsilon,
+                    relative=self.mrpi_relative,
+                    max_terms=self.mrpi_max_terms,
+                )
+            except (ValidationError, SolverError) as exc:
+                found = f"tube sets: {exc}"
+            if self.set_cache:
+                self._sets[key] = found
+                if len(self._sets) > self.set_cache:
+                    self._sets.popitem(last=False)
+        else:
+            self._sets.move_to_end(key)
+        set_time = time.perf_counter() - t0
+        if isinstance(found, str):
+            return PreparedStep(None, np.zeros(0), np.zeros(0), set_time, failed=found)
+        tube = found
         blocks = self.blocks
         ubg = np.concatenate([P.h - s for (P, _), s in zip(blocks, tube.state_shrink, strict=True)])
         infeasible = None
@@ -237,7 +303,8 @@ class TubeIpopt(IpoptStep):
             infeasible = "X ⊖ Z_k is empty"
         elif tube.controls is None:
             infeasible = "U ⊖ K Z_k ⊖ W is empty"
-        return PreparedStep(tube.controls, ubg, np.zeros(0), tube.set_time, infeasible, data={"tube": tube})
+        data = {"tube": tube, "sets_cached": cached}
+        return PreparedStep(tube.controls, ubg, np.zeros(0), set_time, infeasible, data=data)
 
     def _polish_rows(self, piece: AffinePiece, prep: PreparedStep) -> tuple[FloatArray, FloatArray] | None:
         return state_rows_on_piece(self.blocks, piece, prep.ubg)
@@ -248,7 +315,7 @@ class TubeIpopt(IpoptStep):
         if tube is None:  # no tube this step: report the nominal states against X itself
             return Check(state_violation(self.prob, xs), (), {})
         worst = max(state_violation(self.prob, xs, list(tube.state_shrink)), bounds_violation(u, prep.controls))
-        info = {"K": tube.K, **tube.info}
+        info = {"K": tube.K, **tube.info, "sets_cached": prep.data["sets_cached"]}
         return Check(worst, (tube.Z,), info)
 
     def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: PreparedStep) -> FloatArray:

@@ -260,6 +260,10 @@ def _disturbance(W: Zonotope | Box, n: int) -> Zonotope:
 
 def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Facet normals ``f_i`` and offsets ``g_i > 0`` of the full-dimensional zonotope ``G [-1, 1]^m``."""
+    n = G.shape[0]
+    if G.shape == (n, n) and np.array_equal(G, np.eye(n)):  # the unit box: its facets are known
+        eye = np.eye(n)
+        return np.concatenate([eye, -eye]), np.ones(2 * n)
     P = Zonotope._trusted(np.zeros(G.shape[0]), G).to_hpolytope()
     return P.H, P.h
 
@@ -287,14 +291,10 @@ def _algorithm1(A: FloatArray, G: FloatArray, epsilon: float, max_terms: int) ->
     normals, offsets = _facets(G)
     # The test of eq. (14) runs on chunks of consecutive s at once: batched products
     # instead of one small product per term (the car near rest needs over 1000 terms).
-    # The chunk doubles, so a set needing few terms wastes little. steps[i] = A^i.
-    steps = np.empty((_MAX_CHUNK + 1, n, n))
-    steps[0] = np.eye(n)
-    filled = 1
-    while filled <= _MAX_CHUNK:
-        take = min(filled, _MAX_CHUNK + 1 - filled)
-        steps[filled : filled + take] = steps[:take] @ np.linalg.matrix_power(A, filled)
-        filled += take
+    # The chunk doubles, so a set needing few terms wastes little. steps[i] = A^i, grown
+    # by doubling as the chunks grow.
+    steps = np.eye(n)[None]
+    square = np.array(A, dtype=np.float64)  # A^len(steps)
     power = np.eye(n)  # A^done
     support_e = np.zeros(n)  # h_{F_s}(e_j) = h_{F_s}(-e_j): W_0 is symmetric
     chunks: list[FloatArray] = []
@@ -302,6 +302,9 @@ def _algorithm1(A: FloatArray, G: FloatArray, epsilon: float, max_terms: int) ->
     done, chunk = 0, 16
     while done < max_terms:
         k = min(chunk, max_terms - done)
+        while steps.shape[0] <= k:
+            steps = np.concatenate([steps, steps @ square])
+            square = square @ square
         powers = steps[: k + 1] @ power  # A^(done + i), i = 0..k
         blocks = powers[:k] @ G  # A^(s-1) G for s = done+1 .. done+k
         support = support_e + np.cumsum(np.abs(blocks).sum(axis=2), axis=0)
