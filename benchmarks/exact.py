@@ -115,6 +115,7 @@ _COLS = (
     "B&B nodes",
     "build (s)",
     "solve (s)",
+    "per MILP (ms)",
     "total (s)",
     "runs",
     "spread (s)",
@@ -134,6 +135,7 @@ def _row(
     nodes: int,
     build: float,
     solve: float,
+    n_milps: int,
     times: list[float],
     closed: bool,
     gap: float | None,
@@ -153,6 +155,7 @@ def _row(
         nodes,
         build,
         solve,
+        1e3 * solve / n_milps,
         med,
         len(times),
         spread,
@@ -190,17 +193,31 @@ def run(cfg: Config) -> Section:
     targets: list[Target] = []
     # Per system and side: seconds spent on horizons > 1, so that the slow tail stops in time.
     budget = {"ours": 240.0 if cfg.mode == "full" else 40.0, "omlt": 120.0 if cfg.mode == "full" else 20.0}
-    variants_upto = 3 if cfg.mode == "full" else 1  # horizons run with every bound method
+    # The other bound methods (and HiGHS's MIP) run at every horizon within a budget each,
+    # so the table compares binaries, nodes and time per MILP for horizons 1-5 (the issue).
+    variant_budget = 60.0 if cfg.mode == "full" else 8.0
     extra = (MIP_VARIANT,) if _has_milp_method() else ()
     for case in systems:
         spent = {"ours": 0.0, "omlt": 0.0}
         last: dict[str, list[float]] = {"ours": [], "omlt": []}
+        v_spent = dict.fromkeys((*BOUNDS, *extra), 0.0)
+        v_last: dict[str, list[float]] = {b: [] for b in (*BOUNDS, *extra)}
         for h in cfg.horizons:
             repeats = cfg.slow_repeats if h == 1 else 1
-            methods = (*BOUNDS, *extra) if h <= variants_upto else ("crown",)
             if h > 1 and not _affordable(last["ours"], spent["ours"], budget["ours"]):
                 notes.append(f"{case.name} N={h}+: milpreach not run (its budget of {budget['ours']:.0f} s is spent)")
                 break
+            methods = tuple(
+                b
+                for b in (*BOUNDS, *extra)
+                if b == "crown" or h == 1 or _affordable(v_last[b], v_spent[b], variant_budget)
+            )
+            if h > 1 and len(methods) < len(BOUNDS) + len(extra):
+                dropped = sorted(set(BOUNDS + extra) - set(methods))
+                notes.append(
+                    f"{case.name} N={h}: not run with {', '.join(dropped)} (predicted past its budget of "
+                    f"{variant_budget:.0f} s)"
+                )
             run_omlt = ok and h <= cfg.omlt_horizons
             if run_omlt and h > 1 and not _affordable(last["omlt"], spent["omlt"], budget["omlt"]):
                 notes.append(f"{case.name} N={h}: OMLT not run (its budget of {budget['omlt']:.0f} s is spent)")
@@ -216,6 +233,10 @@ def run(cfg: Config) -> Section:
             if h > 1:
                 spent["ours"] += crown_time
                 last["ours"].append(crown_time)
+                for b in methods:
+                    t_b = float(np.median([t for t, _ in ours[b]]))
+                    v_spent[b] += t_b
+                    v_last[b].append(t_b)
             remember_exact(case, h, EPS, ours["crown"][-1][1])
             o_res = o_runs[-1][1] if o_runs else None
             o_total = None
@@ -234,6 +255,7 @@ def run(cfg: Config) -> Section:
                         o_res.nodes,
                         _med([o.build for _, o in o_runs]),
                         _med([o.solve for _, o in o_runs]),
+                        len(o_res.statuses),
                         [t for t, _ in o_runs],
                         o_res.closed,
                         None,
@@ -257,6 +279,7 @@ def run(cfg: Config) -> Section:
                         int(r.info["nodes"].sum()),
                         _med([x.info["build_time"] for _, x in runs]),
                         _med([x.info["solve_time"] for _, x in runs]),
+                        int(r.info["n_milps"]),
                         [t for t, _ in runs],
                         _closed(r),
                         gap,
@@ -295,7 +318,9 @@ def run(cfg: Config) -> Section:
         _COLS,
         tuple(rows),
         "binaries: milpreach counts only unstable neurons; OMLT creates one per ReLU (HiGHS presolve removes the "
-        "stable ones). build, solve, total: medians over the runs (N = 1 repeated, N > 1 once). "
+        "stable ones). milpreach solves its condensed encoding (equality rows and stable neurons substituted; "
+        "ideal-formulation rows for neurons with <= 6 input columns). build, solve, total: medians over the runs "
+        "(N = 1 repeated, N > 1 once); per MILP: solve / (2 n_x N). "
         "OMLT time / this > 1: milpreach is faster. B&B nodes: the LPs of milpreach's own branch and bound (its "
         "default), or HiGHS's nodes where a MILP goes on to HiGHS's MIP solver. "
         f"'{MIP_VARIANT}': every MILP handed to HiGHS's MIP solver (milp_method='mip').",
