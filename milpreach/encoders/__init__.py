@@ -1,10 +1,12 @@
 """Exact encodings: the backend-neutral MILP model and the big-M encoding of an unrolled NNDM.
 
 ``encode(dyn, horizon, x0, controls)`` lowers the graph IR to a :class:`MILPModel` with an
-:class:`EncodingMap` back to (step, layer, neuron, role).
+:class:`EncodingMap` back to (step, layer, neuron, role); ``condense(...)`` gives the same
+MILP with its equalities and stable neurons substituted (what exact reach solves).
 """
 
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT
+from milpreach.encoders.condensed import CondensedEncoding, condense
 from milpreach.encoders.encoding import (
     BOUND_METHODS,
     ROLES,
@@ -21,9 +23,11 @@ __all__ = [
     "DEFAULT_BIG_M_LIMIT",
     "ROLES",
     "ColumnInfo",
+    "CondensedEncoding",
     "Encoding",
     "EncodingMap",
     "EncodingStats",
     "MILPModel",
+    "condense",
     "encode",
 ]
