@@ -345,11 +345,15 @@ def reach_exact(
     center = ex.assignment(built.x0.center, np.stack([U.center for U in built.controls]))
     remember(center, ex.states(center))
     objective: tuple[FloatArray, float] = (np.zeros(ex.n_cols), 0.0)
+    start: FloatArray | None = None
 
     def forward(x: FloatArray) -> tuple[float, FloatArray]:
         # The trajectory of the LP point's inputs: feasible, and a witness of its value.
-        point = ex.forward(x)
-        remember(point, ex.states(point))
+        if start is not None and np.array_equal(x, start):
+            point = start  # the warm start is such a trajectory already
+        else:
+            point = ex.forward(x)
+            remember(point, ex.states(point))
         return float(objective[0] @ point + objective[1]), point
 
     lower = np.empty((N, nx))
