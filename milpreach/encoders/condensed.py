@@ -3,8 +3,10 @@ r"""The big-M encoding with its equalities eliminated: only inputs and unstable 
 Every affine node of the unrolled NNDM is an affine function of the free inputs and of the
 outputs of the unstable ReLUs before it, so substituting the equality rows leaves a MILP
 with ``n_free + 2 n_unstable`` columns and ``3 n_unstable`` rows: the same feasible set
-projected, the same LP relaxation, ~5x smaller for HiGHS (each LP re-solve is
-dominated by its size here, see ``benchmarks/exact.py``).
+projected, ~5x smaller for HiGHS (whose LP re-solves cost in proportion, see
+``benchmarks/exact.py``). Its LP relaxation only lacks the pre-activation bounds of stable
+neurons (``stable_rows`` puts them back; equal LP optima on the shipped models), and
+optional rows of the ideal ReLU formulation tighten it.
 """
 
 from __future__ import annotations
