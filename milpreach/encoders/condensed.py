@@ -187,8 +187,13 @@ class CondensedEncoding:
         # the free inputs are the first columns, in input order
         full = np.array(self.input_value)
         free = self.input_index >= 0
-        full[free] = v[: int(free.sum())]
+        full[free] = v[: self.n_free]
         return full
+
+    @property
+    def n_free(self) -> int:
+        """Number of free input columns (the first columns of :attr:`model`)."""
+        return self.model.n_cols - 2 * self.n_binaries
 
     def simulate(self, y: ArrayLike) -> FloatArray:
         """``NNDM.rollout`` of a column vector's inputs: states ``(N + 1, n_x)``."""
@@ -214,26 +219,31 @@ class CondensedEncoding:
 
     def _forward(self, full: FloatArray) -> FloatArray:
         """:meth:`assignment` from the input vector ``[x_0; u_0; ..; u_{N-1}]`` (trusted)."""
+        # Called on every branch-and-bound node's LP point: kept to a few numpy calls a layer.
         nx, nu = self.dyn.state_dim, self.dyn.control_dim
         full = np.minimum(np.maximum(full, self.input_lower), self.input_upper)
         y = np.zeros(self.model.n_cols)
         free = self.input_index >= 0
-        y[: int(free.sum())] = full[free]
+        y[: self.n_free] = full[free]
         net = self.dyn.net
         Ws, bs = net.weights, net.biases
-        hidden = net.n_layers - 1
-        x = full[:nx]
+        hidden = len(Ws) - 1
+        dt = self.dyn.dt
+        neuron, zc, dc = self.neurons[:, 2], self.z_cols, self.delta_cols
+        h = full[: nx + nu]
+        x = h[:nx]
         for i in range(self.horizon):
-            h = np.concatenate([x, full[nx + i * nu : nx + (i + 1) * nu]])
+            if i:
+                h = np.concatenate([x, full[nx + i * nu : nx + (i + 1) * nu]])
             for layer in range(hidden):
                 h = Ws[layer] @ h + bs[layer]
                 start, stop = self.blocks[i * hidden + layer]
                 if stop > start:
-                    pre = h[self.neurons[start:stop, 2]]
-                    y[self.z_cols[start:stop]] = np.maximum(pre, 0.0)
-                    y[self.delta_cols[start:stop]] = pre > 0.0
+                    pre = h[neuron[start:stop]]
+                    y[zc[start:stop]] = np.maximum(pre, 0.0)
+                    y[dc[start:stop]] = pre > 0.0
                 h = np.maximum(h, 0.0)
-            x = x + self.dyn.dt * (Ws[-1] @ h + bs[-1])
+            x = x + dt * (Ws[-1] @ h + bs[-1])
         return y
 
     def forward_from(self, y: ArrayLike) -> FloatArray:
