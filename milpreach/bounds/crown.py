@@ -74,18 +74,19 @@ _CHUNK = 128
 
 
 def crown_preactivations(
-    net: ReLUNetwork, lower: FloatArray, upper: FloatArray
+    net: ReLUNetwork, lower: FloatArray, upper: FloatArray, output: bool = True
 ) -> tuple[list[tuple[FloatArray, FloatArray]], list[Relaxation], tuple[FloatArray, ...]]:
     """CROWN on batched, trusted input ``(batch, n_in)`` arrays.
 
     Returns the pre-activation bounds ``[(lo_i, hi_i)]`` of every hidden layer (each from
     CROWN on the prefix network), their relaxations, and the output bounds
-    ``(A_lo, b_lo, A_up, b_up)``.
+    ``(A_lo, b_lo, A_up, b_up)`` (empty with ``output=False``: callers that only need the
+    pre-activations, like the big-M encoders, skip that last backward pass).
     """
     batch = lower.shape[0]
     if batch > _CHUNK:
         starts = range(0, batch, _CHUNK)
-        parts = [crown_preactivations(net, lower[i : i + _CHUNK], upper[i : i + _CHUNK]) for i in starts]
+        parts = [crown_preactivations(net, lower[i : i + _CHUNK], upper[i : i + _CHUNK], output) for i in starts]
         n_hidden = net.n_layers - 1
         cat = np.concatenate
         pre_c = [(cat([p[0][h][0] for p in parts]), cat([p[0][h][1] for p in parts])) for h in range(n_hidden)]
@@ -93,7 +94,7 @@ def crown_preactivations(
             (cat([p[1][h][0] for p in parts]), cat([p[1][h][1] for p in parts]), cat([p[1][h][2] for p in parts]))
             for h in range(n_hidden)
         ]
-        out_c = tuple(cat([p[2][s] for p in parts]) for s in range(4))
+        out_c = tuple(cat([p[2][s] for p in parts]) for s in range(4)) if output else ()
         return pre_c, relax_c, out_c
     c = (lower + upper) / 2.0
     r = (upper - lower) / 2.0
@@ -111,7 +112,7 @@ def crown_preactivations(
             hi = _concretize(A_up, b_up, c, r, upper=True)
         pre.append((lo, hi))
         relax.append(relu_relaxation(lo, hi))
-    out = _backward(net, net.n_layers - 1, relax, batch)
+    out = _backward(net, net.n_layers - 1, relax, batch) if output else ()
     return pre, relax, out
 
 

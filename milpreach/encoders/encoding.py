@@ -429,7 +429,7 @@ def _crown_bounds(
     if dyn.net.n_layers > 1:
         lo = np.stack([np.concatenate([bounds[("x", i)].lower, net_controls[i].lower]) for i in range(N)])
         hi = np.stack([np.concatenate([bounds[("x", i)].upper, net_controls[i].upper]) for i in range(N)])
-        pre, _, _ = crown_preactivations(dyn.net, lo, hi)
+        pre, _, _ = crown_preactivations(dyn.net, lo, hi, output=False)
         for layer, (plo, phi) in enumerate(pre):
             for i in range(N):
                 bounds[("z", i, layer)] = _meet(bounds[("z", i, layer)], plo[i], phi[i])
