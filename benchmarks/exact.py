@@ -195,7 +195,7 @@ def run(cfg: Config) -> Section:
     budget = {"ours": 240.0 if cfg.mode == "full" else 40.0, "omlt": 120.0 if cfg.mode == "full" else 20.0}
     # The other bound methods (and HiGHS's MIP) run at every horizon within a budget each,
     # so the table compares binaries, nodes and time per MILP for horizons 1-5 (the issue).
-    variant_budget = 60.0 if cfg.mode == "full" else 8.0
+    variant_budget = 30.0 if cfg.mode == "full" else 8.0
     extra = (MIP_VARIANT,) if _has_milp_method() else ()
     for case in systems:
         spent = {"ours": 0.0, "omlt": 0.0}
