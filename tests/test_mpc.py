@@ -18,6 +18,7 @@ from milpreach.control.mpc import (
     affine_piece,
     available_formulations,
     fallback_controls,
+    kink_probe,
     polish_piecewise,
     register,
     shift_controls,
@@ -724,7 +725,8 @@ def test_dubins_car_steps_are_verified() -> None:
 def test_reach_objective_is_the_global_one_when_its_sets_do_not_bind() -> None:
     # At eps = 0.001, R_1 ⊆ X is far from binding at these states: reach's step is the nominal
     # problem on U ⊖ W, whose global optimum HiGHS certifies. Episodes 1 and 17 start at a
-    # ReLU kink, where IPOPT alone stops 6e-7 and 4e-6 (relative) above the optimum.
+    # ReLU kink, where IPOPT alone stops 6e-7 and 4e-6 (relative) above the optimum; in
+    # episode 15 it converges to a region minimum 0.03 from a kink, 6e-6 above (kink_probe).
     systems = pytest.importorskip("milpreach.systems")
     car = systems.dubins_car()
     prob = RobustTracking(car.dyn, Q=car.Q, R=car.R, Qf=car.Qf, X=car.X, U=car.U, eps=0.001)
@@ -732,7 +734,7 @@ def test_reach_objective_is_the_global_one_when_its_sets_do_not_bind() -> None:
     assert tight is not None
     nominal = RobustTracking(car.dyn, Q=car.Q, R=car.R, Qf=car.Qf, X=car.X, U=tight, eps=0.0)
     starts, targets = systems.dubins_tasks(18, 0)
-    for e in (1, 2, 4, 17):
+    for e in (1, 2, 4, 17, 15):  # 15 last: its optimum is used below
         refs = car.planner(targets[e], horizon=1)(0, starts[e])
         step = MPC(prob, "reach").solve(starts[e], refs)
         best = MPC(nominal, "naive", "highs").solve(starts[e], refs)
@@ -740,3 +742,11 @@ def test_reach_objective_is_the_global_one_when_its_sets_do_not_bind() -> None:
         assert box_in_polytope_violation(prob.state_polytope(), R1.lower, R1.upper).max() < -1e-2
         assert step.status is StepStatus.LOCAL
         assert step.cost == pytest.approx(best.cost, rel=1e-9, abs=1e-12), e
+    # episode 15 without the polish: IPOPT's point, and what kink_probe finds next to it
+    x, refs = starts[15], car.planner(targets[15], horizon=1)(0, starts[15])
+    plain = MPC(prob, "reach", polish=False).solve(x, refs)
+    assert plain.cost > best.cost * (1 + 1e-6) and plain.info["return_status"] == "Solve_Succeeded"
+    probe = kink_probe(prob, x, refs, plain.u_nominal, tight)
+    assert probe is not None and np.abs(probe - plain.u_nominal).max() < 0.5
+    assert prob.objective(prob.dyn.rollout(x, probe), probe, refs) < plain.cost
+    assert kink_probe(prob, x, refs, plain.u_nominal, tight, reach=0.0) is None

@@ -45,6 +45,7 @@ __all__ = [
     "available_formulations",
     "bounds_violation",
     "fallback_controls",
+    "kink_probe",
     "polish_piecewise",
     "register",
     "shift_controls",
@@ -379,8 +380,10 @@ class IpoptStep(StepSolver):
     polish : bool
         When IPOPT stops without converging or after more than 10 iterations (a ReLU kink
         at the optimum: the gradient jumps there and IPOPT oscillates), finish the step by
-        :func:`polish_piecewise` and take its point when it is better and passes the
-        re-check (default True). ``info["polish"]`` records what happened.
+        :func:`polish_piecewise`; when it converged next to a kink, look across the
+        nearest kinks (:func:`kink_probe`) and descend from a better point found there.
+        The polished point is taken when it is better and passes the re-check (default
+        True). ``info["polish"]`` and ``info["probe"]`` record what happened.
     ipopt : dict
         More IPOPT options by name (``{"mu_init": 1e-3}``); unknown names are errors.
     """
@@ -548,9 +551,15 @@ class IpoptStep(StepSolver):
         }
         check = self._check(x, u, prep)
         stationary = ret in _IPOPT_CONVERGED
-        if self.polish and (ret != "Solve_Succeeded" or info["iterations"] > _POLISH_AFTER):
+        if self.polish:
             t1 = time.perf_counter()
-            u, check, stationary = self._polished(x, refs, u, check, box, prep, stationary, info)
+            known: float | None = info["objective_ipopt"]
+            if ret != "Solve_Succeeded" or info["iterations"] > _POLISH_AFTER:
+                u, check, stationary = self._polished(x, refs, u, u, check, box, prep, stationary, info, "polish")
+                known = None
+            start = kink_probe(self.prob, x, refs, u, box, known)
+            if start is not None:
+                u, check, stationary = self._polished(x, refs, u, start, check, box, prep, stationary, info, "probe")
             solve_time += time.perf_counter() - t1
         info.update(check.info)
         info["violation"] = check.violation
@@ -586,16 +595,19 @@ class IpoptStep(StepSolver):
         x: FloatArray,
         refs: FloatArray,
         u: FloatArray,
+        start: FloatArray,
         check: Check,
         box: Box,
         prep: PreparedStep,
         stationary: bool,
         info: dict[str, Any],
+        key: str,
     ) -> tuple[FloatArray, Check, bool]:
-        """IPOPT's answer or, when it is better and passes the re-check, :func:`polish_piecewise`'s.
+        """``u`` or, when better and passing the re-check, :func:`polish_piecewise`'s point from ``start``.
 
-        Records ``info["polish"]``: QPs solved, objective before and after, and whether the
-        polished point was taken.
+        Records ``info[key]`` (``"polish"`` from IPOPT's point, ``"probe"`` from a
+        :func:`kink_probe`): QPs solved, objective before and after, whether the polished
+        point was taken.
         """
         n = u.size
 
@@ -606,9 +618,14 @@ class IpoptStep(StepSolver):
         before = self.prob.objective(self.prob.dyn.rollout(x, u), u, refs)
         if self._qp is None:
             self._qp = _qp_highs()
-        cand, obj, pieces, local = polish_piecewise(self.prob, x, refs, u, box, rows, highs=self._qp)
-        record: dict[str, Any] = {"pieces": pieces, "objective_before": before, "objective_after": obj, "taken": False}
-        info["polish"] = record
+        cand, obj, pieces, local = polish_piecewise(self.prob, x, refs, start, box, rows, highs=self._qp)
+        record: dict[str, Any] = {
+            "pieces": pieces,
+            "objective_before": before,
+            "objective_after": obj,
+            "taken": False,
+        }
+        info[key] = record
         if obj > before or (obj == before and not local):
             return u, check, stationary
         cand_check = self._check(x, cand, prep)
@@ -870,6 +887,73 @@ def polish_piecewise(
         active = active.copy()
         active[j] = not active[j]
     return best, best_obj, max_pieces, False
+
+
+def kink_probe(
+    prob: RobustTracking,
+    x: FloatArray,
+    refs: FloatArray,
+    u: FloatArray,
+    box: Box,
+    objective: float | None = None,
+    reach: float = 5e-3,
+    nearest: int = 2,
+) -> FloatArray | None:
+    r"""A point just across a nearby ReLU kink where the step objective is lower than at ``u``, or None.
+
+    IPOPT can converge to the minimum of one activation region lying a hair from a kink
+    (measured on the car at eps = 0.001: 6 of 400 steps, 1e-6 to 1e-4 above the optimum,
+    the nearest kink 0.001-0.033 away in a control range of 10): stationary there, yet the
+    neighbouring region goes lower. For the ``nearest`` region faces within ``reach`` times the widest control range
+    of ``u`` (:func:`affine_piece`), the objective is evaluated 2 and 10 times the face's
+    distance across it; the best probe below the objective at ``u`` is returned, for
+    :func:`polish_piecewise` to descend from.
+
+    Parameters
+    ----------
+    u : ndarray, shape ``(N, n_u)``
+    box : Box
+        Bounds of every control (the probes are clipped to it).
+    objective : float, optional
+        The step objective at ``u``, when known (computed otherwise).
+    reach, nearest : float, int
+        Which faces are probed.
+    """
+    N, nu = u.shape
+    flat = u.reshape(-1)
+    lo, hi = np.tile(box.lower, N), np.tile(box.upper, N)
+    piece = affine_piece(prob, x, u)
+    norms = np.sqrt(np.einsum("ij,ij->i", piece.A, piece.A))
+    slack = piece.b - piece.A @ flat
+    # faces within reach: slack <= limit * norm (a neuron constant in û has no face)
+    near = np.flatnonzero((slack <= reach * float(np.max(hi - lo)) * norms) & (norms > 0) & (slack >= 0))
+    if near.size == 0:
+        return None
+    dist = slack[near] / norms[near]
+    faces = near[np.argsort(dist)[:nearest]]
+    dist = slack[faces] / norms[faces]
+    steps = np.array([2.0, 10.0])
+    probes = np.concatenate(
+        [flat + (steps[:, None] * d + 1e-9) * (piece.A[j] / norms[j]) for j, d in zip(faces, dist, strict=True)]
+    )
+    probes = np.clip(probes, lo, hi).reshape(-1, N, nu)
+    # the nominal rollout of every probe at once (NNDM.rollout's own loop, unvalidated)
+    dyn = prob.dyn
+    xs = np.empty((probes.shape[0], N + 1, x.shape[0]))
+    xs[:, 0] = x
+    for i in range(N):
+        xs[:, i + 1] = xs[:, i] + dyn.dt * dyn.net.forward(np.concatenate([xs[:, i], probes[:, i]], axis=1))
+    e = xs - refs
+    cost = (
+        np.einsum("kij,jl,kil->k", e[:, :N], prob.Q, e[:, :N])
+        + np.einsum("kij,jl,kil->k", probes, prob.R, probes)
+        + np.einsum("kj,jl,kl->k", e[:, N], prob.Qf, e[:, N])
+    )
+    here = prob.objective(prob.dyn.rollout(x, u), u, refs) if objective is None else objective
+    best = int(np.argmin(cost))
+    if not cost[best] < here - 1e-13 * (1.0 + abs(here)):
+        return None
+    return np.asarray(probes[best], dtype=np.float64)
 
 
 def state_rows_on_piece(
