@@ -496,7 +496,7 @@ def _region_at(net: _Net, x: FloatArray, shift: FloatArray, u: FloatArray) -> _P
 
 # ====================================================================== the search
 class _Cell:
-    __slots__ = ("copies", "hi", "lb", "lo", "relaxed", "splits")
+    __slots__ = ("copies", "hi", "lb", "live", "lo", "relaxed", "splits")
 
     def __init__(self, lo: FloatArray, hi: FloatArray, lb: float, copies: list[_CopyBounds], splits: int = 0) -> None:
         self.lo = lo
@@ -505,6 +505,8 @@ class _Cell:
         self.copies = copies
         self.relaxed = -1  # number of copies the relaxation QP bound was computed with
         self.splits = splits
+        # (number of copies, live copy indices, their live rows), see CellSearch._live_copies
+        self.live: tuple[int, list[int], list[list[StateRows]]] | None = None
 
 
 Certifier = Callable[[FloatArray], Certification]
@@ -745,6 +747,36 @@ class CellSearch:
                 return True
         return False
 
+    def _live_rows(self, copies: Sequence[_CopyBounds]) -> list[list[StateRows]]:
+        """Per copy, the rows that some point of the cell may violate (the others hold on all of it).
+
+        A row whose CROWN upper bound over the cell is at most ``h`` is implied there, so a
+        leaf, a relaxation QP and the pattern count leave it out; a scenario copy with no
+        such row is left out altogether (its neurons need no enumeration). The nominal copy
+        always stays: the cost is on it. Sound: only implied constraints are dropped.
+        """
+        out: list[list[StateRows]] = []
+        for c, cb in enumerate(copies):
+            live = []
+            for r in self.p.nominal_rows if c == 0 else self.p.scenario_rows:
+                Hp, Hn = np.maximum(r.H, 0.0), np.minimum(r.H, 0.0)
+                up = Hp @ cb.shi[r.step - 1] + Hn @ cb.slo[r.step - 1]
+                keep = up > r.h
+                if keep.all():
+                    live.append(r)
+                elif keep.any():
+                    live.append(StateRows(r.H[keep], r.h[keep], r.step))
+            out.append(live)
+        return out
+
+    def _live_copies(self, cell: _Cell) -> tuple[list[int], list[list[StateRows]]]:
+        """Indices of the copies that matter on ``cell`` (nominal first) and their live rows (cached on the cell)."""
+        if cell.live is None or cell.live[0] != len(cell.copies):
+            live = self._live_rows(cell.copies)
+            keep = [c for c in range(len(cell.copies)) if c == 0 or live[c]]
+            cell.live = (len(cell.copies), keep, [live[c] for c in keep])
+        return cell.live[1], cell.live[2]
+
     def _qp_adds_nothing(self) -> bool:
         """True when the relaxation QP would only repeat :meth:`_separable_lb` (no scenario, no ``G`` rows)."""
         G = self.p.G
@@ -753,7 +785,9 @@ class CellSearch:
     def _relaxation_lb(self, cell: _Cell) -> float:
         """The QP over CROWN's linear state bounds of every copy (a certified lower bound)."""
         N, nx, d = self.N, self.net.nx, self.d
-        n_copies = len(cell.copies)
+        keep, live = self._live_copies(cell)
+        copies = [cell.copies[c] for c in keep]
+        n_copies = len(copies)
         nv = d + n_copies * N * nx
         H = np.zeros((nv, nv))
         g = np.zeros(nv)
@@ -769,7 +803,7 @@ class CellSearch:
         rhs: list[FloatArray] = []
         ylo, yhi = [], []
         eye = np.eye(nx)
-        for c, cb in enumerate(cell.copies):
+        for c, cb in enumerate(copies):
             base = d + c * N * nx
             for i in range(N):
                 Ll, ll, Lu, lu = cb.lins[i]
@@ -782,7 +816,7 @@ class CellSearch:
                 R2[:, cols] = eye
                 rows += [R1, R2]
                 rhs += [-ll, lu]
-            for r in self.p.nominal_rows if c == 0 else self.p.scenario_rows:
+            for r in live[c]:
                 R3 = np.zeros((r.H.shape[0], nv))
                 R3[:, base + (r.step - 1) * nx : base + r.step * nx] = r.H
                 rows.append(R3)
@@ -810,7 +844,8 @@ class CellSearch:
         candidate's affine-model error against ``NNDM.rollout``.
         """
         p, N, d = self.p, self.N, self.d
-        pats = [_patterns(self.net, p.x, s, cb) for s, cb in zip(self.shifts, cell.copies, strict=True)]
+        keep, live = self._live_copies(cell)
+        pats = [_patterns(self.net, p.x, self.shifts[c], cell.copies[c]) for c in keep]
         lo, hi = cell.lo.reshape(-1), cell.hi.reshape(-1)
         tol = p.feas_tol
         G, gg = p.G, p.g
@@ -834,7 +869,7 @@ class CellSearch:
             prob_A: list[FloatArray] = []
             prob_b: list[FloatArray] = []
             for c, (pt, k) in enumerate(zip(pats, combo, strict=True)):
-                for r in p.nominal_rows if c == 0 else p.scenario_rows:
+                for r in live[c]:
                     prob_A.append(r.H @ pt.M[k, r.step])
                     prob_b.append(r.h - r.H @ pt.m[k, r.step])
             if G is not None and gg is not None and G.shape[0]:
@@ -956,8 +991,9 @@ class CellSearch:
             if self._infeasible(cell.lo, cell.hi, cell.copies):
                 return "drop"
         n_pat = 1
-        for cb in cell.copies:
-            n_pat <<= min(cb.unstable, 62)
+        keep, _ = self._live_copies(cell)
+        for c in keep:
+            n_pat <<= min(cell.copies[c].unstable, 62)
         if n_pat > o.max_patterns:
             if cell.relaxed < len(cell.copies):
                 cell.relaxed = len(cell.copies)
@@ -969,7 +1005,7 @@ class CellSearch:
                     return "push"
             return "split"
         self.leaves += 1
-        self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cb.unstable for cb in cell.copies))
+        self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cell.copies[c].unstable for c in keep))
         lower, u, err = self._leaf(cell)
         if lower == math.inf:
             return "drop"

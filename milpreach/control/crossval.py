@@ -18,8 +18,8 @@ from numpy.typing import ArrayLike
 
 from milpreach._validation import FloatArray, check_positive_float, readonly
 from milpreach.control._highs_adversary import AdversaryReport, AdversaryRow, adversary
-from milpreach.control.highs_steps import formulation_violation
-from milpreach.control.mpc import MPC, available_formulations
+from milpreach.control.highs_steps import IPOPT_PARTNER, formulation_violation
+from milpreach.control.mpc import MPC, StepContext, available_formulations, bounds_violation
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.results import StepResult, StepStatus
 from milpreach.control.simulate import violation_tolerance
@@ -151,17 +151,26 @@ def cross_validate(
     r"""Solve one step with every (formulation, solver) pair and check DESIGN.md's invariants.
 
     Each pair gets a fresh :class:`~milpreach.control.mpc.MPC` (so the tube linearizes at
-    ``u = 0`` for both solvers) and solves at ``(x, refs)``. Checks:
+    ``u = 0`` for both solvers) and solves at ``(x, refs)``. The IPOPT pairs run first, and
+    each HiGHS pair is warm-started with its IPOPT partner's solution
+    (:data:`~milpreach.control.highs_steps.IPOPT_PARTNER`: ``reach`` for ``exact``): the
+    search takes it as its first incumbent when it is feasible (``exact``: certified by
+    the adversary), so the HiGHS cost never exceeds the IPOPT cost then, not even by the
+    search's gap tolerance; its lower bound and optimality claim are unaffected. Checks:
 
     2. **same formulation, two solvers** — the HiGHS lower bound is at most the IPOPT cost
        (a sound bound below a feasible point), and a closed HiGHS optimum is at most it:
        :math:`J_{highs} \le J_{ipopt} + \text{tol}`; each solution, re-evaluated in numpy
        in the formulation's constraints (:func:`~milpreach.control.highs_steps.formulation_violation`),
-       is feasible for both (``feas_tol``). A HiGHS proof of infeasibility contradicts a
-       feasible IPOPT point.
+       is feasible for both (``feas_tol``). A HiGHS proof of infeasibility contradicts an
+       IPOPT point feasible at the HiGHS search's own tolerance
+       (:func:`~milpreach.control.simulate.violation_tolerance`), not one that IPOPT's looser
+       re-check (``feas_tol``) accepts.
     3. **exact vs reach** — ``exact``'s feasible set holds ``reach``'s and ``reach-linear``'s,
        so its lower bound (and its closed optimum) is at most their feasible costs; the
        adversary MILP (every row, no CROWN shortcut) certifies their solutions and exact's.
+       An ``exact`` proof of infeasibility contradicts a ``reach`` point only when the
+       adversary certifies that point at exact's tolerance.
        A sample of perturbations (every vertex of ``W^N`` when there are at most 64, plus
        random ones) keeps exact's trajectory inside ``X``.
     4. **re-simulation** — every exact solution (the cells' affine models of the HiGHS
@@ -181,7 +190,11 @@ def cross_validate(
         The pairs to run (default: every registered pair).
     tol : float
         Relative cost tolerance: costs agree when they differ by at most
-        ``tol * (1 + |cost|)`` (default 1e-6).
+        ``tol * (1 + |cost|)`` (default 1e-6). It covers what the solvers' tolerances
+        allow, not modelling error: a HiGHS optimum is within its gap (``1e-8``
+        relative) of its bound, and an IPOPT point may violate its rows by up to
+        ``feas_tol`` (``1e-7``) where HiGHS allows ``1e-9`` of the scale of ``X``, which moves
+        the optimum by at most the rows' multipliers times ``1e-7``.
     options : mapping, optional
         Controller options per pair, e.g. ``{("exact", "highs"): {"time_limit": 60}}``.
 
@@ -202,13 +215,24 @@ def cross_validate(
             raise ValidationError(f"`options` has an entry for {key!r}, which is not among the pairs run.")
     # IPOPT re-checks at 1e-7; anything within 100x simulate's tolerance of X is feasible here
     feas_tol = max(1e-7, 100.0 * violation_tolerance(prob))
+    # a HiGHS step proves infeasibility, and certifies robustness, at this tolerance
+    strict_tol = violation_tolerance(prob)
     checks: list[CheckRecord] = []
     results: dict[Pair, StepResult] = {}
-    for f, s in run:
+    # IPOPT first: each HiGHS pair starts from its partner's solution (see the docstring)
+    for f, s in sorted(run, key=lambda p: p[1] != "ipopt"):
         try:
-            results[(f, s)] = MPC(prob, f, s, **dict(opts.get((f, s), {}))).solve(xv, rv)
+            ctl = MPC(prob, f, s, **dict(opts.get((f, s), {})))
+            partner = results.get((IPOPT_PARTNER.get(f, f), "ipopt")) if s == "highs" else None
+            if partner is not None and partner.status.solved:
+                guess = np.array(partner.u_nominal)
+                context = StepContext(0, None, guess, np.zeros(prob.control_dim))
+                results[(f, s)] = ctl.implementation.solve(xv, rv, context)
+            else:
+                results[(f, s)] = ctl.solve(xv, rv)
         except Exception as exc:  # a diagnostic: report the failure instead of raising it
             checks.append(CheckRecord(f"solve: {f}/{s}", False, f"{type(exc).__name__}: {exc}"))
+    results = {p: results[p] for p in run if p in results}
 
     def close(a: float, b: float) -> float:
         return cost_tol * (1.0 + max(abs(a), abs(b)))
@@ -222,16 +246,20 @@ def cross_validate(
         if hi is None or ip is None:
             continue
         name = f"2: highs <= ipopt ({f})"
-        ip_feasible = ip.status.solved and viol(f, ip.u_nominal) <= feas_tol
+        ip_violation = viol(f, ip.u_nominal) if ip.status.solved else math.inf
+        ip_feasible = ip_violation <= feas_tol
         if not ip.status.solved:
             checks.append(CheckRecord(name, True, f"IPOPT has no solution ({ip.status.value}); nothing to compare"))
         elif hi.status is StepStatus.INFEASIBLE:
+            # HiGHS proves that no point violates the rows by at most `strict_tol`; an IPOPT
+            # point between that and `feas_tol` does not contradict it
+            contradiction = ip_violation <= strict_tol
             checks.append(
                 CheckRecord(
                     name,
-                    not ip_feasible,
-                    "HiGHS proved the step infeasible; IPOPT's point is "
-                    + ("feasible: contradiction" if ip_feasible else "not feasible either"),
+                    not contradiction,
+                    f"HiGHS proved the step infeasible (at tolerance {strict_tol:.2g}); IPOPT's point violates "
+                    f"its constraints by {ip_violation:.3g}" + (": contradiction" if contradiction else ""),
                 )
             )
         elif hi.lower_bound is None or not ip_feasible:
@@ -273,8 +301,18 @@ def cross_validate(
             continue
         name = f"3: exact <= {f}/{s}"
         if ex.status is StepStatus.INFEASIBLE:
+            # exact's proof holds at its own tolerance: only a point certified at it contradicts it
+            contradiction = (
+                rep.bound_violation <= strict_tol
+                and bounds_violation(r.u_nominal, prob.tightened_controls()) <= strict_tol
+            )
             checks.append(
-                CheckRecord(name, not rep.certified, f"exact proved infeasible; {f}'s point certified={rep.certified}")
+                CheckRecord(
+                    name,
+                    not contradiction,
+                    f"exact proved infeasible (at tolerance {strict_tol:.2g}); {f}'s point has worst row "
+                    f"bound - h = {rep.bound_violation:.3g}" + (": contradiction" if contradiction else ""),
+                )
             )
         elif ex.lower_bound is None:
             checks.append(CheckRecord(name, True, f"exact found no bound ({ex.status.value})"))

@@ -60,6 +60,7 @@ from milpreach.sets import Box
 from milpreach.solvers.status import SolveStatus
 
 __all__ = [
+    "IPOPT_PARTNER",
     "METHODS",
     "WARM_STARTS",
     "ExactHighs",
@@ -76,9 +77,10 @@ WARM_STARTS = ("previous", "ipopt", "none")
 #: Values of the ``method`` option: the global solver of the step problem.
 METHODS = ("cells", "milp")
 
-# The IPOPT pair whose solution warm-starts each HiGHS formulation (``warm_start="ipopt"``):
-# for ``exact`` it is ``reach``, whose feasible set lies inside exact's.
-_IPOPT_PARTNER = {"exact": "reach", "reach-linear": "reach-linear", "naive": "naive", "tube": "tube"}
+#: The IPOPT formulation whose solution warm-starts each HiGHS formulation
+#: (``warm_start="ipopt"``, and :func:`~milpreach.control.crossval.cross_validate`): for
+#: ``exact`` it is ``reach``, whose feasible set lies inside exact's; else the same formulation.
+IPOPT_PARTNER = {"exact": "reach", "reach-linear": "reach-linear", "naive": "naive", "tube": "tube"}
 
 
 # ====================================================================== constraint re-checks
@@ -332,7 +334,7 @@ class HighsStep(StepSolver):
 
     def _ipopt_guess(self, x: FloatArray, refs: FloatArray, context: StepContext) -> FloatArray | None:
         if self._ipopt is None:
-            key = (_IPOPT_PARTNER[self.formulation], "ipopt")
+            key = (IPOPT_PARTNER[self.formulation], "ipopt")
             if key not in FORMULATIONS:
                 return None
             self._ipopt = FORMULATIONS[key](self.prob)
