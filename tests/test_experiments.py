@@ -58,6 +58,7 @@ from milpreach.experiments.runner import (
     boundary_margin,
     episode_tasks,
     make_jobs,
+    run_episode,
     run_jobs,
 )
 from milpreach.network import ReLUNetwork
@@ -159,6 +160,38 @@ def test_task_generators_are_prefix_stable():
     assert np.all(targets[:, 1] == 1.0)
     with pytest.raises(ValidationError, match=re.escape("`target_on_boundary` must be True or False; got 1.")):
         dubins_near_constraint_tasks(2, target_on_boundary=1)  # type: ignore[arg-type]
+
+
+def test_planner_heading_readings():
+    from milpreach.systems.references import DubinsPlanner
+
+    ahead, behind = [0.5, 0.3], [-0.5, 0.3]
+    x = np.array([0.0, 0.0, 0.0])
+    for target in (ahead, [0.5, -0.4]):
+        np.testing.assert_allclose(DubinsPlanner(target, heading="arctan").refs(0, x), DubinsPlanner(target).refs(0, x))
+    lit, a2 = DubinsPlanner(behind, heading="arctan").refs(0, x, 2), DubinsPlanner(behind).refs(0, x, 2)
+    np.testing.assert_allclose(lit[:, :2], a2[:, :2])  # the same planned points
+    assert a2[1, 2] == pytest.approx(np.arctan2(0.3, -0.5))
+    assert lit[1, 2] == pytest.approx(np.arctan(0.3 / -0.5)) and lit[1, 2] == pytest.approx(a2[1, 2] - np.pi)
+    up = DubinsPlanner([0.0, -0.5], heading="arctan").refs(0, x)
+    assert up[1, 2] == pytest.approx(-np.pi / 2)
+    assert "heading='arctan'" in repr(DubinsPlanner(behind, heading="arctan"))
+    with pytest.raises(ValidationError, match=re.escape("`heading` must be 'atan2' or 'arctan'; got 'atan'.")):
+        DubinsPlanner(behind, heading="atan")
+    with pytest.raises(ValidationError, match=re.escape("`heading` must be one of 'atan2', 'arctan'; got 'x'.")):
+        tiny_sweep(heading="x")
+
+
+def test_episodes_use_the_sweeps_heading_reading():
+    sweep = SweepConfig(
+        "t", "dubins", episodes=1, steps=2, eps=(0.01,), methods=(NAIVE,), heading="arctan", seed=0
+    )
+    (job,) = make_jobs(sweep, [((0.2, 0.0, 0.0), (-0.6, 0.4, 0.0))])
+    assert job.heading == "arctan"
+    result = run_episode(job)
+    assert result.ok
+    # arctan of the slope to a target behind: about -0.46 rad, where atan2 would give about 2.7
+    assert np.all(np.abs(result.references[:, 2]) < np.pi / 2)
 
 
 def test_quick_config_runs_the_same_sweeps_on_fewer_episodes():

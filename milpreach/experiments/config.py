@@ -18,6 +18,7 @@ __all__ = [
     "ENVS",
     "EXACT",
     "EXACT_HORIZONS",
+    "HEADINGS",
     "NAIVE",
     "PLANTS",
     "REACH",
@@ -42,6 +43,8 @@ PLANTS = ("nndm", "true")
 #: ``"near-constraint-edge"``: the same starts with every target on ``p_y = 1`` (ours: with the
 #: first kind no state can come within 0.04 of the boundary, see ``table3-edge``).
 TASK_KINDS = ("paper", "near-constraint", "near-constraint-edge")
+#: Readings of the paper's planner heading, see :class:`~milpreach.systems.DubinsPlanner`.
+HEADINGS = ("atan2", "arctan")
 
 
 @dataclass(frozen=True)
@@ -140,6 +143,11 @@ class SweepConfig:
     method_horizons : tuple of (str, tuple of int)
         Per-method horizons, by ``Method.label``, replacing ``horizons`` for that method
         (the exact MILP step grows steeply with ``N``).
+    heading : {"atan2", "arctan"}
+        How the DubinsCar planner reads the paper's heading formula
+        (:class:`~milpreach.systems.DubinsPlanner`): the direction to the target
+        (default), or the literal arctan of the slope (a target behind is reached in
+        reverse). The two agree on the near-constraint tasks (targets ahead).
     """
 
     name: str
@@ -154,12 +162,14 @@ class SweepConfig:
     seed: int = 0
     method_episodes: tuple[tuple[str, int], ...] = ()
     method_horizons: tuple[tuple[str, tuple[int, ...]], ...] = ()
+    heading: str = "atan2"
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
             raise ValidationError(f"`name` must be a non-empty string; got {self.name!r}.")
         _choice("env", self.env, ENVS)
         _choice("tasks", self.tasks, TASK_KINDS)
+        _choice("heading", self.heading, HEADINGS)
         if self.tasks != "paper" and self.env != "dubins":
             raise ValidationError(f"`tasks` {self.tasks!r} exists for env 'dubins' only; got env {self.env!r}.")
         plants = tuple(self.plants) if isinstance(self.plants, (tuple, list)) else (self.plants,)

@@ -65,6 +65,9 @@ class Job:
         DubinsCar target state; None for the pendulum.
     plant : {"nndm", "true"}
         The simulated plant: the NNDM or the RK4-integrated RobotZoo ODE.
+    heading : {"atan2", "arctan"}
+        The DubinsCar planner's reading of the paper's heading formula
+        (:class:`~milpreach.systems.DubinsPlanner`); unused for the pendulum.
     """
 
     sweep: str
@@ -79,6 +82,7 @@ class Job:
     x0: tuple[float, ...]
     target: tuple[float, ...] | None = None
     plant: str = "nndm"
+    heading: str = "atan2"
 
     @property
     def method(self) -> Method:
@@ -227,6 +231,7 @@ def make_jobs(sweep: SweepConfig, tasks: Sequence[Task] | None = None) -> list[J
                                 sweep=sweep.name, env=sweep.env, eps=eps, formulation=method.formulation,
                                 solver=method.solver, horizon=horizon, episode=i, seed=episode_seed(sweep.seed, i),
                                 steps=sweep.steps, x0=x0, target=target, plant=plant,
+                                heading=sweep.heading,
                             )
                         )
     return jobs
@@ -282,7 +287,12 @@ def run_episode(job: Job) -> EpisodeResult:
             system.dyn, Q=system.Q, R=system.R, Qf=system.Qf, X=system.X, U=system.U, eps=job.eps, horizon=job.horizon
         )
         ctl = MPC(prob, formulation=job.formulation, solver=job.solver)
-        planner = system.planner(job.target, horizon=job.horizon)
+        if job.target is None:
+            planner = system.planner(horizon=job.horizon)
+        else:
+            from milpreach.systems.references import DubinsPlanner, Planner
+
+            planner = Planner(DubinsPlanner(job.target, heading=job.heading), job.horizon)
         plant = system.true_step if job.plant == "true" else None
         traj = simulate(ctl, np.array(job.x0), planner, steps=job.steps, seed=job.seed, plant=plant)
     except Exception as exc:

@@ -121,6 +121,17 @@ class DubinsPlanner:
     :math:`p = p_r` the heading is the target's, :math:`\alpha_r` (0 in the paper, which is
     also what ``atan2(0, 0)`` gives).
 
+    The paper writes :math:`\alpha_p = \arctan\big((p_y^r - p_y) / (p_x^r - p_x)\big)`.
+    ``heading="atan2"`` (the default) reads it as the direction to the target; with
+    ``heading="arctan"`` the formula is taken literally: :math:`\alpha_p \in (-\pi/2, \pi/2)`,
+    so for a target behind (:math:`p_x^r < p_x`) the reference heading points away from
+    it and the car reaches the planned point in reverse (:math:`v < 0` is allowed). The
+    two agree whenever :math:`p_x^r > p_x`. With ``atan2`` a target behind the car asks
+    for :math:`|\alpha| \to \pi`, the edge of ``X``, and the reference jumps by
+    :math:`2\pi` where the direction crosses :math:`\pm\pi`; with ``arctan`` it
+    jumps by :math:`\pi` where :math:`p_x^r - p_x` changes sign (overshoot past the
+    target).
+
     A horizon of ``N`` steps repeats the planning from the previously planned point, so
     ``refs[i]`` is ``i`` steps of at most ``δ`` along the straight segment to the target:
 
@@ -139,12 +150,15 @@ class DubinsPlanner:
         ``[p_x^r, p_y^r]`` or the target state ``[p_x^r, p_y^r, α_r]`` (``α_r`` defaults to 0).
     max_step : float
         ``δ > 0``, the largest planned displacement per step (m).
+    heading : {"atan2", "arctan"}
+        How :math:`\alpha_p` is read from the paper's formula (see above).
     """
 
     target: FloatArray
     max_step: float = 0.08
+    heading: str = "atan2"
 
-    def __init__(self, target: ArrayLike, max_step: float = 0.08) -> None:
+    def __init__(self, target: ArrayLike, max_step: float = 0.08, heading: str = "atan2") -> None:
         t = as_vector("target", target)
         if t.shape[0] == 2:
             t = np.array([t[0], t[1], 0.0])
@@ -152,9 +166,13 @@ class DubinsPlanner:
             raise ValidationError(f"`target` has length {t.shape[0]}; expected 2 ([px, py]) or 3 ([px, py, alpha]).")
         object.__setattr__(self, "target", readonly(t))
         object.__setattr__(self, "max_step", check_positive_float("max_step", max_step))
+        if heading not in ("atan2", "arctan"):
+            raise ValidationError(f"`heading` must be 'atan2' or 'arctan'; got {heading!r}.")
+        object.__setattr__(self, "heading", heading)
 
     def __repr__(self) -> str:
-        return f"DubinsPlanner(target={np.array2string(self.target, precision=4)}, max_step={self.max_step})"
+        extra = "" if self.heading == "atan2" else f", heading={self.heading!r}"
+        return f"DubinsPlanner(target={np.array2string(self.target, precision=4)}, max_step={self.max_step}{extra})"
 
     @property
     def state_dim(self) -> int:
@@ -169,7 +187,12 @@ class DubinsPlanner:
         # the natural reference there (and equals atan2(0, 0) = 0 for the paper's targets).
         if dist == 0.0:
             return p.copy(), float(self.target[2])
-        heading = float(np.arctan2(delta[1], delta[0]))
+        if self.heading == "atan2":
+            heading = float(np.arctan2(delta[1], delta[0]))
+        elif delta[0] != 0.0:
+            heading = float(np.arctan(delta[1] / delta[0]))
+        else:  # straight up or down: the limit of arctan, ±π/2
+            heading = float(np.copysign(np.pi / 2, delta[1]))
         if dist <= self.max_step:
             return self.target[:2].copy(), heading
         return p + (self.max_step / dist) * delta, heading
