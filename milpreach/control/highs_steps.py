@@ -208,10 +208,19 @@ class HighsStep(StepSolver):
     gap_abs, gap_rel : float
         Stop when ``upper - lower <= max(gap_abs, gap_rel |upper|)`` (defaults 1e-8).
     time_limit : float, optional
-        Seconds per step. A step stopped by it is ``FEASIBLE`` (with its incumbent and both
-        bounds) or ``FALLBACK`` (no feasible point found yet), never ``OPTIMAL``.
+        Seconds per step. None (the default): no limit, the search runs until its gap
+        closes, so an ``exact`` answer is exact and the same on a fast machine and on a
+        loaded one. Most steps close in well under a second, but at ``N = 3`` with two
+        controls on a deep network (three hidden layers of 16) a step whose robust
+        constraint binds can take minutes (measured: 3 min, 67 000 cells, for one such
+        step); a real-time loop should pass a limit (or ``node_limit``, the deterministic
+        budget). A step stopped by it is ``FEASIBLE`` when a certified incumbent exists:
+        that point is applied, ``cost`` and ``upper_bound`` are its cost, ``lower_bound`` is
+        the proven bound, ``info["search_status"]`` is ``"time_limit"`` and
+        ``info["message"]`` says so; otherwise ``FALLBACK``, with the fallback control,
+        ``lower_bound`` and ``upper_bound = None``. Never ``OPTIMAL``.
     node_limit : int, optional
-        Cells per step, with the same reporting.
+        Cells per step, with the same reporting (``"node_limit"``).
     max_patterns : int
         Leaves have at most this many activation patterns (default 16).
     qp : {"auto", "highs", "clarabel"}
@@ -440,7 +449,9 @@ class HighsStep(StepSolver):
             solve_time=solve_time,
             formulation=self.formulation,
             solver=self.solver,
-            lower_bound=float(res.lower),
+            # the search's cost and this one sum in different orders: a bound a rounding error
+            # above the cost is clipped to it (still a lower bound: the optimum is <= cost)
+            lower_bound=float(min(res.lower, cost)),
             upper_bound=float(cost),
             info=info,
         )
