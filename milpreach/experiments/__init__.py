@@ -20,7 +20,16 @@ from milpreach.experiments.feedback import FeedbackReach, closed_loop_reach, clo
 from milpreach.experiments.metrics import Row, aggregate
 from milpreach.experiments.report import Check, check_qualitative, load_paper_tables
 from milpreach.experiments.reproduce import ReproductionResult, exact_available, run_all
-from milpreach.experiments.runner import EpisodeResult, Job, SerialExecutor, make_jobs, run_episode, run_jobs
+from milpreach.experiments.runner import (
+    EpisodeResult,
+    Job,
+    SerialExecutor,
+    boundary_margin,
+    episode_tasks,
+    make_jobs,
+    run_episode,
+    run_jobs,
+)
 
 __all__ = [
     "EXACT",
@@ -39,9 +48,11 @@ __all__ = [
     "SerialExecutor",
     "SweepConfig",
     "aggregate",
+    "boundary_margin",
     "check_qualitative",
     "closed_loop_reach",
     "closed_loop_step",
+    "episode_tasks",
     "exact_available",
     "full_config",
     "load_paper_tables",
