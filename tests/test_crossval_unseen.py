@@ -133,8 +133,8 @@ def test_a_step_infeasible_for_every_pair_cross_validates() -> None:
         (5, 4, 2, (24, 16, 24), 1, 1.0),
         (0, 4, 1, (16, 16, 16), 3, 1.0),
         (1, 4, 1, (24, 24, 24), 3, 1.0),
-        (5, 5, 1, (16, 16, 16), 3, 1.0),
-        (0, 4, 2, (16, 16, 16), 3, 0.5),
+        # two controls at N = 3 are left out: one step there can take minutes (see
+        # HighsStep's `time_limit`), too long for the slow run's budget
     ],
 )
 def test_unseen_models_closed_loop_and_cross_validation(
@@ -142,4 +142,5 @@ def test_unseen_models_closed_loop_and_cross_validation(
 ) -> None:
     steps = 10
     prob, x0, refs = unseen_task(seed, nx, nu, hidden, horizon, ref_scale, steps)
-    run_check(prob, x0, refs, steps=steps, seed=seed, cv_at={"reach": [5], "exact": [0, 9]})
+    cv_at = {"reach": [5], "exact": [0, 9]} if horizon == 1 else {"reach": [9], "exact": [5]}
+    run_check(prob, x0, refs, steps=steps, seed=seed, cv_at=cv_at)

@@ -189,7 +189,9 @@ class CellOptions:
         split again (a leaf that cannot be closed there leaves its bound in the gap).
     batch : int
         Cells taken from the queue at a time (best first); their children are bounded in
-        one batched CROWN call (default 8).
+        one batched CROWN call (default 8; up to 4x as many while more than 8x as many
+        cells are queued: measured 0.6-0.75x the time of a fixed 8 on a 3-step search of
+        11 000 cells, the same cells either way).
     """
 
     max_patterns: int = 16
@@ -935,9 +937,11 @@ class CellSearch:
             if o.node_limit is not None and self.nodes >= o.node_limit:
                 status, message = SolveStatus.NODE_LIMIT, f"node limit ({o.node_limit}) reached"
                 break
-            # a few of the best cells at once: their children are bounded in one batch
+            # a few of the best cells at once: their children are bounded in one batch, and a
+            # large frontier takes larger batches (up to 4x) to spread numpy's per-call cost
+            take = max(o.batch, min(4 * o.batch, len(heap) // 8))
             batch: list[_Cell] = []
-            while heap and len(batch) < o.batch and heap[0][0] < self.upper - self.gap_tol():
+            while heap and len(batch) < take and heap[0][0] < self.upper - self.gap_tol():
                 batch.append(heapq.heappop(heap)[2])
             to_split: list[_Cell] = []
             for cell in batch:
