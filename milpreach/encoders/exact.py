@@ -124,7 +124,6 @@ class _Exact:
 
     def __init__(self, enc: Encoding | CondensedEncoding, options: Mapping[str, Any]) -> None:
         self.enc = enc
-        self.condensed = isinstance(enc, CondensedEncoding)
         self.solver = HighsSolver(enc.model, options)
         self.n_cols = enc.model.n_cols
         N = enc.horizon
@@ -161,8 +160,8 @@ class _Exact:
         the rows that bound it from above (what the LP gains from relaxing it), plus a little
         of the objective's own weight on it to break ties.
 
-        Measured against the most fractional binary: 25% fewer LPs on the shipped DubinsCar
-        (N = 1, 2), 2.5-4x fewer on random 3-12-12-2 NNDMs.
+        Measured against the most fractional binary (without the ideal rows): 25-30% fewer
+        LPs on the shipped DubinsCar (N = 1, 2), 4x fewer on random 3-12-12-2 NNDMs.
         """
         enc = self.enc
         if not isinstance(enc, CondensedEncoding) or enc.n_binaries == 0:
@@ -194,8 +193,11 @@ class _Exact:
         return enc.assignment(x0c, usc)
 
     def states(self, x: FloatArray) -> FloatArray:
-        """Encoded states ``(N + 1, n_x)`` of a column vector."""
-        return self.enc.states(x)
+        """Encoded states ``(N + 1, n_x)`` of a column vector (trusted: the solver's own)."""
+        enc = self.enc
+        if isinstance(enc, CondensedEncoding):
+            return enc.state_A @ x + enc.state_b  # called on every node's point: no re-validation
+        return enc.states(x)
 
     def check(self, x: FloatArray, sim: FloatArray, upto: int, tol: float) -> float:
         """Re-check a solution against ``sim``, the rollout of its inputs."""
