@@ -369,7 +369,9 @@ class IpoptStep(StepSolver):
         (``"limited-memory"``), whose every iteration also costs more. ``"exact"``: CasADi's
         full Hessian (slow on the reach sets).
     max_iter : int
-        IPOPT iteration limit (default 100).
+        IPOPT iteration limit (default 50). Converging steps take 1-15 iterations; one
+        stalled at a ReLU kink runs into the limit (2.8 ms an iteration on a 3x24 network)
+        and is finished by the polish.
     warm_start : bool
         Start from the previous solution shifted by one step, with the previous
         multipliers (IPOPT ``warm_start_init_point``, ``mu_init = 1e-9``: the barrier
@@ -396,7 +398,7 @@ class IpoptStep(StepSolver):
         prob: RobustTracking,
         *,
         hessian: str = "objective",
-        max_iter: int = 100,
+        max_iter: int = 50,
         warm_start: bool = True,
         check_tol: float = 1e-7,
         polish: bool = True,
