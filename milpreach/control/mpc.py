@@ -631,6 +631,18 @@ class IpoptStep(StepSolver):
         if obj > before or (obj == before and not local):
             return u, check, stationary
         cand_check = self._check(x, cand, prep)
+        if cand_check.info.get("casadi_matches_numpy") is False:
+            # The point sits on a kink, where a first-step neuron's CROWN bounds are
+            # symmetric about 0 and its adaptive lower slope (1 iff u > -l) is a tie that
+            # CasADi and numpy may round apart. A step of 1e-8 of the way back to IPOPT's
+            # point settles the tie, at a cost change of that order.
+            cand = cand + 1e-8 * (u - cand)
+            obj = self.prob.objective(self.prob.dyn.rollout(x, cand), cand, refs)
+            cand_check = self._check(x, cand, prep)
+            record["nudged"], record["objective_after"] = True, obj
+            if cand_check.info.get("casadi_matches_numpy") is False or obj > before:
+                record["rejected_gap"] = cand_check.info.get("casadi_numpy_gap")
+                return u, check, stationary
         if not cand_check.violation <= self.check_tol:
             record["rejected_violation"] = cand_check.violation
             return u, check, stationary
