@@ -395,6 +395,22 @@ def test_write_tables_columns_and_paper_numbers(tmp_path):
     assert t2[0]["step_time"] == pytest.approx(rows[0].set_time + rows[0].solve_time)
 
 
+def test_csv_floats_keep_six_significant_digits(tmp_path):
+    # Two closed loops that differ by IPOPT noise (1e-10 relative) print the same number;
+    # a difference of 1e-4 relative stays visible.
+    recs = [
+        {"env": "pendulum", "method": "tube", "cost": 0.8437134710379226, "error": float("nan")},
+        {"env": "pendulum", "method": "reach", "cost": 0.8437134712461696, "error": 0.2149},
+        {"env": "dubins", "method": "reach", "cost": 0.2310, "error": 0.2148785},
+    ]
+    csv_path, _ = write_table(tmp_path, "table1", recs)
+    with csv_path.open() as fh:
+        got = list(csv.DictReader(fh))
+    assert got[0]["cost"] == got[1]["cost"] == "0.843713"
+    assert got[0]["error"] == ""
+    assert got[2]["cost"] == "0.231" and got[2]["error"] == "0.214879"
+
+
 def test_runs_json_is_strict_json(tmp_path):
     path = write_runs_json(tmp_path / "runs.json", {"a": np.array([1.0, np.nan]), "b": {"c": np.int64(3)}})
     assert json.loads(path.read_text()) == {"a": [1.0, None], "b": {"c": 3}}

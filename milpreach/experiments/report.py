@@ -200,8 +200,23 @@ _NOTES = {
 }
 
 
+#: Significant digits of the floats in the CSV tables. Costs and errors are averages of
+#: closed loops whose every step IPOPT or HiGHS solved to a relative tolerance of about
+#: 1e-8; digits beyond these are solver noise, not a difference between methods
+#: (``runs.json`` keeps every per-step value at full precision).
+CSV_DIGITS = 6
+
+
+def _csv_value(v: Any) -> Any:
+    if isinstance(v, float):
+        return f"{v:.{CSV_DIGITS}g}" if math.isfinite(v) else ""
+    return v
+
+
 def write_table(out_dir: Path, table: str, records: Sequence[Mapping[str, Any]]) -> tuple[Path, Path]:
     """Write ``<table>.csv`` (every column) and ``<table>.md`` (the readable subset).
+
+    CSV floats carry :data:`CSV_DIGITS` significant digits.
 
     Returns
     -------
@@ -216,7 +231,7 @@ def write_table(out_dir: Path, table: str, records: Sequence[Mapping[str, Any]])
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         for rec in records:
-            writer.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in rec.items()})
+            writer.writerow({k: _csv_value(v) for k, v in rec.items()})
     md_cols = _MD_COLUMNS[table]
     lines = [f"# {_TITLES[table]}", "", _NOTES[table], ""]
     lines.append("| " + " | ".join(title for _, title, _ in md_cols) + " |")
