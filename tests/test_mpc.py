@@ -427,6 +427,26 @@ def test_polish_piecewise_walks_to_the_kink_and_stops() -> None:
     assert stationary
 
 
+def test_polish_on_a_network_without_hidden_layers() -> None:
+    # one region, no faces: the polish is the QP itself, and finishes a 1-iteration IPOPT step
+    net = ReLUNetwork([DOUBLE_INTEGRATOR], [np.zeros(2)])
+    prob = RobustTracking(NNDM(net, 2, DT), Q=np.eye(2), R=0.01, X=Box([-1, -2], [1, 2]), U=Box([-5], [5]),
+                          eps=0.1, horizon=2)
+    refs = np.array([[0.0, 0.0], [0.5, 3.0], [0.5, 3.0]])
+    assert affine_piece(prob, X_NEAR, np.zeros((2, 1))).A.shape == (0, 2)
+    for formulation in ("naive", "tube", "reach-linear"):  # their constraints are affine on a region
+        short = MPC(prob, formulation, max_iter=1).solve(X_NEAR, refs)
+        full = MPC(prob, formulation).solve(X_NEAR, refs)
+        assert short.info["return_status"] == "Maximum_Iterations_Exceeded" and short.info["polish"]["taken"]
+        assert short.status is StepStatus.LOCAL
+        np.testing.assert_allclose(short.u_nominal, full.u_nominal, atol=1e-7)
+    # reach's CROWN boxes are not in the QP: here they bind, the QP's point breaks them and
+    # the re-check turns it down, leaving IPOPT's unfinished (but verified) point
+    short = MPC(prob, "reach", max_iter=1).solve(X_NEAR, refs)
+    assert not short.info["polish"]["taken"] and short.info["polish"]["rejected_violation"] > 0.1
+    assert short.status is StepStatus.FEASIBLE and short.info["verified"]
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_affine_piece_is_the_rollout_on_its_region(seed: int) -> None:
     rng = np.random.default_rng(seed)

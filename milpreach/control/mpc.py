@@ -753,6 +753,8 @@ def affine_piece(prob: RobustTracking, x: FloatArray, u: FloatArray, active: Flo
         F[i + 1] = F[i] + dt * Az
         f[i + 1] = f[i] + dt * az
         value = f[i + 1] + F[i + 1] @ u.reshape(-1)
+    if not rows_A:  # an affine network: one region, no faces
+        return AffinePiece(F, f, np.zeros((0, n)), np.zeros(0), np.zeros(0, dtype=bool))
     return AffinePiece(F, f, np.concatenate(rows_A), np.concatenate(rows_b), np.concatenate(pattern))
 
 
