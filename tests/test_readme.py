@@ -1,4 +1,4 @@
-"""The README's Python example runs as printed (a new user copies it first)."""
+"""The README's Python examples run as printed (a new user copies them first)."""
 
 from __future__ import annotations
 
@@ -17,3 +17,9 @@ def test_readme_python_blocks_run(capsys):
     areas = dict(re.findall(r"(\S+): area of R_5 = ([0-9.e+-]+)", out))
     assert set(areas) == {"per-step", "recursion", "unrolled", "exact"}
     assert float(areas["exact"]) <= float(areas["unrolled"]) <= float(areas["recursion"]) <= float(areas["per-step"])
+    # the MPC example: exact certified optimal, no dearer than the relaxation, cross-validated
+    exact = re.search(r"exact: cost ([0-9.]+) \(optimal, certified >= ([0-9.]+)\)", out)
+    relaxed = re.search(r"reach: cost ([0-9.]+) \((local|optimal|feasible)\)", out)
+    assert exact and relaxed, out
+    assert float(exact.group(2)) <= float(exact.group(1)) <= float(relaxed.group(1))
+    assert "CrossValidation(ok=True" in out
