@@ -361,7 +361,7 @@ def _stepwise_relaxations(
         dom = Box.product(R, U)
         lo = np.broadcast_to(np.atleast_2d(dom.lower), (batch, dom.dim))
         hi = np.broadcast_to(np.atleast_2d(dom.upper), (batch, dom.dim))
-        layers, rel, _ = crown_preactivations(dyn.net, lo, hi)
+        layers, rel, _ = crown_preactivations(dyn.net, lo, hi, output=False)
         for layer, (bounds, r) in enumerate(zip(layers, rel, strict=True)):
             pre["z", j, layer] = bounds
             relax["z", j, layer] = r
