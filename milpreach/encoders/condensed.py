@@ -20,12 +20,12 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from milpreach._validation import FloatArray, check_positive_float, check_positive_int, readonly
+from milpreach._validation import FloatArray, check_positive_float, readonly
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT, split_neurons
 from milpreach.encoders.encoding import (
-    BOUND_METHODS,
     EncodingStats,
-    _check_box,
+    _check_bounds_choice,
+    _check_horizon_inputs,
     _node_bounds,
     encode,
 )
@@ -308,21 +308,8 @@ def condense(
     BigMError
         When a big-M constant is not finite or exceeds ``big_m_limit``.
     """
-    if not isinstance(dyn, NNDM):
-        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
-    N = check_positive_int("horizon", horizon)
-    nx, nu = dyn.state_dim, dyn.control_dim
-    box0 = _check_box("x0", x0, nx)
-    if isinstance(controls, Box):
-        ctrl = [_check_box("controls", controls, nu)] * N
-    else:
-        ctrl = [_check_box(f"controls[{i}]", b, nu) for i, b in enumerate(list(controls))]
-        if len(ctrl) != N:
-            raise ShapeError(f"`controls` has {len(ctrl)} boxes; expected {N} (one per step) or a single Box.")
-    if isinstance(bounds, str) and bounds not in BOUND_METHODS:
-        raise ValidationError(f"`bounds` must be one of {list(BOUND_METHODS)} or a mapping; got {bounds!r}.")
-    if not isinstance(bounds, (str, Mapping)):
-        raise ValidationError(f"`bounds` must be one of {list(BOUND_METHODS)} or a mapping; got {bounds!r}.")
+    N, box0, ctrl = _check_horizon_inputs(dyn, horizon, x0, controls)
+    _check_bounds_choice(bounds)
     limit = check_positive_float("big_m_limit", big_m_limit)
 
     t0 = time.perf_counter()

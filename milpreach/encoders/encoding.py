@@ -644,6 +644,27 @@ def _obbt_tighten(
     return lo, hi
 
 
+def _check_horizon_inputs(dyn: Any, horizon: Any, x0: Any, controls: Any) -> tuple[int, Box, list[Box]]:
+    """The validated ``(N, x0 box, one control box per step)`` of an encoder's public inputs."""
+    if not isinstance(dyn, NNDM):
+        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
+    N = check_positive_int("horizon", horizon)
+    box0 = _check_box("x0", x0, dyn.state_dim)
+    nu = dyn.control_dim
+    if isinstance(controls, Box):
+        return N, box0, [_check_box("controls", controls, nu)] * N
+    ctrl = [_check_box(f"controls[{i}]", b, nu) for i, b in enumerate(list(controls))]
+    if len(ctrl) != N:
+        raise ShapeError(f"`controls` has {len(ctrl)} boxes; expected {N} (one per step) or a single Box.")
+    return N, box0, ctrl
+
+
+def _check_bounds_choice(bounds: Any) -> None:
+    """``bounds`` is a name of :data:`BOUND_METHODS` or a mapping of node boxes."""
+    if not (isinstance(bounds, Mapping) or (isinstance(bounds, str) and bounds in BOUND_METHODS)):
+        raise ValidationError(f"`bounds` must be one of {list(BOUND_METHODS)} or a mapping; got {bounds!r}.")
+
+
 def _check_box(name: str, box: Any, dim: int) -> Box:
     if not isinstance(box, Box):
         arr = as_float_array(name, box)
@@ -728,17 +749,8 @@ def encode(
     Programming", ICLR 2019; Ceccon et al., "OMLT: Optimization & Machine Learning
     Toolkit", JMLR 2022 (big-M ReLU formulation).
     """
-    if not isinstance(dyn, NNDM):
-        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
-    N = check_positive_int("horizon", horizon)
-    nx, nu = dyn.state_dim, dyn.control_dim
-    box0 = _check_box("x0", x0, nx)
-    if isinstance(controls, Box):
-        ctrl = [_check_box("controls", controls, nu)] * N
-    else:
-        ctrl = [_check_box(f"controls[{i}]", b, nu) for i, b in enumerate(list(controls))]
-        if len(ctrl) != N:
-            raise ShapeError(f"`controls` has {len(ctrl)} boxes; expected {N} (one per step) or a single Box.")
+    N, box0, ctrl = _check_horizon_inputs(dyn, horizon, x0, controls)
+    nu = dyn.control_dim
     epsv: FloatArray | None = None
     if eps is not None:
         e = as_float_array("eps", eps)
@@ -748,11 +760,7 @@ def encode(
             epsv = readonly(np.broadcast_to(e, (nu,)).copy())
         except ValueError:
             raise ShapeError(f"`eps` has shape {e.shape}; expected a scalar or ({nu},).") from None
-    if isinstance(bounds, str):
-        if bounds not in BOUND_METHODS:
-            raise ValidationError(f"`bounds` must be one of {list(BOUND_METHODS)} or a mapping; got {bounds!r}.")
-    elif not isinstance(bounds, Mapping):
-        raise ValidationError(f"`bounds` must be one of {list(BOUND_METHODS)} or a mapping; got {bounds!r}.")
+    _check_bounds_choice(bounds)
     limit = check_positive_float("big_m_limit", big_m_limit)
 
     t0 = time.perf_counter()
