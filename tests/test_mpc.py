@@ -770,3 +770,28 @@ def test_reach_objective_is_the_global_one_when_its_sets_do_not_bind() -> None:
     assert probe is not None and np.abs(probe - plain.u_nominal).max() < 0.5
     assert prob.objective(prob.dyn.rollout(x, probe), probe, refs) < plain.cost
     assert kink_probe(prob, x, refs, plain.u_nominal, tight, reach=0.0) is None
+
+
+def test_polish_qp_survives_a_highs_qp_that_cycles():
+    # HiGHS 1.16's QP solver cycles on this 2-variable, strictly convex QP (met in a closed
+    # loop of a random 5-state model): the polish must stop it and answer by Clarabel.
+    from pathlib import Path
+
+    import cvxpy as cp
+
+    from milpreach.control.mpc import QP_ITERATION_LIMIT, _qp_highs, _solve_qp
+
+    data = np.load(Path(__file__).parent / "data" / "highs_qp_cycles.npz")
+    H, g, lo, hi, A, b = (data[k] for k in ("H", "g", "lo", "hi", "A", "b"))
+    h = _qp_highs()
+    out = _solve_qp(h, H, g, lo, hi, A, b)
+    assert h.getInfo().qp_iteration_count == QP_ITERATION_LIMIT  # HiGHS did cycle
+    assert out is not None
+    u, lam = out
+    ref = cp.Variable(2)
+    best = cp.Problem(cp.Minimize(cp.quad_form(ref, H) + g @ ref), [ref >= lo, ref <= hi, A @ ref <= b])
+    best.solve(solver=cp.SCS, eps=1e-10)
+    assert u @ H @ u + g @ u == pytest.approx(best.value, abs=1e-8)
+    assert np.all(A @ u <= b + 1e-8) and np.all(lam >= 0.0)
+    # complementary slackness: multipliers only on the rows that are active
+    assert np.all(lam[A @ u < b - 1e-6] <= 1e-8)

@@ -774,6 +774,12 @@ def _piece_cost(prob: RobustTracking, piece: AffinePiece, refs: FloatArray) -> t
     return (H + H.T) / 2.0, g, c
 
 
+#: Iteration limit of HiGHS's QP solver in the polish. HiGHS 1.16 can cycle on tiny,
+#: strictly convex QPs (``tests/data/highs_qp_cycles.npz``: 2 variables, 52 rows, no end
+#: in 20 minutes, at every tolerance); converging polish QPs take a few dozen iterations.
+QP_ITERATION_LIMIT = 1000
+
+
 def _qp_highs() -> Any:
     """A silent HiGHS instance for the polish QPs."""
     from milpreach.solvers.highs import new_highs
@@ -781,7 +787,31 @@ def _qp_highs() -> Any:
     h = new_highs()
     h.setOptionValue("primal_feasibility_tolerance", 1e-10)
     h.setOptionValue("dual_feasibility_tolerance", 1e-10)
+    h.setOptionValue("qp_iteration_limit", QP_ITERATION_LIMIT)
     return h
+
+
+def _solve_qp_clarabel(
+    H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """The polish QP by Clarabel (through cvxpy): ``(u, row multipliers >= 0)`` or None."""
+    import cvxpy as cp
+
+    u = cp.Variable(H.shape[0])
+    rows = A @ u <= b
+    problem = cp.Problem(cp.Minimize(cp.quad_form(u, cp.psd_wrap(H)) + g @ u), [u >= lo, u <= hi, rows])
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError:
+        return None
+    if problem.status != cp.OPTIMAL or u.value is None:
+        return None
+    x = np.clip(np.asarray(u.value, dtype=np.float64), lo, hi)
+    lam = np.maximum(np.asarray(rows.dual_value, dtype=np.float64), 0.0)
+    # an interior-point method leaves ~1e-8 on inactive rows; the polish reads a multiplier
+    # as a pressed region face, so only rows that hold (to 1e-7) keep theirs
+    lam[A @ x < b - 1e-7 * (1.0 + np.abs(b))] = 0.0
+    return x, lam
 
 
 def _solve_qp(
@@ -823,7 +853,9 @@ def _solve_qp(
     )
     h.run()
     if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-        return None
+        # HiGHS's QP solver cycled (QP_ITERATION_LIMIT) or failed: an interior-point solver
+        # answers the same convex QP
+        return _solve_qp_clarabel(H, g, lo, hi, A, b)
     sol = h.getSolution()
     u = np.clip(np.array(sol.col_value, dtype=np.float64), lo, hi)
     # HiGHS's row dual of an active upper bound is <= 0: the multiplier is its negation
