@@ -26,6 +26,7 @@ from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
 from milpreach.sets import Box, HPolytope
 from milpreach.solvers.highs import solve_miqp_oa
+from milpreach.solvers.status import SolveStatus
 from milpreach.systems import dubins_car, pendulum
 
 DT = 0.1
@@ -662,3 +663,48 @@ def test_cell_lower_bounds_are_below_every_feasible_cost_in_the_cell(seed: int) 
         best = min(problem.cost(u) for u in feasible)
         assert sep[0] <= best + 1e-9
         assert qp <= best + 1e-9
+
+
+@pytest.mark.parametrize("bound", [0.1, 50.0])
+def test_cells_leave_out_the_rows_and_scenario_copies_they_imply(bound: float) -> None:
+    # A scenario copy whose rows CROWN proves on the whole cell adds no neuron to the leaf
+    # enumeration; with X wide (50) every row is implied, with X tight (0.1) some are not.
+    dyn = random_nndm(3, hidden=(8, 8), scale=2.0)
+    N = 2
+    rows = (StateRows(np.vstack([np.eye(2), -np.eye(2)]), np.full(4, bound), 2),)
+    problem = CellProblem(
+        dyn,
+        np.array([0.2, -0.1]),
+        np.ones((N + 1, 2)),
+        np.eye(2),
+        np.eye(2),
+        np.array([[0.05]]),
+        np.full((N, 1), -2.0),
+        np.full((N, 1), 2.0),
+        nominal_rows=rows,
+        scenario_rows=rows,
+    )
+    search = CellSearch(problem, CellOptions(), scenarios=[np.full((N, 1), 0.3)])
+    lo, hi = np.full((N, 1), -0.5), np.full((N, 1), 0.5)
+    cell = _Cell(lo, hi, -np.inf, search._bounds(lo[None], hi[None], search.shifts)[0])
+    keep, live = search._live_copies(cell)
+    for c, cb in zip(keep, live, strict=True):
+        for r in cb:
+            # every row kept can be violated somewhere on the cell, by its CROWN upper bound
+            box = cell.copies[c]
+            upper = np.maximum(r.H, 0.0) @ box.shi[r.step - 1] + np.minimum(r.H, 0.0) @ box.slo[r.step - 1]
+            assert np.all(upper > r.h)
+    if bound > 10:
+        assert keep == [0] and live == [[]]
+    else:
+        assert keep == [0, 1] and all(live)
+    # the search over the same problem agrees with a dense grid of the robust constraint;
+    # regression: on X = 0.1 one relaxation QP made HiGHS's QP solver cycle for minutes
+    # (CellOptions' default backend), now bounded by an iteration limit and retried by Clarabel
+    res = search.run()
+    g = np.linspace(-2.0, 2.0, 81)
+    grid = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, N)
+    feasible = [u for u in grid if problem.violation(u, search.scenarios) <= 0.0]
+    assert res.status is SolveStatus.OPTIMAL and res.u is not None
+    assert problem.violation(res.u, search.scenarios) <= problem.feas_tol
+    assert res.upper <= min(problem.cost(u) for u in feasible) + 1e-9

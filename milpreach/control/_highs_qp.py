@@ -298,6 +298,9 @@ class SmallQP:
             Q.indices.astype(np.int32),
             np.ascontiguousarray(Q.data, dtype=np.float64),
         )
+        # HiGHS's active-set QP solver can cycle on a degenerate QP (seen on a relaxation QP
+        # of 2 controls and 8 rows: no answer after minutes); bounded, it hands over to Clarabel
+        h.setOptionValue("qp_iteration_limit", 100 * (d + m) + 1000)
         h.run()
         status = h.getModelStatus()
         if status == highspy.HighsModelStatus.kInfeasible:
