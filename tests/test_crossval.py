@@ -14,7 +14,7 @@ from milpreach.control.crossval import CheckRecord, CrossValidation, adversary, 
 from milpreach.control.highs_steps import ExactHighs, NaiveHighs
 from milpreach.control.mpc import FORMULATIONS, StepContext
 from milpreach.control.problem import RobustTracking
-from milpreach.control.results import StepResult
+from milpreach.control.results import StepResult, StepStatus
 from milpreach.errors import ShapeError, ValidationError
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
@@ -244,3 +244,41 @@ def test_bad_input_is_rejected(change: dict[str, Any], error: type[Exception], m
     args: dict[str, Any] = {"prob": small_problem(), "x": [0.0, 0.0], "refs": np.zeros((2, 2)), **change}
     with pytest.raises(error, match=re.escape(message)):
         cross_validate(**args)
+
+
+# ====================================================================== warm starts and tolerances
+def test_each_highs_pair_starts_from_its_ipopt_partner() -> None:
+    cv = cross_validate(small_problem(1), [0.1, 0.1], np.tile([1.0, 1.0], (2, 1)))
+    assert_ok(cv)
+    for f, partner in (("exact", "reach"), ("naive", "naive")):
+        hi, ip = cv.results[(f, "highs")], cv.results[(partner, "ipopt")]
+        assert ip.status.solved
+        if hi.info["warm_started"] == ("previous",):
+            # the partner's point was the first incumbent: no gap tolerance between the costs
+            assert hi.cost <= ip.cost
+        else:  # not feasible at the HiGHS tolerance, or not better: compared up to cv's tolerance
+            assert hi.cost <= ip.cost + cv.cost_tol * (1 + abs(ip.cost))
+
+
+class _InfeasibleNaive(NaiveHighs):
+    """Claims the step infeasible (a proof at the HiGHS tolerance)."""
+
+    def solve(self, x: np.ndarray, refs: np.ndarray, context: StepContext) -> StepResult:
+        step = super().solve(x, refs, context)
+        return dataclasses.replace(step, status=StepStatus.INFEASIBLE, lower_bound=np.inf, upper_bound=None)
+
+
+@pytest.mark.parametrize(("violation", "contradiction"), [(0.0, True), (5e-8, False)])
+def test_an_infeasibility_proof_is_contradicted_only_at_the_highs_tolerance(
+    monkeypatch: pytest.MonkeyPatch, violation: float, contradiction: bool
+) -> None:
+    # an IPOPT point 5e-8 outside its rows passes IPOPT's re-check (1e-7) but lies outside
+    # what the HiGHS proof (1e-9 of the scale of X) speaks about
+    monkeypatch.setitem(FORMULATIONS, ("naive", "highs"), _InfeasibleNaive)
+    monkeypatch.setattr(crossval, "formulation_violation", lambda *args, **kwargs: violation)
+    cv = cross_validate(
+        small_problem(), [0.1, 0.1], np.tile([1.0, 1.0], (2, 1)), pairs=[("naive", "highs"), ("naive", "ipopt")]
+    )
+    (check,) = [c for c in cv.checks if c.name == "2: highs <= ipopt (naive)"]
+    assert check.passed is not contradiction
+    assert check.detail.endswith(": contradiction") is contradiction
