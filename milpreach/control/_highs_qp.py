@@ -19,7 +19,7 @@ import scipy.sparse as sp
 
 from milpreach._validation import FloatArray
 from milpreach.errors import MissingDependencyError, ValidationError
-from milpreach.solvers.highs import new_highs
+from milpreach.solvers.highs import new_highs, solve_dense_qp
 
 __all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound"]
 
@@ -268,49 +268,14 @@ class SmallQP:
             h.setOptionValue("dual_feasibility_tolerance", 1e-10)
             self._h = h
         h = self._h
-        h.clearModel()
-        d, m = H.shape[0], A.shape[0]
-        M = sp.csr_array(A)
-        h.passModel(
-            d,
-            m,
-            int(M.nnz),
-            int(highspy.MatrixFormat.kRowwise),
-            int(highspy.ObjSense.kMinimize),
-            float(c),
-            np.ascontiguousarray(g, dtype=np.float64),
-            np.ascontiguousarray(lo, dtype=np.float64),
-            np.ascontiguousarray(hi, dtype=np.float64),
-            np.full(m, -_INF),
-            np.ascontiguousarray(b, dtype=np.float64),
-            M.indptr.astype(np.int32),
-            M.indices.astype(np.int32),
-            np.ascontiguousarray(M.data, dtype=np.float64),
-            np.zeros(d, dtype=np.int32),
-        )
-        # HiGHS minimizes c'u + 1/2 u'Qu and takes the lower triangle column-wise: Q = 2H.
-        Q = sp.csc_array(np.tril(2.0 * H))
-        h.passHessian(
-            d,
-            int(Q.nnz),
-            int(highspy.HessianFormat.kTriangular),
-            Q.indptr.astype(np.int32),
-            Q.indices.astype(np.int32),
-            np.ascontiguousarray(Q.data, dtype=np.float64),
-        )
         # HiGHS's active-set QP solver can cycle on a degenerate QP (seen on a relaxation QP
         # of 2 controls and 8 rows: no answer after minutes); bounded, it hands over to Clarabel
-        h.setOptionValue("qp_iteration_limit", 100 * (d + m) + 1000)
-        h.run()
-        status = h.getModelStatus()
+        d, m = H.shape[0], A.shape[0]
+        status, u, lam = solve_dense_qp(h, H, g, lo, hi, A, b, c, iteration_limit=100 * (d + m) + 1000)
         if status == highspy.HighsModelStatus.kInfeasible:
             return QPOutcome(False, None, math.inf, math.inf)
-        if status != highspy.HighsModelStatus.kOptimal:
+        if u is None or lam is None:
             return None
-        sol = h.getSolution()
-        u = np.clip(np.array(sol.col_value, dtype=np.float64), lo, hi)
-        # HiGHS's row dual of an active upper bound is <= 0 (c - A'y - z = 0): lambda = -y.
-        lam = -np.array(sol.row_dual, dtype=np.float64) if m else np.zeros(0)
         return _finish(H, g, c, lo, hi, A, b, bc, u, lam)
 
 

@@ -787,7 +787,6 @@ def _qp_highs() -> Any:
     h = new_highs()
     h.setOptionValue("primal_feasibility_tolerance", 1e-10)
     h.setOptionValue("dual_feasibility_tolerance", 1e-10)
-    h.setOptionValue("qp_iteration_limit", QP_ITERATION_LIMIT)
     return h
 
 
@@ -818,48 +817,14 @@ def _solve_qp(
     h: Any, H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
 ) -> tuple[FloatArray, FloatArray] | None:
     """``min u'Hu + g'u`` s.t. ``lo <= u <= hi``, ``A u <= b`` on HiGHS ``h``: ``(u, row multipliers >= 0)`` or None."""
-    import highspy
-    import scipy.sparse as sp
+    from milpreach.solvers.highs import solve_dense_qp
 
-    h.clearModel()
-    d, m = H.shape[0], A.shape[0]
-    M = sp.csr_array(A)
-    h.passModel(
-        d,
-        m,
-        int(M.nnz),
-        int(highspy.MatrixFormat.kRowwise),
-        int(highspy.ObjSense.kMinimize),
-        0.0,
-        np.ascontiguousarray(g),
-        np.ascontiguousarray(lo),
-        np.ascontiguousarray(hi),
-        np.full(m, -np.inf),
-        np.ascontiguousarray(b),
-        M.indptr.astype(np.int32),
-        M.indices.astype(np.int32),
-        np.ascontiguousarray(M.data),
-        np.zeros(d, dtype=np.int32),
-    )
-    # HiGHS minimizes g'u + 1/2 u'Qu from the lower triangle, column-wise: Q = 2H
-    Q = sp.csc_array(np.tril(2.0 * H))
-    h.passHessian(
-        d,
-        int(Q.nnz),
-        int(highspy.HessianFormat.kTriangular),
-        Q.indptr.astype(np.int32),
-        Q.indices.astype(np.int32),
-        np.ascontiguousarray(Q.data),
-    )
-    h.run()
-    if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+    _, u, lam = solve_dense_qp(h, H, g, lo, hi, A, b, iteration_limit=QP_ITERATION_LIMIT)
+    if u is None or lam is None:
         # HiGHS's QP solver cycled (QP_ITERATION_LIMIT) or failed: an interior-point solver
         # answers the same convex QP
         return _solve_qp_clarabel(H, g, lo, hi, A, b)
-    sol = h.getSolution()
-    u = np.clip(np.array(sol.col_value, dtype=np.float64), lo, hi)
-    # HiGHS's row dual of an active upper bound is <= 0: the multiplier is its negation
-    return u, -np.array(sol.row_dual, dtype=np.float64)
+    return u, lam
 
 
 def polish_piecewise(

@@ -34,6 +34,7 @@ __all__ = [
     "QuadraticFactor",
     "factor_quadratic",
     "new_highs",
+    "solve_dense_qp",
     "solve_milp",
     "solve_miqp",
     "solve_miqp_oa",
@@ -76,6 +77,80 @@ def new_highs() -> highspy.Highs:
         h = highspy.Highs()
     h.setOptionValue("output_flag", False)
     return h
+
+
+def solve_dense_qp(
+    h: highspy.Highs,
+    H: FloatArray,
+    g: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    A: FloatArray,
+    b: FloatArray,
+    c: float = 0.0,
+    iteration_limit: int | None = None,
+) -> tuple[highspy.HighsModelStatus, FloatArray | None, FloatArray | None]:
+    r"""A small dense QP on ``h`` (its model replaced): :math:`\min u^\top H u + g^\top u + c`.
+
+    Subject to ``lo <= u <= hi`` and ``A u <= b``, ``H`` symmetric PSD ``(d, d)``, ``A``
+    ``(m, d)``. For the controllers' inner QPs, which validate their own data.
+
+    Parameters
+    ----------
+    iteration_limit : int, optional
+        HiGHS's ``qp_iteration_limit``. HiGHS 1.16's active-set QP solver can cycle on tiny
+        strictly convex QPs (``tests/data/highs_qp_cycles.npz``: 2 variables, no end in 20
+        minutes); callers bound it and answer a non-optimal status some other way.
+
+    Returns
+    -------
+    status : highspy.HighsModelStatus
+    u : ndarray, shape ``(d,)``, or None
+        The solution clipped to ``[lo, hi]`` (None unless ``status`` is optimal).
+    multipliers : ndarray, shape ``(m,)``, or None
+        The rows' Lagrange multipliers, ``>= 0`` on active rows.
+    """
+    h.clearModel()
+    d, m = H.shape[0], A.shape[0]
+    M = sp.csr_array(A)
+    h.passModel(
+        d,
+        m,
+        int(M.nnz),
+        int(highspy.MatrixFormat.kRowwise),
+        int(highspy.ObjSense.kMinimize),
+        float(c),
+        np.ascontiguousarray(g, dtype=np.float64),
+        np.ascontiguousarray(lo, dtype=np.float64),
+        np.ascontiguousarray(hi, dtype=np.float64),
+        np.full(m, -_INF),
+        np.ascontiguousarray(b, dtype=np.float64),
+        M.indptr.astype(np.int32),
+        M.indices.astype(np.int32),
+        np.ascontiguousarray(M.data, dtype=np.float64),
+        np.zeros(d, dtype=np.int32),
+    )
+    # HiGHS minimizes c'u + 1/2 u'Qu and takes the lower triangle column-wise: Q = 2H.
+    Q = sp.csc_array(np.tril(2.0 * H))
+    h.passHessian(
+        d,
+        int(Q.nnz),
+        int(highspy.HessianFormat.kTriangular),
+        Q.indptr.astype(np.int32),
+        Q.indices.astype(np.int32),
+        np.ascontiguousarray(Q.data, dtype=np.float64),
+    )
+    if iteration_limit is not None:
+        h.setOptionValue("qp_iteration_limit", int(iteration_limit))
+    h.run()
+    status = h.getModelStatus()
+    if status != highspy.HighsModelStatus.kOptimal:
+        return status, None, None
+    sol = h.getSolution()
+    u = np.clip(np.array(sol.col_value, dtype=np.float64), lo, hi)
+    # HiGHS's row dual of an active upper bound is <= 0 (c - A'y - z = 0): the multiplier is -y.
+    lam = -np.array(sol.row_dual, dtype=np.float64) if m else np.zeros(0)
+    return status, u, lam
 
 
 def _apply_options(h: highspy.Highs, options: Mapping[str, Any] | None) -> None:
