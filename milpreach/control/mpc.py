@@ -6,7 +6,9 @@ pair; a new pair is one class decorated with :func:`register` in any module.
 
 from __future__ import annotations
 
+import functools
 import importlib
+import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -349,6 +351,24 @@ class Check:
     set_time: float = 0.0
 
 
+# CasADi's symbolic expressions are not thread-safe (reference counts of shared SX nodes),
+# nor is IPOPT's MUMPS: two controllers built in two threads of one process crashed the
+# interpreter (a Dask worker with two threads, in ``mtimes``). Every IPOPT controller
+# builds and solves under this lock; processes, the default for sweeps, do not share it.
+_CASADI_LOCK = threading.RLock()
+
+
+def _casadi_serialized(method: Callable[..., Any]) -> Callable[..., Any]:
+    """Run ``method`` holding ``_CASADI_LOCK`` (threads take turns with CasADi and IPOPT)."""
+
+    @functools.wraps(method)
+    def locked(*args: Any, **kwargs: Any) -> Any:
+        with _CASADI_LOCK:
+            return method(*args, **kwargs)
+
+    return locked
+
+
 class IpoptStep(StepSolver):
     r"""Base of the IPOPT formulations: one CasADi ``nlpsol`` per controller.
 
@@ -393,6 +413,7 @@ class IpoptStep(StepSolver):
     #: Names of the options the class accepts (subclasses extend it).
     options: ClassVar[tuple[str, ...]] = ("check_tol", "hessian", "ipopt", "max_iter", "polish", "warm_start")
 
+    @_casadi_serialized
     def __init__(
         self,
         prob: RobustTracking,
@@ -517,6 +538,7 @@ class IpoptStep(StepSolver):
         self._lam_x = None
         self._lam_g = None
 
+    @_casadi_serialized
     def solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
         prob = self.prob
         N, nu = prob.horizon, prob.control_dim
