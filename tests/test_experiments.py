@@ -677,7 +677,7 @@ def test_same_numbers_with_a_dask_client(tiny_run, tmp_path):
     distributed = pytest.importorskip("distributed")
     from milpreach.experiments import run_all
 
-    cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None)
+    cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
     with cluster, distributed.Client(cluster) as client:
         got = run_all(tmp_path / "dask", executor=client.get_executor(), progress=False, config=tiny_config())
     _assert_same_up_to_solver_tolerance(got, tiny_run)

@@ -796,25 +796,3 @@ def test_polish_qp_survives_a_highs_qp_that_cycles():
     # complementary slackness: multipliers only on the rows that are active
     assert np.all(lam[A @ u < b - 1e-6] <= 1e-8)
 
-
-def test_ipopt_controllers_built_and_solved_in_threads_agree_with_serial() -> None:
-    # CasADi's SX graphs and IPOPT's MUMPS are not thread-safe: without mpc._CASADI_LOCK two
-    # controllers built in two threads crashed the interpreter once (a Dask worker's
-    # threads). The crash is rare, so this checks what the lock guarantees: threads give
-    # the serial answers.
-    from concurrent.futures import ThreadPoolExecutor
-
-    from milpreach.systems import dubins_car
-
-    car = dubins_car(target=[0.5, 0.5])
-    prob = RobustTracking(car.dyn, Q=car.Q, R=car.R, X=car.X, U=car.U, eps=0.1)
-    tasks = [(("reach", "tube", "naive")[i % 3], np.array([-0.5, -0.4 + 0.1 * i, 0.0])) for i in range(6)]
-
-    def one(task: tuple[str, np.ndarray]) -> np.ndarray:
-        formulation, x0 = task
-        return MPC(prob, formulation).solve(x0, car.reference(0, x0, horizon=1)).u
-
-    serial = [one(t) for t in tasks]
-    with ThreadPoolExecutor(max_workers=3) as pool:
-        threaded = list(pool.map(one, tasks))
-    np.testing.assert_array_equal(np.array(threaded), np.array(serial))

@@ -352,9 +352,10 @@ class Check:
 
 
 # CasADi's symbolic expressions are not thread-safe (reference counts of shared SX nodes),
-# nor is IPOPT's MUMPS: two controllers built in two threads of one process crashed the
-# interpreter (a Dask worker with two threads, in ``mtimes``). Every IPOPT controller
-# builds and solves under this lock; processes, the default for sweeps, do not share it.
+# nor is IPOPT's MUMPS: controllers built and freed in two threads of one process crashed
+# the interpreter (a Dask worker with two threads, in ``mtimes`` and in ``Function``).
+# Every IPOPT controller builds, solves and frees its CasADi objects under this lock;
+# processes, the default for sweeps, do not share it.
 _CASADI_LOCK = threading.RLock()
 
 
@@ -537,6 +538,14 @@ class IpoptStep(StepSolver):
     def reset(self) -> None:
         self._lam_x = None
         self._lam_g = None
+
+    def __del__(self) -> None:
+        # The last reference may go in any thread: free the CasADi graph under the lock.
+        lock = _CASADI_LOCK
+        if lock is None:  # pragma: no cover - interpreter shutdown
+            return
+        with lock:
+            self.__dict__.clear()
 
     @_casadi_serialized
     def solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
