@@ -366,9 +366,14 @@ def _csc(M: FloatArray) -> Any:
     return sp.csc_matrix((data, rows, indptr), shape=M.shape)
 
 
-def _clarabel_solve(
-    H: FloatArray, g: FloatArray, c: float, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray, bc: FloatArray
-) -> QPOutcome | None:
+def clarabel_dense_qp(
+    H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
+) -> tuple[str, FloatArray | None, FloatArray | None]:
+    """``min u'Hu + g'u`` s.t. ``lo <= u <= hi``, ``A u <= b`` by Clarabel: ``(status, u, row multipliers)``.
+
+    ``u`` (clipped into the box) and the multipliers are None unless the status is
+    ``"Solved"`` or ``"AlmostSolved"``. Raises MissingDependencyError without Clarabel.
+    """
     clarabel = _clarabel()
     d, m = H.shape[0], A.shape[0]
     eye = np.eye(d)
@@ -393,10 +398,18 @@ def _clarabel_solve(
         solver = clarabel.DefaultSolver(P, q, rows, rhs, cones, settings)  # type: ignore[attr-defined]
     sol = solver.solve()
     status = str(sol.status)
+    if status not in ("Solved", "AlmostSolved"):
+        return status, None, None
+    u = np.clip(np.array(sol.x, dtype=np.float64), lo, hi)
+    return status, u, np.array(sol.z, dtype=np.float64)[:m]
+
+
+def _clarabel_solve(
+    H: FloatArray, g: FloatArray, c: float, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray, bc: FloatArray
+) -> QPOutcome | None:
+    status, u, lam = clarabel_dense_qp(H, g, lo, hi, A, b)
     if status == "PrimalInfeasible":
         return QPOutcome(False, None, math.inf, math.inf)
-    if status not in ("Solved", "AlmostSolved"):
+    if u is None or lam is None:
         return None
-    u = np.clip(np.array(sol.x, dtype=np.float64), lo, hi)
-    lam = np.array(sol.z, dtype=np.float64)[:m]
     return _finish(H, g, c, lo, hi, A, b, bc, u, lam)

@@ -824,20 +824,17 @@ def _qp_highs() -> Any:
 def _solve_qp_clarabel(
     H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
 ) -> tuple[FloatArray, FloatArray] | None:
-    """The polish QP by Clarabel (through cvxpy): ``(u, row multipliers >= 0)`` or None."""
-    import cvxpy as cp
+    """The polish QP by Clarabel: ``(u, row multipliers >= 0)`` or None."""
+    from milpreach.control._highs_qp import clarabel_dense_qp
+    from milpreach.errors import MissingDependencyError
 
-    u = cp.Variable(H.shape[0])
-    rows = A @ u <= b
-    problem = cp.Problem(cp.Minimize(cp.quad_form(u, cp.psd_wrap(H)) + g @ u), [u >= lo, u <= hi, rows])
     try:
-        problem.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError:
+        _, x, lam = clarabel_dense_qp(H, g, lo, hi, A, b)
+    except MissingDependencyError:
         return None
-    if problem.status != cp.OPTIMAL or u.value is None:
+    if x is None or lam is None:
         return None
-    x = np.clip(np.asarray(u.value, dtype=np.float64), lo, hi)
-    lam = np.maximum(np.asarray(rows.dual_value, dtype=np.float64), 0.0)
+    lam = np.maximum(lam, 0.0)
     # an interior-point method leaves ~1e-8 on inactive rows; the polish reads a multiplier
     # as a pressed region face, so only rows that hold (to 1e-7) keep theirs
     lam[A @ x < b - 1e-7 * (1.0 + np.abs(b))] = 0.0
