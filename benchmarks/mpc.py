@@ -27,6 +27,8 @@ __all__ = ["EPS", "HORIZONS", "TARGETS", "paper_table2", "run"]
 
 EPS = 0.1
 HORIZONS = (1, 3, 5)
+#: In full mode, a row predicted over its budget by at most this factor still runs one step.
+_ONE_STEP_CAP = 8.0
 #: (system, formulation, solver) -> target seconds per step at N = 1 (sets + solve, wall clock).
 TARGETS: dict[tuple[str, str, str], float] = {
     ("pendulum", "reach", "ipopt"): 0.002,
@@ -189,14 +191,22 @@ def run(cfg: Config) -> Section:
             walls: list[float] = []  # median step time of each horizon run so far
             for N in horizons:
                 predicted = _predict(walls, horizons, N)
+                steps = cfg.mpc_steps
                 if predicted > row_budget:
+                    if cfg.mode != "full" or predicted > _ONE_STEP_CAP * row_budget:
+                        notes.append(
+                            f"{name} {formulation}/{solver} N={N}: not run (a step is predicted to take "
+                            f"{predicted:.3g} s from the smaller horizons, over the {row_budget:g} s budget of a row)"
+                        )
+                        break
+                    # the issue asks for N = 1, 3, 5: one step measured beats a prediction
                     notes.append(
-                        f"{name} {formulation}/{solver} N={N}: not run (a step is predicted to take "
-                        f"{predicted:.3g} s from the smaller horizons, over the {row_budget:g} s budget of a row)"
+                        f"{name} {formulation}/{solver} N={N}: one step only (predicted {predicted:.3g} s per step, "
+                        f"over the {row_budget:g} s budget of a row); its row shows that step"
                     )
-                    break
+                    steps = 0
                 try:
-                    ep = _episode(sysm, x0, planner, formulation, solver, N, cfg.mpc_steps, cfg.seed, row_budget)
+                    ep = _episode(sysm, x0, planner, formulation, solver, N, steps, cfg.seed, row_budget)
                 except Exception as exc:
                     notes.append(f"{name} {formulation}/{solver} N={N}: failed ({type(exc).__name__}: {exc})")
                     continue
