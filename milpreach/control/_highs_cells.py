@@ -564,6 +564,7 @@ class CellSearch:
             self._add_shift(np.asarray(w, dtype=np.float64).reshape(N, nu))
         self.qp = SmallQP(options.qp)
         self.weights = problem.stage_weights()
+        self._W_stack = np.stack(self.weights) if self.weights else np.zeros((0, self.net.nx, self.net.nx))
         e0 = problem.x - problem.refs[0]
         self.c0 = float(e0 @ problem.Q @ e0)
         self.Rb = np.kron(np.eye(N), problem.R)
@@ -1049,60 +1050,57 @@ class CellSearch:
         Returns the certified lower bound of the leaf, its best candidate and the
         candidate's affine-model error against ``NNDM.rollout``.
         """
-        p, N, d = self.p, self.N, self.d
+        p, d = self.p, self.d
         keep, live = self._live_copies(cell)
         pats = [_patterns(self.net, p.x, self.shifts[c], cell.copies[c]) for c in keep]
         lo, hi = cell.lo.reshape(-1), cell.hi.reshape(-1)
-        tol = p.feas_tol
-        G, gg = p.G, p.g
-        lower = math.inf
-        best_val, best_u, best_err = math.inf, None, 0.0
+        # the cost of every nominal pattern, u'Hq u + gq'u + cq: (P0, d, d), (P0, d), (P0,)
         nom = pats[0]
-        for combo in itertools.product(*[range(pt.M.shape[0]) for pt in pats]):
-            k0 = combo[0]
-            Hq: FloatArray = np.array(self.Rb, dtype=np.float64)
-            gq = np.zeros(d)
-            cq = self.c0
-            for i in range(1, N + 1):
-                Mi, ei = nom.M[k0, i], nom.m[k0, i] - p.refs[i]
-                W = self.weights[i - 1]
-                Hq += Mi.T @ W @ Mi
-                gq += 2.0 * Mi.T @ W @ ei
-                cq += float(ei @ W @ ei)
-            # pattern rows are a partition, not constraints of the problem: never tightened
-            part_A = [pt.SA[k] for pt, k in zip(pats, combo, strict=True)]
-            part_b = [pt.Sb[k] for pt, k in zip(pats, combo, strict=True)]
-            prob_A: list[FloatArray] = []
-            prob_b: list[FloatArray] = []
-            for c, (pt, k) in enumerate(zip(pats, combo, strict=True)):
-                for r in live[c]:
-                    prob_A.append(r.H @ pt.M[k, r.step])
-                    prob_b.append(r.h - r.H @ pt.m[k, r.step])
-            if G is not None and gg is not None and G.shape[0]:
-                prob_A.append(G)
-                prob_b.append(gg)
-            A = np.concatenate(part_A + prob_A) if (part_A or prob_A) else np.zeros((0, d))
-            b_true = np.concatenate(part_b + prob_b) if (part_b or prob_b) else np.zeros(0)
-            n_part = sum(a.shape[0] for a in part_A)
-            b_tight = b_true.copy()
-            # a margin well inside the acceptance tolerance: the QP's own feasibility
-            # tolerance (1e-10) cannot push a candidate past `tol`
-            b_tight[n_part:] -= tol / 10.0
-            # a pattern whose region misses the box is skipped without a solve
-            if A.shape[0] and np.any(
-                np.maximum(A, 0.0) @ lo + np.minimum(A, 0.0) @ hi > b_true + 1e-12 * (1 + np.abs(b_true))
-            ):
-                continue
-            out = self.qp.solve(Hq, gq, cq, lo, hi, A, b_tight, b_true)
-            if not out.ok:
-                lower = min(lower, cell.lb)
-                continue
-            lower = min(lower, out.lower)
-            if out.u is not None and out.value < best_val:
-                pred = nom.M[k0] @ out.u + nom.m[k0]
-                best_val, best_u = out.value, out.u
-                best_err = float(np.abs(pred - p.rollout(out.u)).max())
-        return lower, best_u, best_err
+        Ms = nom.M[:, 1:]  # (P0, N, n_x, d)
+        es = nom.m[:, 1:] - p.refs[1:]
+        WM = np.einsum("nij,pnjd->pnid", self._W_stack, Ms)
+        We = np.einsum("nij,pnj->pni", self._W_stack, es)
+        Hq0 = self.Rb + np.einsum("pnid,pnie->pde", Ms, WM)
+        gq0 = 2.0 * np.einsum("pnid,pni->pd", Ms, We)
+        cq0 = self.c0 + np.einsum("pni,pni->p", es, We)
+        # every combination of the copies' patterns (the last copy fastest, as itertools.product)
+        combos = np.indices([pt.M.shape[0] for pt in pats]).reshape(len(pats), -1)
+        # pattern rows are a partition, not constraints of the problem: never tightened
+        A_parts = [pt.SA[combos[c]] for c, pt in enumerate(pats)]
+        b_parts = [pt.Sb[combos[c]] for c, pt in enumerate(pats)]
+        n_part = sum(a.shape[1] for a in A_parts)
+        for c, pt in enumerate(pats):
+            for r in live[c]:
+                Mr = pt.M[combos[c], r.step]
+                A_parts.append(np.einsum("rj,pjd->prd", r.H, Mr))
+                b_parts.append(r.h - pt.m[combos[c], r.step] @ r.H.T)
+        n_combo = combos.shape[1]
+        G, gg = p.G, p.g
+        if G is not None and gg is not None and G.shape[0]:
+            A_parts.append(np.broadcast_to(G, (n_combo, *G.shape)))
+            b_parts.append(np.broadcast_to(gg, (n_combo, gg.size)))
+        A = np.concatenate(A_parts, axis=1) if A_parts else np.zeros((n_combo, 0, d))
+        b_true = np.concatenate(b_parts, axis=1) if b_parts else np.zeros((n_combo, 0))
+        b_tight = b_true.copy()
+        # a margin well inside the acceptance tolerance: the QP's own feasibility
+        # tolerance (1e-10) cannot push a candidate past `tol`
+        b_tight[:, n_part:] -= p.feas_tol / 10.0
+        # a pattern whose region misses the box is skipped without a solve
+        box_low = np.maximum(A, 0.0) @ lo + np.minimum(A, 0.0) @ hi
+        sel = np.flatnonzero(~np.any(box_low > b_true + 1e-12 * (1 + np.abs(b_true)), axis=1))
+        if sel.size == 0:
+            return math.inf, None, 0.0
+        k0 = combos[0, sel]
+        out = self.qp.solve_batch(Hq0[k0], gq0[k0], cq0[k0], lo, hi, A[sel], b_tight[sel], b_true[sel])
+        # a QP no solver could solve proves nothing beyond the cell's bound
+        lower = float(np.min(np.where(out.ok, out.lower, cell.lb)))
+        vals = np.where(out.ok & ~np.isnan(out.u[:, 0]), out.value, math.inf)
+        best = int(np.argmin(vals))
+        if not vals[best] < math.inf:
+            return lower, None, 0.0
+        best_u = out.u[best]
+        pred = nom.M[k0[best]] @ best_u + nom.m[k0[best]]
+        return lower, best_u, float(np.abs(pred - p.rollout(best_u)).max())
 
     # ------------------------------------------------------------------ the loop
     def run(self, certify: Certifier | None = None, quick: Callable[[FloatArray], bool] | None = None) -> CellResult:
@@ -1122,14 +1120,8 @@ class CellSearch:
         self._certify, self._quick = certify, quick
         heap: list[tuple[float, int, _Cell]] = []
         counter = itertools.count()
-        root_lo, root_hi = np.array(self.p.lower), np.array(self.p.upper)
-        root_bounds = self._bounds(root_lo[None], root_hi[None], self.shifts)
-        root_unstable = sum(cb.unstable for cb in root_bounds[0])
         status, message = SolveStatus.OPTIMAL, "gap closed"
-        for _, root in self._new_cells(root_lo[None], root_hi[None], np.array([-math.inf]), root_bounds):
-            heapq.heappush(heap, (root.lb, next(counter), root))
-        if quick is not None or certify is None:
-            self._offer_centre(root_lo, root_hi, certify, quick)
+        root_unstable = self._start(heap, counter, certify, quick)
         while heap:
             if heap[0][0] >= self.upper - self.gap_tol():
                 break
@@ -1187,6 +1179,61 @@ class CellSearch:
             info={**self.info, "qp_retries": self.qp.retries},
         )
 
+    def _start(
+        self,
+        heap: list[tuple[float, int, _Cell]],
+        counter: Any,
+        certify: Certifier | None,
+        quick: Callable[[FloatArray], bool] | None,
+    ) -> int:
+        """Bound the root box and fill the heap; returns the root's unstable neurons over all copies.
+
+        The root is bounded in one batched CROWN call with the children its split would
+        make (:meth:`_bisect`, as many as :meth:`_split` makes of a lone cell): on the
+        shipped models the root has far too many activation patterns for a leaf, and its
+        separable bound, heuristic point and relaxation QP would only delay the split
+        that follows (its children's bounds are at least as tight, and their heuristic
+        points as good). The root is then split at once — counted as one processed cell
+        — unless it is pruned (infeasible, or bounded above the incumbent by its state
+        boxes) or is itself a leaf, which takes the ordinary path (the children's CROWN
+        is then wasted: one batched call).
+        """
+        root_lo, root_hi = np.array(self.p.lower), np.array(self.p.upper)
+        levels = self._levels(1, 0)
+        kids = self._bisect(root_lo.reshape(1, -1), root_hi.reshape(1, -1), levels)
+        if kids is not None:
+            lo_all = np.concatenate([root_lo.reshape(1, -1), kids[0]]).reshape(-1, self.N, self.nu)
+            hi_all = np.concatenate([root_hi.reshape(1, -1), kids[1]]).reshape(-1, self.N, self.nu)
+        else:
+            lo_all, hi_all = root_lo[None], root_hi[None]
+        bounds = self._bounds(lo_all, hi_all, self.shifts)
+        root_unstable = sum(cb.unstable for cb in bounds[0])
+        if quick is not None or certify is None:
+            self._offer_centre(root_lo, root_hi, certify, quick)
+        root = _Cell(root_lo, root_hi, -math.inf, bounds[0])
+        if kids is None or self._n_patterns(root) <= self.o.max_patterns:
+            for _, cell in self._new_cells(root_lo[None], root_hi[None], np.array([-math.inf]), bounds[:1]):
+                heapq.heappush(heap, (cell.lb, next(counter), cell))
+            return root_unstable
+        lb = float(self._box_lbs(root_lo[None], root_hi[None], [bounds[0][0]])[0])
+        if lb >= self.upper - self.gap_tol() or self._infeasible(root_lo, root_hi, bounds[0]):
+            return root_unstable
+        self.nodes += 1
+        n_kids = lo_all.shape[0] - 1
+        for k, child in self._new_cells(lo_all[1:], hi_all[1:], np.full(n_kids, lb), bounds[1:]):
+            child.splits = levels
+            heapq.heappush(heap, (child.lb, next(counter), child))
+            self._offer_centre(lo_all[1 + k], hi_all[1 + k], certify, quick)
+        return root_unstable
+
+    def _n_patterns(self, cell: _Cell) -> int:
+        """Activation patterns of the unstable neurons of the copies that matter on ``cell`` (capped at ``2^62``)."""
+        n_pat = 1
+        keep, _ = self._live_copies(cell)
+        for c in keep:
+            n_pat <<= min(cell.copies[c].unstable, 62)
+        return n_pat
+
     def _process(self, cell: _Cell, certify: Certifier | None) -> str:
         """Bound or solve one cell: ``"drop"`` (pruned or closed), ``"push"`` (back to the heap), ``"split"``."""
         o = self.o
@@ -1196,11 +1243,7 @@ class CellSearch:
             cell.copies = cell.copies + new
             if self._infeasible(cell.lo, cell.hi, cell.copies):
                 return "drop"
-        n_pat = 1
-        keep, _ = self._live_copies(cell)
-        for c in keep:
-            n_pat <<= min(cell.copies[c].unstable, 62)
-        if n_pat > o.max_patterns:
+        if self._n_patterns(cell) > o.max_patterns:
             n = len(cell.copies)
             after = o.triangle_after
             if cell.triangle < n and after is not None and self.nodes > after:
@@ -1218,6 +1261,7 @@ class CellSearch:
                 return "push"
             return "split"
         self.leaves += 1
+        keep, _ = self._live_copies(cell)
         self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cell.copies[c].unstable for c in keep))
         lower, u, err = self._leaf(cell)
         if lower == math.inf:
@@ -1265,31 +1309,16 @@ class CellSearch:
         Cells narrower than ``min_width`` everywhere are not split: their bound stays in
         the final gap.
         """
-        target = _SPLIT_TARGET * self.o.batch
-        levels = 1
-        if len(heap) + 2 * len(cells) < target:
-            levels = max(1, min(_MAX_LEVELS, int(math.log2(target / len(cells)))))
+        levels = self._levels(len(cells), len(heap))
         los, his, parents = [], [], []
         for cell in cells:
-            lo = cell.lo.reshape(1, -1)
-            hi = cell.hi.reshape(1, -1)
-            if float(((hi - lo)[0] / self.root_width).max()) <= self.o.min_width:
+            kids = self._bisect(cell.lo.reshape(1, -1), cell.hi.reshape(1, -1), levels)
+            if kids is None:
                 self.unresolved = min(self.unresolved, cell.lb)
                 continue
-            for _ in range(levels):
-                width = (hi[0] - lo[0]) / self.root_width
-                if width.max() <= self.o.min_width:
-                    break
-                j = int(np.argmax(width))
-                mid = (lo[:, j] + hi[:, j]) / 2.0
-                lo = np.concatenate([lo, lo])
-                hi = np.concatenate([hi, hi])
-                n = mid.size
-                hi[:n, j] = mid
-                lo[n:, j] = mid
-            los.append(lo)
-            his.append(hi)
-            parents += [cell] * lo.shape[0]
+            los.append(kids[0])
+            his.append(kids[1])
+            parents += [cell] * kids[0].shape[0]
         if not parents:
             return
         lo_all = np.concatenate(los).reshape(-1, self.N, self.nu)
@@ -1299,6 +1328,33 @@ class CellSearch:
             child.splits = parents[k].splits + levels
             heapq.heappush(heap, (child.lb, next(counter), child))
             self._offer_centre(lo_all[k], hi_all[k], certify, quick)
+
+    def _levels(self, n_cells: int, n_queued: int) -> int:
+        """How many times :meth:`_split` bisects each of ``n_cells`` cells with ``n_queued`` cells in the heap."""
+        target = _SPLIT_TARGET * self.o.batch
+        if n_queued + 2 * n_cells < target:
+            return max(1, min(_MAX_LEVELS, int(math.log2(target / n_cells))))
+        return 1
+
+    def _bisect(self, lo: FloatArray, hi: FloatArray, levels: int) -> tuple[FloatArray, FloatArray] | None:
+        """The children ``(2^k, d)`` of a cell ``(1, d)`` bisected ``k <= levels`` times, along the widest coordinates.
+
+        None when the cell is narrower than ``min_width`` everywhere (it is not split).
+        """
+        if float(((hi - lo)[0] / self.root_width).max()) <= self.o.min_width:
+            return None
+        for _ in range(levels):
+            width = (hi[0] - lo[0]) / self.root_width
+            if width.max() <= self.o.min_width:
+                break
+            j = int(np.argmax(width))
+            mid = (lo[:, j] + hi[:, j]) / 2.0
+            lo = np.concatenate([lo, lo])
+            hi = np.concatenate([hi, hi])
+            n = mid.size
+            hi[:n, j] = mid
+            lo[n:, j] = mid
+        return lo, hi
 
     def _new_cells(
         self,

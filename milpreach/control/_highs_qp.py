@@ -9,6 +9,7 @@ so a solver's inaccuracy can cost pruning, never soundness.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -82,12 +83,32 @@ def certified_lower_bound(
     bound equals the optimum; elsewhere it is lower but still valid (weak duality), which is
     what makes the pruning of the cell search independent of the QP solver's accuracy.
     """
+    cc = np.array([float(c)])
+    return float(_certified_lower_bounds(H[None], g[None], cc, lo, hi, A[None], b[None], u[None], lam[None])[0])
+
+
+def _certified_lower_bounds(
+    H: FloatArray,
+    g: FloatArray,
+    c: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    A: FloatArray,
+    b: FloatArray,
+    u: FloatArray,
+    lam: FloatArray,
+) -> FloatArray:
+    """:func:`certified_lower_bound` of a batch of QPs and points, shape ``(P,)``.
+
+    ``H (P, d, d)``, ``g, u (P, d)``, ``c (P,)``, ``A (P, m, d)``, ``b, lam (P, m)``;
+    ``lo, hi`` are ``(d,)`` (shared) or ``(P, d)``.
+    """
     ub = np.clip(u, lo, hi)
     lm = np.maximum(lam, 0.0)
-    val = float(ub @ H @ ub + g @ ub + c + lm @ (A @ ub - b))
-    grad = 2.0 * (H @ ub) + g + A.T @ lm
-    val += float(np.minimum(grad * (lo - ub), grad * (hi - ub)).sum())
-    return val
+    Hu = np.einsum("pij,pj->pi", H, ub)
+    val = (ub * Hu).sum(axis=1) + (g * ub).sum(axis=1) + c + (lm * (np.einsum("pmi,pi->pm", A, ub) - b)).sum(axis=1)
+    grad = 2.0 * Hu + g + np.einsum("pmi,pm->pi", A, lm)
+    return np.asarray(val + np.minimum(grad * (lo - ub), grad * (hi - ub)).sum(axis=1), dtype=np.float64)
 
 
 def _polish(
@@ -164,6 +185,25 @@ def _finish(
     return QPOutcome(True, best_u, value, lower)
 
 
+@dataclass(frozen=True, eq=False)
+class QPBatch:
+    """Results of :meth:`SmallQP.solve_batch`: :class:`QPOutcome`'s fields, one row per QP.
+
+    Attributes
+    ----------
+    feasible, ok : ndarray of bool, shape ``(P,)``
+    u : ndarray, shape ``(P, d)``
+        NaN where a QP has no solution.
+    value, lower : ndarray, shape ``(P,)``
+    """
+
+    feasible: Any
+    u: FloatArray
+    value: FloatArray
+    lower: FloatArray
+    ok: Any
+
+
 class SmallQP:
     """A reusable solver of small dense QPs (one HiGHS instance kept; Clarabel built per solve).
 
@@ -204,6 +244,69 @@ class SmallQP:
         strictly inside the true constraints while the bound stays one of the true problem.
         """
         self.solves += 1
+        return self._solve(H, g, c, lo, hi, A, b, b_cert)
+
+    def solve_batch(
+        self,
+        H: FloatArray,
+        g: FloatArray,
+        c: FloatArray,
+        lo: FloatArray,
+        hi: FloatArray,
+        A: FloatArray,
+        b: FloatArray,
+        b_cert: FloatArray,
+    ) -> QPBatch:
+        """:meth:`solve` of ``P`` QPs of one shape over one box ``lo, hi`` ``(d,)``.
+
+        ``H (P, d, d)``, ``g (P, d)``, ``c (P,)``, ``A (P, m, d)``, ``b, b_cert (P, m)``.
+
+        Two variables go through one vectorized face enumeration for the whole batch
+        (:func:`_solve_2d_batch`); the QPs it leaves (degenerate ones, constant rows) and
+        every QP of other sizes take the path of :meth:`solve`. Same answers as ``P``
+        calls of :meth:`solve`, counted as ``P`` solves.
+        """
+        P, d = g.shape
+        self.solves += P
+        feasible = np.ones(P, dtype=bool)
+        ok = np.ones(P, dtype=bool)
+        u = np.full((P, d), np.nan)
+        value = np.full(P, math.inf)
+        lower = np.full(P, -math.inf)
+        todo = np.ones(P, dtype=bool)
+        tried = np.zeros(P, dtype=bool)  # the face enumeration already failed on these
+        if d == 2 and not np.any(lo > hi):
+            # QPs with a constant row take the scalar path (which drops the row)
+            const = np.abs(A).max(axis=2, initial=0.0) <= _ZERO_ROW * (1.0 + np.abs(b_cert))
+            batch = np.flatnonzero(~const.any(axis=1))
+            if batch.size:
+                st, ub, val, low = _solve_2d_batch(
+                    H[batch], g[batch], c[batch], lo, hi, A[batch], b[batch], b_cert[batch]
+                )
+                solved, empty = batch[st == _SOLVED], batch[st == _INFEASIBLE]
+                u[solved], value[solved], lower[solved] = ub[st == _SOLVED], val[st == _SOLVED], low[st == _SOLVED]
+                feasible[empty], lower[empty] = False, math.inf
+                todo[solved] = todo[empty] = False
+                tried[batch] = True
+        for p in np.flatnonzero(todo):
+            out = self._solve(H[p], g[p], float(c[p]), lo, hi, A[p], b[p], b_cert[p], faces=not tried[p])
+            feasible[p], ok[p], value[p], lower[p] = out.feasible, out.ok, out.value, out.lower
+            if out.u is not None:
+                u[p] = out.u
+        return QPBatch(feasible, u, value, lower, ok)
+
+    def _solve(
+        self,
+        H: FloatArray,
+        g: FloatArray,
+        c: float,
+        lo: FloatArray,
+        hi: FloatArray,
+        A: FloatArray,
+        b: FloatArray,
+        b_cert: FloatArray | None,
+        faces: bool = True,
+    ) -> QPOutcome:
         bc = b if b_cert is None else b_cert
         A, b, bc, ok = _drop_constant_rows(A, b, bc)
         if not ok or np.any(lo > hi):
@@ -216,10 +319,10 @@ class SmallQP:
             if not out.feasible:
                 return true
             return QPOutcome(True, out.u, out.value, min(true.lower, out.value))
-        if H.shape[0] == 2:
-            faces = _solve_2d(H, g, c, lo, hi, A, b, bc)
-            if faces is not None:
-                return faces
+        if H.shape[0] == 2 and faces:
+            found = _solve_2d(H, g, c, lo, hi, A, b, bc)
+            if found is not None:
+                return found
         res = self._dispatch(H, g, c, lo, hi, A, b, bc)
         if not res.feasible and b_cert is not None and np.any(b < bc):
             # infeasible only with the margin: the bound must be the true problem's
@@ -329,75 +432,136 @@ def _solve_1d(
 def _solve_2d(
     H: FloatArray, g: FloatArray, c: float, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray, bc: FloatArray
 ) -> QPOutcome | None:
-    r"""Two variables, ``H`` positive definite: every face of the feasible polygon tried at once.
+    """One two-variable QP by :func:`_solve_2d_batch` (a batch of one); None: hand it to a solver."""
+    status, u, value, lower = _solve_2d_batch(
+        H[None], g[None], np.array([float(c)]), lo, hi, A[None], b[None], bc[None]
+    )
+    if status[0] == _FALLBACK:
+        return None
+    if status[0] == _INFEASIBLE:
+        return QPOutcome(False, None, math.inf, math.inf)
+    return QPOutcome(True, u[0], float(value[0]), float(lower[0]))
+
+
+# statuses of _solve_2d_batch
+_FALLBACK, _SOLVED, _INFEASIBLE = 0, 1, 2
+
+
+def _solve_2d_batch(
+    H: FloatArray,
+    g: FloatArray,
+    c: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    A: FloatArray,
+    b: FloatArray,
+    bc: FloatArray,
+) -> tuple[Any, FloatArray, FloatArray, FloatArray]:
+    r"""Two-variable QPs of one shape, ``H`` positive definite: every face of each feasible polygon tried at once.
+
+    QP ``p`` is ``min u'H[p]u + g[p]'u + c[p]`` over ``lo <= u <= hi`` (shape ``(2,)``,
+    shared), ``A[p] u <= b[p]`` (``A`` ``(P, m, 2)``, ``b`` ``(P, m)``); ``bc`` ``(P, m)``
+    are the true right-hand sides the bound is certified for (``b <= bc``, see
+    :meth:`SmallQP.solve`).
 
     The minimizer of a strictly convex QP is the minimizer over the affine hull of the
     face holding it, so among the candidates — the unconstrained minimizer, the minimizer
     on each row's line, and each pair of rows' intersection (the box's sides are rows
     too) — the feasible one of least cost is the optimum. All are computed in a few
-    batched numpy calls (a solver's setup alone costs more). The bound is then certified
-    by weak duality (:func:`certified_lower_bound`) with the rows' multipliers recovered
-    from stationarity on the candidate's active rows, as for the solvers. Returns None
-    (the caller hands the QP to the solver) when ``H`` is not positive definite, when no
-    candidate is feasible and no Farkas certificate of the true rows ``bc`` is found
-    (:func:`_farkas_2d`), or when the multipliers come out negative (rounding at a
-    degenerate vertex).
+    batched numpy calls for the whole batch (a solver's setup alone costs more than the
+    QP; per-QP numpy calls cost more than the arithmetic). The bound is then certified by
+    weak duality (:func:`certified_lower_bound`) with the rows' multipliers recovered from
+    stationarity on the candidate's active rows, as for the solvers.
+
+    Returns
+    -------
+    status : ndarray of int, shape ``(P,)``
+        ``_SOLVED``; ``_INFEASIBLE`` (a Farkas certificate of the true rows ``bc``,
+        :func:`_farkas_2d_batch`); ``_FALLBACK`` (the caller hands the QP to a solver) when
+        ``H`` is not positive definite, when no candidate is feasible and no certificate is
+        found, or when the multipliers come out negative (rounding at a degenerate vertex).
+    u : ndarray, shape ``(P, 2)``
+    value, lower : ndarray, shape ``(P,)``
+        The objective at ``u`` and its certified lower bound (meaningful where solved).
     """
-    h00, h11, h01 = float(H[0, 0]), float(H[1, 1]), float(H[0, 1] + H[1, 0]) / 2.0
+    P, m = A.shape[0], A.shape[1]
+    Hs = (H + H.transpose(0, 2, 1)) / 2.0
+    h00, h11, h01 = Hs[:, 0, 0], Hs[:, 1, 1], Hs[:, 0, 1]
     det_h = h00 * h11 - h01 * h01
-    if h00 <= 0.0 or det_h <= 1e-14 * (h00 * h11):
-        return None
-    Hs = np.array([[h00, h01], [h01, h11]])
-    # K = 2 H and its inverse in closed form (numpy's solvers cost more than the QP here)
-    Kinv = np.array([[h11, -h01], [-h01, h00]]) / (2.0 * det_h)
-    rows = np.concatenate([A, _PLANE_BOX])
-    rhs = np.concatenate([b, hi, -lo])
-    m = rows.shape[0]
-    Kinv_g = Kinv @ g
+    status = np.where((h00 > 0.0) & (det_h > 1e-14 * (h00 * h11)), _SOLVED, _FALLBACK)
+    # K = 2 H and its inverse in closed form, adj(H) / (2 det H) with adj(H) = tr(H) I - H
+    det_s = np.where(status == _SOLVED, det_h, 1.0)
+    Kinv = ((h00 + h11)[:, None, None] * _EYE2 - Hs) / (2.0 * det_s)[:, None, None]
+    rows = np.concatenate([A, np.broadcast_to(_PLANE_BOX, (P, 4, 2))], axis=1)  # (P, M, 2)
+    box_rhs = np.concatenate([hi, -lo])
+    rhs = np.concatenate([b, np.broadcast_to(box_rhs, (P, 4))], axis=1)  # (P, M)
+    M = m + 4
+    Kinv_g = (Kinv @ g[:, :, None])[:, :, 0]
     Kinv_a = rows @ Kinv  # row i: K^-1 a_i (K symmetric)
     # on row i's line: u = -K^-1 (g + mu a_i) with a_i' u = h_i
-    den = (rows * Kinv_a).sum(axis=1)
-    mu = (-(rows @ Kinv_g) - rhs) / np.where(den > 0.0, den, 1.0)
-    on_line = -Kinv_g - mu[:, None] * Kinv_a
-    # vertices: rows i < j
-    i, j = _PAIRS[m] if m in _PAIRS else _pairs(m)
-    ri, rj = rows[i], rows[j]
-    det = ri[:, 0] * rj[:, 1] - ri[:, 1] * rj[:, 0]
-    ok = np.abs(det) > 1e-12 * np.abs(ri).max(axis=1) * np.abs(rj).max(axis=1)
-    dd = np.where(ok, det, 1.0)
-    vx = np.stack([(rhs[i] * rj[:, 1] - rhs[j] * ri[:, 1]) / dd, (ri[:, 0] * rhs[j] - rj[:, 0] * rhs[i]) / dd], axis=1)
-    U = np.concatenate([-Kinv_g[None, :], on_line[den > 0.0], vx[ok]])
-    feasible = np.all(U @ rows.T - rhs <= 1e-12 * (1.0 + np.abs(rhs)), axis=1)
-    if not feasible.any():
-        if _farkas_2d(rows, np.concatenate([bc, hi, -lo])):
-            return QPOutcome(False, None, math.inf, math.inf)
-        return None
-    U = U[feasible]
-    vals = ((U @ Hs) * U).sum(axis=1) + U @ g
-    u = np.clip(U[int(np.argmin(vals))], lo, hi)
+    den = (rows * Kinv_a).sum(axis=2)
+    line_ok = den > 0.0
+    mu = (-(rows @ Kinv_g[:, :, None])[:, :, 0] - rhs) / np.where(line_ok, den, 1.0)
+    on_line = -Kinv_g[:, None, :] - mu[:, :, None] * Kinv_a
+    # vertices: rows i < j, by Cramer's rule
+    i, j = _PAIRS[M] if M in _PAIRS else _pairs(M)
+    ri, rj = rows[:, i], rows[:, j]
+    det = ri[:, :, 0] * rj[:, :, 1] - ri[:, :, 1] * rj[:, :, 0]
+    row_max = np.abs(rows).max(axis=2)
+    vert_ok = np.abs(det) > 1e-12 * row_max[:, i] * row_max[:, j]
+    hi_, hj_ = rhs[:, i], rhs[:, j]
+    vx = np.stack([hi_ * rj[:, :, 1] - hj_ * ri[:, :, 1], ri[:, :, 0] * hj_ - rj[:, :, 0] * hi_], axis=2)
+    vx /= np.where(vert_ok, det, 1.0)[:, :, None]
+    U = np.concatenate([-Kinv_g[:, None, :], on_line, vx], axis=1)  # (P, K, 2)
+    valid = np.concatenate([np.ones((P, 1), dtype=bool), line_ok, vert_ok], axis=1)
+    slack_tol = 1e-12 * (1.0 + np.abs(rhs))
+    feasible = valid & np.all(U @ rows.transpose(0, 2, 1) - rhs[:, None, :] <= slack_tol[:, None, :], axis=2)
+    empty = (status == _SOLVED) & ~feasible.any(axis=1)
+    if empty.any():
+        rhs_true = np.concatenate([bc[empty], np.broadcast_to(box_rhs, (int(empty.sum()), 4))], axis=1)
+        status[empty] = np.where(_farkas_2d_batch(rows[empty], rhs_true), _INFEASIBLE, _FALLBACK)
+    vals = np.where(feasible, ((U @ Hs) * U).sum(axis=2) + (U @ g[:, :, None])[:, :, 0], np.inf)
+    # among equal costs the first candidate, as a loop over the candidates would pick
+    u = np.clip(U[np.arange(P), np.argmin(vals, axis=1)], lo, hi)
     # multipliers of the rows active at u, from 2 H u + g + rows_act' lam = 0
-    act = np.flatnonzero(rows @ u - rhs >= -1e-9 * (1.0 + np.abs(rhs)))
-    lam_all = np.zeros(m)
-    if act.size:
-        r = -(2.0 * Hs @ u + g)
-        Ra = rows[act]
-        if act.size == 1:
-            sol = np.array([float(Ra[0] @ r) / float(Ra[0] @ Ra[0])])
-        elif act.size == 2 and abs(Ra[0, 0] * Ra[1, 1] - Ra[0, 1] * Ra[1, 0]) > 1e-12 * float(np.abs(Ra).max()) ** 2:
-            sol = np.linalg.solve(Ra.T, r)
-        else:
-            sol, *_ = np.linalg.lstsq(Ra.T, r, rcond=None)
-        if np.any(sol < -1e-7 * (1.0 + np.abs(sol).max())):
-            return None
-        lam_all[act] = np.maximum(sol, 0.0)
-    lam = lam_all[: A.shape[0]]
-    value = float(u @ Hs @ u + g @ u + c)
-    lower = certified_lower_bound(Hs, g, c, lo, hi, A, bc, u, lam)
-    return QPOutcome(True, u, value, min(lower, value))
+    Hu = (Hs @ u[:, :, None])[:, :, 0]
+    act = ((rows @ u[:, :, None])[:, :, 0] - rhs >= -1e-9 * (1.0 + np.abs(rhs))) & (status == _SOLVED)[:, None]
+    n_act = act.sum(axis=1)
+    r = -(2.0 * Hu + g)
+    lam_all = np.zeros((P, M))
+    first = np.argmax(act, axis=1)
+    one = np.flatnonzero(n_act == 1)
+    if one.size:
+        a1 = rows[one, first[one]]
+        lam_all[one, first[one]] = (a1 * r[one]).sum(axis=1) / (a1 * a1).sum(axis=1)
+    two = np.flatnonzero(n_act == 2)
+    if two.size:
+        # two active rows: Ra' sol = r, Ra = [a; e], by Cramer's rule unless they are parallel
+        last = M - 1 - np.argmax(act[two, ::-1], axis=1)
+        a, e, rr = rows[two, first[two]], rows[two, last], r[two]
+        d2 = a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]
+        ok2 = np.abs(d2) > 1e-12 * np.maximum(np.abs(a).max(axis=1), np.abs(e).max(axis=1)) ** 2
+        d2 = np.where(ok2, d2, 1.0)
+        lam_all[two, first[two]] = np.where(ok2, (rr[:, 0] * e[:, 1] - rr[:, 1] * e[:, 0]) / d2, 0.0)
+        lam_all[two, last] = np.where(ok2, (a[:, 0] * rr[:, 1] - a[:, 1] * rr[:, 0]) / d2, 0.0)
+        n_act[two[~ok2]] = 3  # left to least squares
+    for p in np.flatnonzero(n_act >= 3):
+        idx = np.flatnonzero(act[p])
+        sol, *_ = np.linalg.lstsq(rows[p, idx].T, r[p], rcond=None)
+        lam_all[p, idx] = sol
+    scale = 1.0 + np.where(act, np.abs(lam_all), 0.0).max(axis=1)
+    negative = np.any(act & (lam_all < -1e-7 * scale[:, None]), axis=1)
+    status[(status == _SOLVED) & negative] = _FALLBACK
+    lam = np.maximum(lam_all[:, :m], 0.0)
+    value = (u * Hu).sum(axis=1) + (g * u).sum(axis=1) + c
+    lower = _certified_lower_bounds(Hs, g, c, lo, hi, A, bc, u, lam)
+    return status, u, value, np.minimum(lower, value)
 
 
+_EYE2 = np.eye(2)
 _PLANE_BOX = np.vstack([np.eye(2), -np.eye(2)])
 _PAIRS: dict[int, tuple[Any, Any]] = {}
+_TRIPLES: dict[int, Any] = {}
 
 
 def _pairs(m: int) -> tuple[Any, Any]:
@@ -406,8 +570,20 @@ def _pairs(m: int) -> tuple[Any, Any]:
     return _PAIRS[m]
 
 
+def _triples(m: int) -> Any:
+    """Index triples ``i < j < k`` of ``m`` rows, shape ``(T, 3)`` (cached)."""
+    if m not in _TRIPLES:
+        _TRIPLES[m] = np.array(list(itertools.combinations(range(m), 3)), dtype=np.intp)
+    return _TRIPLES[m]
+
+
 def _farkas_2d(rows: FloatArray, rhs: FloatArray) -> bool:
-    r"""True when three of the rows ``rows (m, 2) v <= rhs`` have a Farkas certificate of infeasibility.
+    """:func:`_farkas_2d_batch` of one system ``rows (m, 2) v <= rhs``."""
+    return bool(_farkas_2d_batch(rows[None], rhs[None])[0])
+
+
+def _farkas_2d_batch(rows: FloatArray, rhs: FloatArray) -> Any:
+    r"""Per system ``rows[p] (m, 2) v <= rhs[p]``: True when three rows have a Farkas certificate of infeasibility.
 
     :math:`y \ge 0` with :math:`y^\top G = 0` and :math:`y^\top h < 0` proves
     :math:`G v \le h` empty. In the plane an infeasible system has an infeasible
@@ -415,24 +591,21 @@ def _farkas_2d(rows: FloatArray, rhs: FloatArray) -> bool:
     :math:`y` with :math:`y^\top G = 0` is (a multiple of) the vector of their 2x2
     minors, so every triple is checked at once. The margin (``1e-9`` of the terms'
     scale) makes a rounding error unable to fake a certificate; without one the caller
-    leaves the question to the solver.
+    leaves the question to the solver. Returns a bool array ``(P,)``.
     """
-    m = rows.shape[0]
-    if m < 2:
-        return False
-    i, j, k = (t.ravel() for t in np.meshgrid(np.arange(m), np.arange(m), np.arange(m), indexing="ij"))
-    keep = (i < j) & (j < k)
-    i, j, k = i[keep], j[keep], k[keep]
-
-    def minor(a: Any, b: Any) -> FloatArray:
-        return rows[a, 0] * rows[b, 1] - rows[a, 1] * rows[b, 0]
-
-    y = np.stack([minor(j, k), minor(k, i), minor(i, j)], axis=1)
-    y = y * np.where(y.sum(axis=1, keepdims=True) < 0.0, -1.0, 1.0)
-    nonneg = np.all(y >= 0.0, axis=1) & np.any(y > 0.0, axis=1)
-    h = np.stack([rhs[i], rhs[j], rhs[k]], axis=1)
-    scale = (np.abs(y) * (1.0 + np.abs(h))).sum(axis=1)
-    return bool(np.any(nonneg & ((y * h).sum(axis=1) < -1e-9 * scale)))
+    P, m = rows.shape[0], rows.shape[1]
+    if m < 3:
+        return np.zeros(P, dtype=bool)
+    trip = _triples(m)  # (T, 3)
+    R = rows[:, trip]  # (P, T, 3, 2)
+    x, y_ = R[..., 0], R[..., 1]
+    # the minors (j k), (k i), (i j) of each triple
+    y = x[:, :, [1, 2, 0]] * y_[:, :, [2, 0, 1]] - y_[:, :, [1, 2, 0]] * x[:, :, [2, 0, 1]]
+    y = y * np.where(y.sum(axis=2, keepdims=True) < 0.0, -1.0, 1.0)
+    nonneg = np.all(y >= 0.0, axis=2) & np.any(y > 0.0, axis=2)
+    h = rhs[:, trip]
+    scale = (np.abs(y) * (1.0 + np.abs(h))).sum(axis=2)
+    return np.any(nonneg & ((y * h).sum(axis=2) < -1e-9 * scale), axis=1)
 
 
 def _clarabel() -> object:
