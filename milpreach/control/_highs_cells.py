@@ -61,7 +61,6 @@ import numpy as np
 import scipy.sparse as sp
 
 from milpreach._validation import FloatArray, readonly
-from milpreach.bounds.crown import crown_preactivations
 from milpreach.control._highs_qp import SmallQP, sparse_qp_lower_bound
 from milpreach.nndm import NNDM
 from milpreach.solvers.status import SolveStatus
@@ -316,6 +315,99 @@ class _Net:
         self.W = [np.asarray(w) for w in dyn.net.weights]
         self.b = [np.asarray(b) for b in dyn.net.biases]
         self.hidden = len(self.W) - 1
+        # CROWN's backward pass of layer j starts from [W_j; -W_j] (upper bounds of the
+        # output and of its negation) with bias [b_j; -b_j]: the same for every cell
+        self.lam0 = [np.concatenate([w, -w]) for w in self.W]
+        self.lam0_pos = [lam > 0.0 for lam in self.lam0]
+        self.bias0 = [np.concatenate([b, -b]) for b in self.b]
+        self.abs_W0T = np.abs(self.W[0]).T
+        self.W0T = self.W[0].T
+
+
+def _relu_relaxation(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """CROWN's relaxation of ``relu`` on ``[lo, hi]`` (:func:`milpreach.bounds.crown.relu_relaxation`)."""
+    unstable = (lo < 0.0) & (hi > 0.0)
+    active = (lo >= 0.0).astype(np.float64)
+    denom = np.where(unstable, hi - lo, 1.0)
+    su = np.where(unstable, hi / denom, active)
+    tu = np.where(unstable, -hi * lo / denom, 0.0)
+    sl = np.where(unstable, (hi > -lo).astype(np.float64), active)
+    return su, tu, sl
+
+
+def _backward(
+    net: _Net, j: int, relax: list[tuple[FloatArray, FloatArray, FloatArray]], batch: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Linear bounds ``(A_lo, b_lo, A_up, b_up)`` of affine layer ``j``'s output in the network input.
+
+    :func:`milpreach.bounds.crown._backward`, arranged for small batches: the first
+    step back starts from the batch-independent ``[W_j; -W_j]`` (its signs, which pick
+    each neuron's upper or lower line, are fixed), and every product with a weight
+    matrix is one matrix product over the flattened batch (numpy's stacked products of
+    small matrices loop per item): measured 0.43 ms against 0.73 ms for 33 cells of the
+    DubinsCar model.
+    """
+    m = net.W[j].shape[0]
+    lam: FloatArray = net.lam0[j]
+    bias = np.broadcast_to(net.bias0[j], (batch, 2 * m))
+    for i in range(j - 1, -1, -1):
+        su, tu, sl = relax[i]
+        # positive coefficients take the upper line (slope su, intercept tu), negative the lower
+        if i == j - 1:
+            pos = net.lam0_pos[j]
+            bias = bias + tu @ np.maximum(lam, 0.0).T
+            lam = lam * np.where(pos, su[:, None, :], sl[:, None, :])
+        else:
+            pos = lam > 0.0
+            bias = bias + np.einsum("bkn,bn->bk", np.where(pos, lam, 0.0), tu)
+            lam = lam * np.where(pos, su[:, None, :], sl[:, None, :])
+        flat = lam.reshape(batch * 2 * m, -1)
+        bias = bias + (flat @ net.b[i]).reshape(batch, 2 * m)
+        lam = (flat @ net.W[i]).reshape(batch, 2 * m, -1)
+    if lam.ndim == 2:  # no hidden layer before j: the bounds are the layer itself
+        lam = np.broadcast_to(lam, (batch, *lam.shape))
+    return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
+
+
+# Batches are bounded in chunks: temporaries that stay in cache are faster (as in bounds/crown.py)
+_CHUNK = 128
+
+
+def _crown(
+    net: _Net, lower: FloatArray, upper: FloatArray
+) -> tuple[list[tuple[FloatArray, FloatArray]], tuple[FloatArray, FloatArray, FloatArray, FloatArray]]:
+    """CROWN over input boxes ``(B, n_in)``: every hidden layer's pre-activation bounds and the output's linear bounds.
+
+    The same bounds as :func:`milpreach.bounds.crown.crown_preactivations` (up to
+    rounding), computed by :func:`_backward`.
+    """
+    B = lower.shape[0]
+    if B > _CHUNK:
+        parts = [_crown(net, lower[i : i + _CHUNK], upper[i : i + _CHUNK]) for i in range(0, B, _CHUNK)]
+        cat = np.concatenate
+        pre_c = [(cat([q[0][h][0] for q in parts]), cat([q[0][h][1] for q in parts])) for h in range(net.hidden)]
+        return pre_c, (
+            cat([q[1][0] for q in parts]),
+            cat([q[1][1] for q in parts]),
+            cat([q[1][2] for q in parts]),
+            cat([q[1][3] for q in parts]),
+        )
+    c = (lower + upper) / 2.0
+    r = (upper - lower) / 2.0
+    pre: list[tuple[FloatArray, FloatArray]] = []
+    relax: list[tuple[FloatArray, FloatArray, FloatArray]] = []
+    for j in range(net.hidden):
+        if j == 0:  # the first layer is affine in the input: interval arithmetic is exact
+            mid = c @ net.W0T + net.b[0]
+            rad = r @ net.abs_W0T
+            lo, hi = mid - rad, mid + rad
+        else:
+            A_lo, b_lo, A_up, b_up = _backward(net, j, relax, B)
+            lo = _einsum_mv(A_lo, c) + b_lo - _einsum_mv(np.abs(A_lo), r)
+            hi = _einsum_mv(A_up, c) + b_up + _einsum_mv(np.abs(A_up), r)
+        pre.append((lo, hi))
+        relax.append(_relu_relaxation(lo, hi))
+    return pre, _backward(net, net.hidden, relax, B)
 
 
 @dataclass
@@ -368,7 +460,7 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
         cols = slice(i * nu, (i + 1) * nu)
         zlo = np.concatenate([Rlo, slo_c[:, i]], axis=1)
         zhi = np.concatenate([Rhi, shi_c[:, i]], axis=1)
-        pre, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(net.net, zlo, zhi)
+        pre, (A_lo, b_lo, A_up, b_up) = _crown(net, zlo, zhi)
         pres.append(pre)
         P = eye + dt * A_lo[:, :, :nx]
         Qm = eye + dt * A_up[:, :, :nx]
