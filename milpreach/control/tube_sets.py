@@ -215,24 +215,58 @@ def _dlqr_checked(
     return readonly(K), readonly(P), rho
 
 
-def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
-    """``scipy.linalg.solve_discrete_are(a, b, q, r)`` (balanced, no ``e``, no ``s``) without its argument checks.
+# LAPACK workspace sizes of _solve_dare, by routine and shape: the sizes SciPy's own
+# workspace queries return (asked once; the answer depends on the shape only)
+_DARE_WORK: dict[tuple[str, int, int], int] = {}
 
-    The same steps and LAPACK calls as SciPy's ``_solve_discrete_are`` (SciPy 1.x: the
-    balanced symplectic pencil, deflated by a QR of its ``R`` columns, the ordered QZ, the
-    stable subspace; Arnold and Laub 1984), hence the same ``P`` to the bit, measured on
-    the captured closed-loop steps of both shipped systems. What is left out is SciPy's
-    validation and batching wrappers (about 75 us of 290 per call on 2x2 and 3x3
-    systems): the finiteness, shape and symmetry checks, which a
-    :class:`~milpreach.control.problem.RobustTracking`'s exactly symmetric ``Q``, ``R``
-    and a finite linearization pass by construction.
+
+def _no_sort(*_: Any) -> None:
+    """The ordering callback of an unsorted ``dgges`` (never called with ``sort_t=0``)."""
+    return None
+
+
+def _dare_work(routine: str, rows: int, cols: int) -> int:
+    """The optimal ``lwork`` of ``dgeqrf`` / ``dorgqr`` / ``dgges`` for this shape (the query SciPy makes)."""
+    key = (routine, rows, cols)
+    found = _DARE_WORK.get(key)
+    if found is None:
+        from scipy.linalg import lapack
+
+        a = np.zeros((rows, cols), order="F")
+        if routine == "geqrf":
+            work = lapack.dgeqrf(a, lwork=-1)[-2]
+        elif routine == "orgqr":
+            work = lapack.dorgqr(a, np.zeros(cols), lwork=-1)[-2]
+        else:
+            work = lapack.dgges(_no_sort, a, a, lwork=-1)[-2]
+        found = _DARE_WORK[key] = int(work[0])
+    return found
+
+
+def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
+    """``scipy.linalg.solve_discrete_are(a, b, q, r)`` (balanced, no ``e``, no ``s``) without its wrappers.
+
+    The same steps and LAPACK routines, with the same arguments, as SciPy's
+    ``_solve_discrete_are`` (SciPy 1.x: the balanced symplectic pencil, deflated by a QR
+    of its ``R`` columns, the ordered QZ, the stable subspace; Arnold and Laub 1984),
+    hence the same ``P`` to the bit: ``dgebal``, ``dgeqrf``/``dorgqr``, ``dgges`` then
+    ``dtgsen``, ``dgetrf``, ``dtrtrs`` called directly (SciPy's own LAPACK), with
+    ``numpy.linalg``'s singular values for the conditioning test as SciPy uses. What is
+    left out is the Python around them: SciPy's argument checks, batching decorators,
+    the re-validation in ``matrix_balance``, ``qr``, ``ordqz``, ``lu`` and
+    ``solve_triangular`` (about 200 of 300 us per call on the tube's 2x2 and 3x3
+    systems). The checks it skips are passed by construction by a
+    :class:`~milpreach.control.problem.RobustTracking`'s exactly symmetric ``Q``, ``R``;
+    non-finite entries still fail as in SciPy.
 
     Raises
     ------
-    numpy.linalg.LinAlgError
+    numpy.linalg.LinAlgError, ValueError
         With SciPy's messages, when no finite stabilising solution is found.
     """
-    from scipy.linalg import lu, matrix_balance, norm, ordqz, qr, solve_triangular
+    import warnings
+
+    from scipy.linalg import LinAlgWarning, lapack
 
     m, n = b.shape
     H = np.zeros((2 * m + n, 2 * m + n))
@@ -248,33 +282,91 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     # balancing that keeps the symplectic structure (diag(D, D^-1), powers of 2)
     M = np.abs(H) + np.abs(J)
     np.fill_diagonal(M, 0.0)
-    _, (sca, _) = matrix_balance(M, separate=1, permute=0)
-    balanced = not np.allclose(sca, np.ones_like(sca))
+    if not np.isfinite(M).all():  # matrix_balance's check_finite
+        raise ValueError("array must not contain infs or NaNs")
+    sca = lapack.dgebal(M, scale=1, permute=0)[3]  # matrix_balance(M, separate=1, permute=0)
+    # gebal scales by powers of 2, so SciPy's allclose(sca, 1) is "every factor is 1"
+    balanced = bool((sca != 1.0).any())
     if balanced:
         sca = np.log2(sca)
         half = np.round((sca[m : 2 * m] - sca[:m]) / 2)
-        sca = 2 ** np.r_[half, -half, sca[2 * m :]]
+        sca = 2 ** np.concatenate([half, -half, sca[2 * m :]])
         scale = sca[:, None] * np.reciprocal(sca)
         H *= scale
         J *= scale
-    # deflate the pencil by the R columns
-    q_of_qr, _ = qr(H[:, -n:], check_finite=False)
+    # deflate the pencil by the R columns: qr(H[:, -n:])'s full Q, by geqrf then orgqr
+    rows = 2 * m + n
+    qr_, tau, _, _ = lapack.dgeqrf(H[:, -n:], lwork=_dare_work("geqrf", rows, n))
+    full = np.empty((rows, rows), order="F")
+    full[:, :n] = qr_
+    q_of_qr, _, _ = lapack.dorgqr(full, tau, lwork=_dare_work("orgqr", rows, rows), overwrite_a=1)
     H = q_of_qr[:, n:].T.dot(H[:, : 2 * m])
     J = q_of_qr[:, n:].T.dot(J[:, : 2 * m])
-    *_, u = ordqz(H, J, sort="iuc", overwrite_a=True, overwrite_b=True, check_finite=False, output="real")
+    # ordqz(H, J, sort="iuc"): the QZ by gges, its eigenvalues inside the unit circle first by tgsen
+    size = 2 * m
+    AA, BB, _, ar, ai, beta, vsl, vsr, _, info = lapack.dgges(
+        _no_sort, H, J, lwork=_dare_work("gges", size, size), overwrite_a=1, overwrite_b=1, sort_t=0
+    )
+    if info < 0:
+        raise ValueError(f"Illegal value in argument {-info} of gges")
+    if 0 < info <= size:
+        warnings.warn(
+            "The QZ iteration failed. (a,b) are not in Schur form, but ALPHAR(j), ALPHAI(j), and "
+            f"BETA(j) should be correct for J={info - 1},...,N",
+            LinAlgWarning,
+            stacklevel=3,
+        )
+    elif info == size + 1:
+        raise np.linalg.LinAlgError("Something other than QZ iteration failed")
+    elif info == size + 2:
+        raise np.linalg.LinAlgError(
+            "After reordering, roundoff changed values of some complex eigenvalues so that leading "
+            "eigenvalues in the Generalized Schur form no longer satisfy sort=True. This could also "
+            "be due to scaling."
+        )
+    elif info == size + 3:
+        raise np.linalg.LinAlgError("Reordering failed in <s,d,c,z>tgsen")
+    alpha = ar + ai * 1.0j
+    inside = np.zeros(size, dtype=bool)  # SciPy's _iuc: |alpha / beta| < 1, False for beta = 0
+    finite = beta != 0
+    inside[finite] = abs(alpha[finite] / beta[finite]) < 1.0
+    reordered = lapack.dtgsen(inside, AA, BB, vsl, vsr, ijob=0, lwork=4 * size + 16, liwork=1)
+    u, info = reordered[6], reordered[-1]
+    if info < 0:
+        raise ValueError(f"Illegal value in argument {-info} of tgsen")
+    if info == 1:
+        raise ValueError(
+            "Reordering of (A, B) failed because the transformed matrix pair (A, B) would be too far "
+            "from generalized Schur form; the problem is very ill-conditioned. (A, B) may have been "
+            "partially reordered."
+        )
     u00, u10 = u[:m, :m], u[m:, :m]
-    up, ul, uu = lu(u00, check_finite=False)
-    if 1 / np.linalg.cond(uu) < np.spacing(1.0):
+    # lu(u00) = P L U: getrf's factors (L below the diagonal, unit; U on and above it)
+    # and its row swaps; the triangular solves read only their own triangle of `lu_`
+    lu_, pivots, _ = lapack.dgetrf(u00)
+    order = np.arange(m)
+    for i, p in enumerate(pivots):
+        order[i], order[p] = order[p], order[i]
+    upper = np.triu(lu_)
+    singular = np.linalg.svd(upper, compute_uv=False)  # numpy.linalg.cond(uu), as SciPy
+    with np.errstate(all="ignore"):
+        cond = singular[0] / singular[-1]
+    if np.isnan(cond) and not np.isnan(upper).any():
+        cond = np.inf
+    if 1 / cond < np.spacing(1.0):
         raise np.linalg.LinAlgError("Failed to find a finite solution.")
-    inner = solve_triangular(uu.T, u10.T, lower=True, check_finite=False)
-    x = solve_triangular(ul.T, inner, unit_diagonal=True, check_finite=False).T.dot(up.T)
+    inner, _ = lapack.dtrtrs(lu_.T, u10.T, lower=1, trans=0, unitdiag=0)  # U^T y = u10^T
+    solved, _ = lapack.dtrtrs(lu_.T, inner, lower=0, trans=0, unitdiag=1)  # L^T z = y
+    x = np.empty((solved.shape[1], m))
+    x[:, order] = solved.T  # (.).dot(P^T): P^T permutes the columns, exactly
     if balanced:
         x *= sca[:m, None] * sca[:m]
-    # the deviation from symmetry flags eigenvalues near the unit circle (SciPy's test)
+    # the deviation from symmetry flags eigenvalues near the unit circle (SciPy's test,
+    # with numpy.linalg.norm's 1-norm: the largest column sum)
     u_sym = u00.T.dot(u10)
-    n_u_sym = norm(u_sym, 1)
+    n_u_sym = np.abs(u_sym).sum(axis=0).max()
     u_sym = u_sym - u_sym.T
-    if norm(u_sym, 1) > max(np.spacing(1000.0), 0.1 * n_u_sym):
+    if np.abs(u_sym).sum(axis=0).max() > max(np.spacing(1000.0), 0.1 * n_u_sym):
         raise np.linalg.LinAlgError("The associated symplectic pencil has eigenvalues too close to the unit circle")
     return np.asarray((x + x.T) / 2, dtype=np.float64)
 
@@ -358,7 +450,12 @@ def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 #: Largest number of terms of Algorithm 1 tested in one batch.
-_MAX_CHUNK = 256
+_MAX_CHUNK = 4096
+#: The first batch of terms reaches ``rho^s <= exp(-_FIRST_DECAY)`` (``s (1 - rho) >= 14``).
+#: Both tests of Algorithm 1 compare ``alpha(s) ~ rho^s`` with a small threshold; the
+#: tube's relative 1% accuracy stops at ``s (1 - rho)`` about 11.5 on both shipped systems
+#: (alpha about 1e-5), so one batch usually holds the answer of both runs.
+_FIRST_DECAY = 14.0
 
 
 def _alpha(power: FloatArray, G: FloatArray, normals: FloatArray, offsets: FloatArray) -> float:
@@ -370,40 +467,72 @@ def _alpha(power: FloatArray, G: FloatArray, normals: FloatArray, offsets: Float
     return float((np.abs(normals @ power @ G).sum(axis=1) / offsets).max())
 
 
+def _first_chunk(rho: float, n: int, max_terms: int) -> int:
+    """Terms in the first batch of :class:`_PowerChunks`: ``_FIRST_DECAY / (1 - rho)``, at least 16 and ``n``."""
+    guess = _MAX_CHUNK if rho >= 1.0 - _FIRST_DECAY / _MAX_CHUNK else int(np.ceil(_FIRST_DECAY / (1.0 - rho)))
+    return max(1, min(max_terms, max(16, n, guess)))
+
+
 class _PowerChunks:
-    """The powers of ``A`` in the chunks that :func:`_algorithm1` tests, computed once per ``A``.
+    r"""The powers of ``A`` in the chunks that :func:`_algorithm1` tests, computed once per ``A``.
 
     Chunk ``j`` holds :math:`A^{d_j + i}`, ``i = 0..k_j``, with ``d_j`` the terms of the
-    earlier chunks; the chunk sizes double from 16 to :data:`_MAX_CHUNK` and stop at
-    ``max_terms``. The widened tube runs the algorithm twice on the same ``A`` (the unit box
-    for the widening, then ``W_0``); both read the same arrays, so sharing them changes no
-    number.
+    earlier chunks, as an array of shape ``(n, k_j + 1, n)``: ``[r, i, c]`` is entry
+    ``(r, c)`` of :math:`A^{d_j + i}`. That is the matrix
+    :math:`[A^{d_j}, A^{d_j + 1}, \dots]` of shape ``(n, (k_j + 1) n)``, so products on
+    either side with every power are single matrix products: ``normals @ chunk`` and
+    ``chunk.reshape(-1, n) @ G``. The first chunk has ``first`` terms, the next ones
+    double up to :data:`_MAX_CHUNK`; they stop at ``max_terms``. The widened tube runs
+    the algorithm twice on the same ``A`` (the unit box for the widening, then ``W_0``);
+    both read the same arrays.
     """
 
-    def __init__(self, A: FloatArray, max_terms: int) -> None:
-        n = A.shape[0]
+    def __init__(self, A: FloatArray, max_terms: int, first: int = 16) -> None:
+        self.A = A
         self.max_terms = max_terms
         self.chunks: list[FloatArray] = []
-        self._done, self._chunk = 0, 16
-        # steps[i] = A^i, grown by doubling as the chunks grow; square = A^len(steps)
-        self._steps = np.eye(n)[None]
-        self._square = np.array(A, dtype=np.float64)
-        self._power = np.eye(n)  # A^done
+        self._done = 0
+        self._size = max(1, min(first, max_terms))
+        # [A^0, A^1, ..., A^w] side by side, grown by doubling; the chunks are A^d times it
+        self._table = np.eye(A.shape[0])
+        self._power: FloatArray | None = None  # A^done; None for the identity
+
+    def _grow(self, k: int) -> None:
+        r"""Widen the table to :math:`[A^0, \dots, A^k]`: each round multiplies the blocks so far by the next power."""
+        n = self.A.shape[0]
+        have = self._table.shape[1] // n
+        if have > k:
+            return
+        table = np.empty((n, (k + 1) * n))
+        table[:, : have * n] = self._table
+        while have <= k:
+            step = table[:, (have - 1) * n : have * n] @ self.A  # A^have
+            count = min(have, k + 1 - have)
+            table[:, have * n : (have + count) * n] = step @ table[:, : count * n]
+            have += count
+        self._table = table
+
+    def table(self, k: int) -> FloatArray:
+        r""":math:`A^0, \dots, A^k`, shape ``(n, k + 1, n)`` as the chunks (any ``k``, whatever ``max_terms``)."""
+        n = self.A.shape[0]
+        self._grow(k)
+        return np.ascontiguousarray(self._table[:, : (k + 1) * n]).reshape(n, k + 1, n)
 
     def chunk(self, j: int) -> FloatArray | None:
-        """Chunk ``j``, shape ``(k_j + 1, n, n)``; None past ``max_terms``."""
+        """Chunk ``j``, shape ``(n, k_j + 1, n)``; None past ``max_terms``."""
+        n = self.A.shape[0]
         while len(self.chunks) <= j:
             if self._done >= self.max_terms:
                 return None
-            k = min(self._chunk, self.max_terms - self._done)
-            while self._steps.shape[0] <= k:
-                self._steps = np.concatenate([self._steps, self._steps @ self._square])
-                self._square = self._square @ self._square
-            powers = self._steps[: k + 1] @ self._power  # A^(done + i), i = 0..k
+            k = min(self._size, self.max_terms - self._done)
+            self._grow(k)
+            table = self._table[:, : (k + 1) * n]
+            flat = np.ascontiguousarray(table) if self._power is None else self._power @ table
+            powers = flat.reshape(n, k + 1, n)
             self.chunks.append(powers)
-            self._power = powers[-1]
+            self._power = powers[:, -1, :]
             self._done += k
-            self._chunk = min(2 * self._chunk, _MAX_CHUNK)
+            self._size = min(2 * self._size, _MAX_CHUNK)
         return self.chunks[j]
 
 
@@ -414,41 +543,47 @@ def _algorithm1(
 
     Returns ``s``, ``alpha``, the generators ``[G, A G, ..., A^(s-1) G]`` of ``F_s``
     (shape ``(n, s m)``) and ``M(s)``. ``powers_of``: the powers of ``A`` of an earlier
-    run with the same ``A`` and ``max_terms``.
+    run with the same ``A`` and ``max_terms`` (default: chunks from 16 terms).
     """
     n, m = G.shape
     normals, offsets = _facets(G)
     # G = I (the unit box, whose facets are the rows of I): the products with I below
     # are skipped, the same numbers (x * 1 + y * 0 is x exactly)
     unit = G.shape == (n, n) and np.array_equal(G, np.eye(n)) and np.array_equal(normals, G)
-    # The test of eq. (14) runs on chunks of consecutive s at once: batched products
-    # instead of one small product per term (the car near rest needs over 1000 terms).
-    # The chunk doubles, so a set needing few terms wastes little.
+    # The tests of eqs. (11) and (14) run on chunks of consecutive s at once: a few
+    # matrix products per chunk instead of a few per term (the car near rest needs over
+    # 1000 terms). Row sums are products with a vector of ones.
     if powers_of is None:
         powers_of = _PowerChunks(A, max_terms)
+    ones = np.ones(m)
     support_e = np.zeros(n)  # h_{F_s}(e_j) = h_{F_s}(-e_j): W_0 is symmetric
     chunks: list[FloatArray] = []
     alpha = np.inf
     done, j = 0, 0
     while (powers := powers_of.chunk(j)) is not None:
-        k = powers.shape[0] - 1
-        blocks = powers[:k] if unit else powers[:k] @ G  # A^(s-1) G for s = done+1 .. done+k
-        support = support_e + np.cumsum(np.abs(blocks).sum(axis=2), axis=0)
-        M = support.max(axis=1)
-        # eq. (11) for every s of the chunk: alpha(s) = max_i ||f_i^T A^s G||_1 / g_i
+        k = powers.shape[1] - 1
+        # images[:, i] = A^(done+i) G, shape (n, k + 1, m); rows: their row sums of |.|
+        images = powers if unit else (powers.reshape(-1, n) @ G).reshape(n, k + 1, m)
+        rows = (np.abs(images).reshape(-1, m) @ ones).reshape(n, k + 1)
+        # eq. (13) for s = done+1 .. done+k: h_{F_s}(e_j) = sum over t < s of the row sums
+        support = support_e[:, None] + np.cumsum(rows[:, :k], axis=1)
+        M = support.max(axis=0)
+        # eq. (11) for the same s: alpha(s) = max_i ||f_i^T A^s G||_1 / g_i
         if unit:
-            alphas = np.abs(powers[1:]).sum(axis=2).max(axis=1)
+            alphas = rows[:, 1:].max(axis=0)
         else:
-            alphas = (np.abs(normals @ powers[1:] @ G).sum(axis=2) / offsets).max(axis=1)
+            faces = (normals @ powers.reshape(n, -1)).reshape(-1, n) @ G  # f_i^T A^(done+i) G
+            sums = (np.abs(faces) @ ones).reshape(-1, k + 1)[:, 1:]
+            alphas = (sums / offsets[:, None]).max(axis=0)
         # eq. (14): alpha / (1 - alpha) * M(s) <= epsilon, written without the division
         hit = np.flatnonzero(alphas <= epsilon / (epsilon + M))
         if hit.size:
             i = int(hit[0])
-            chunks.append(blocks[: i + 1])
-            gens = np.concatenate(chunks).transpose(1, 0, 2).reshape(n, (done + i + 1) * m)
+            chunks.append(images[:, : i + 1])
+            gens = np.concatenate(chunks, axis=1).reshape(n, (done + i + 1) * m)
             return done + i + 1, float(alphas[i]), gens, float(M[i])
-        chunks.append(blocks)
-        support_e, alpha = support[-1], float(alphas[-1])
+        chunks.append(images[:, :k])
+        support_e, alpha = support[:, -1], float(alphas[-1])
         done += k
         j += 1
     raise SolverError(
@@ -545,23 +680,25 @@ def _mrpi_checked(A: FloatArray, rho: float, Wz: Zonotope, eps: float, terms: in
     computation and the validation of its own arrays.
     """
     n = A.shape[0]
-    center = np.asarray(np.linalg.solve(np.eye(n) - A, Wz.center), dtype=np.float64)
+    if Wz.center.any():
+        center = np.asarray(np.linalg.solve(np.eye(n) - A, Wz.center), dtype=np.float64)
+    else:  # a centred W (the tube's): (I - A)^-1 0 is 0, without the solve
+        center = np.zeros(n)
     G = Wz.generators[:, np.abs(Wz.generators).sum(axis=0) > 0]
     if G.shape[1] == 0:  # W is a point: so is every F_s, exactly
         return MRPIApproximation(Zonotope._trusted(center, np.zeros((n, 0))), 0, 0.0, eps, 0.0, rho)
+    # one set of powers for the radius, the widening and the main run; the first chunk
+    # sized from rho (see _FIRST_DECAY)
+    powers_of = _PowerChunks(A, terms, _first_chunk(rho, n, terms))
     if relative:
-        radius, power = np.zeros(n), np.eye(n)
-        for _ in range(n):
-            radius += np.abs(power @ G).sum(axis=1)
-            power = A @ power
-        eps *= float(radius.max())
+        # r_n = max_j h_{F_n}(e_j), summed over A^0 G .. A^(n-1) G
+        first = powers_of.table(n - 1).reshape(-1, n) @ G
+        eps *= float((np.abs(first) @ np.ones(G.shape[1])).reshape(n, n).sum(axis=1).max())
     N = _complement(G)
     inflation = 0.0
     target = eps
-    powers_of = None
     if N.shape[1]:
         # F_inf(unit box) bounded by the algorithm itself: h_{F_inf} <= M(s) / (1 - alpha)
-        powers_of = _PowerChunks(A, terms)
         _, a_box, _, m_box = _algorithm1(A, np.eye(n), 1.0, terms, powers_of)
         m_bar = m_box / (1.0 - a_box)
         nu = float(np.abs(N).sum(axis=1).max())
