@@ -100,7 +100,7 @@ def test_triangle_bound_is_exact_without_unstable_neurons() -> None:
     copies = search._bounds(lo[None], hi[None], search.shifts)[0]
     assert copies[0].unstable == 0
     cell = _Cell(lo, hi, -np.inf, copies)
-    leaf_lower, _, _ = search._leaf(cell)
+    leaf_lower = search._leaf(cell)[0]
     assert search._triangle_lb(cell) == pytest.approx(leaf_lower, abs=1e-7)
 
 

@@ -531,41 +531,40 @@ def _patterns(net: _Net, x: FloatArray, shift: FloatArray, bounds: _CopyBounds) 
     N, nu = shift.shape
     nx, dt = net.nx, net.dt
     d = N * nu
-    unstable = [
-        (i, layer, int(j))
-        for i in range(N)
-        for layer, (lo, hi) in enumerate(bounds.pre[i])
-        for j in np.flatnonzero((lo < 0.0) & (hi > 0.0))
-    ]
-    k = len(unstable)
+    # the unstable neurons of each (step, layer), numbered in that order
+    unstable = [[np.flatnonzero((lo < 0.0) & (hi > 0.0)) for lo, hi in bounds.pre[i]] for i in range(N)]
+    k = sum(js.size for step in unstable for js in step)
     P = 1 << k
-    bits = ((np.arange(P)[:, None] >> np.arange(k)[None, :]) & 1).astype(np.float64)
-    where = {key: t for t, key in enumerate(unstable)}
+    on_all = ((np.arange(P)[:, None] >> np.arange(k)[None, :]) & 1).astype(bool)  # (P, k): pattern bits
     M = np.zeros((P, nx, d))
     m = np.broadcast_to(x, (P, nx)).copy()
     Ms, ms = [M], [m]
     SA = np.zeros((P, k, d))
     Sb = np.zeros((P, k))
+    t0 = 0
+    eye_u = np.eye(nu)
     for i in range(N):
         A = np.concatenate([M, np.zeros((P, nu, d))], axis=1)
-        A[:, nx:, i * nu : (i + 1) * nu] = np.eye(nu)
+        A[:, nx:, i * nu : (i + 1) * nu] = eye_u
         a = np.concatenate([m, np.broadcast_to(shift[i], (P, nu))], axis=1)
         for layer in range(net.hidden):
-            A = np.einsum("ij,pjd->pid", net.W[layer], A)
+            A = net.W[layer] @ A
             a = a @ net.W[layer].T + net.b[layer]
-            lo, hi = bounds.pre[i][layer]
-            mask = np.broadcast_to((lo >= 0.0).astype(np.float64), (P, lo.size)).copy()
-            for j in np.flatnonzero((lo < 0.0) & (hi > 0.0)):
-                t = where[(i, layer, int(j))]
-                on = bits[:, t] > 0
-                mask[:, j] = on
+            lo = bounds.pre[i][layer][0]
+            js = unstable[i][layer]
+            mask = np.broadcast_to(lo >= 0.0, (P, lo.size)).copy()
+            if js.size:
+                ts = slice(t0, t0 + js.size)
+                t0 += js.size
+                on = on_all[:, ts]
+                mask[:, js] = on
                 # on: pre >= 0, i.e. -A u <= a; off: pre <= 0, i.e. A u <= -a
                 sign = np.where(on, -1.0, 1.0)
-                SA[:, t] = sign[:, None] * A[:, j]
-                Sb[:, t] = np.where(on, a[:, j], -a[:, j])
+                SA[:, ts] = sign[:, :, None] * A[:, js]
+                Sb[:, ts] = -sign * a[:, js]
             A = A * mask[:, :, None]
             a = a * mask
-        A = np.einsum("ij,pjd->pid", net.W[-1], A)
+        A = net.W[-1] @ A
         a = a @ net.W[-1].T + net.b[-1]
         M = M + dt * A
         m = m + dt * a
@@ -634,6 +633,46 @@ _MAX_LEVELS = 5
 _SPLIT_TARGET = 4
 
 
+_Weights = tuple[FloatArray, FloatArray, float, list[float], list[bool], bool, FloatArray]
+# Per-controller constants, computed once instead of at every step (each CellSearch is one
+# step): keyed by the weights' bytes and the horizon, and by the network's identity.
+_WEIGHTS: dict[tuple[bytes, bytes, bytes, tuple[int, ...], int], _Weights] = {}
+_NETS: dict[int, tuple[NNDM, _Net]] = {}
+_CACHE_SIZE = 32
+
+
+def _weights_of(Q: FloatArray, Qf: FloatArray, R: FloatArray, N: int, nx: int) -> _Weights:
+    """The stage weights stacked ``(N, n_x, n_x)``, ``R``'s block diagonal, their least eigenvalues and diagonality."""
+    key = (Q.tobytes(), Qf.tobytes(), R.tobytes(), (*Q.shape, *R.shape), N)
+    if key not in _WEIGHTS:
+        weights = [Qf if i == N else Q for i in range(1, N + 1)]
+        Rb = np.asarray(np.kron(np.eye(N), R), dtype=np.float64)
+        value: _Weights = (
+            readonly(np.stack(weights)) if weights else np.zeros((0, nx, nx)),
+            readonly(Rb),
+            float(np.linalg.eigvalsh(Rb).min()) if Rb.size else 0.0,
+            [float(np.linalg.eigvalsh(W).min()) for W in weights],
+            [bool(np.allclose(W, np.diag(np.diag(W)))) for W in weights],
+            bool(np.allclose(Rb, np.diag(np.diag(Rb)))),
+            readonly(np.concatenate([np.diag(W) for W in weights])) if weights else np.zeros(0),
+        )
+        if len(_WEIGHTS) >= _CACHE_SIZE:
+            _WEIGHTS.clear()
+        _WEIGHTS[key] = value
+    return _WEIGHTS[key]
+
+
+def _net_of(dyn: NNDM) -> _Net:
+    """The :class:`_Net` of ``dyn`` (kept while ``dyn`` is alive: the cache holds it)."""
+    hit = _NETS.get(id(dyn))
+    if hit is None or hit[0] is not dyn:
+        if len(_NETS) >= _CACHE_SIZE:
+            _NETS.clear()
+        hit = (dyn, _Net(dyn))
+        _NETS[id(dyn)] = hit
+    return hit[1]
+
+
 class CellSearch:
     """Branch and bound over control cells for one :class:`CellProblem`.
 
@@ -648,7 +687,7 @@ class CellSearch:
     def __init__(self, problem: CellProblem, options: CellOptions, scenarios: Sequence[FloatArray] = ()) -> None:
         self.p = problem
         self.o = options
-        self.net = _Net(problem.dyn)
+        self.net = _net_of(problem.dyn)
         N, nu = problem.lower.shape
         self.N, self.nu, self.d = N, nu, N * nu
         self.shifts: list[FloatArray] = [np.zeros((N, nu))]
@@ -656,15 +695,10 @@ class CellSearch:
             self._add_shift(np.asarray(w, dtype=np.float64).reshape(N, nu))
         self.qp = SmallQP(options.qp)
         self.weights = problem.stage_weights()
-        self._W_stack = np.stack(self.weights) if self.weights else np.zeros((0, self.net.nx, self.net.nx))
         e0 = problem.x - problem.refs[0]
         self.c0 = float(e0 @ problem.Q @ e0)
-        self.Rb = np.kron(np.eye(N), problem.R)
-        self.lam_R = float(np.linalg.eigvalsh(self.Rb).min()) if self.d else 0.0
-        self.lam_Q = [float(np.linalg.eigvalsh(W).min()) for W in self.weights]
-        self.diag_Q = [bool(np.allclose(W, np.diag(np.diag(W)))) for W in self.weights]
-        self.diag_R = bool(np.allclose(self.Rb, np.diag(np.diag(self.Rb))))
-        self._q_flat = np.concatenate([np.diag(W) for W in self.weights]) if self.weights else np.zeros(0)
+        consts = _weights_of(problem.Q, problem.Qf, problem.R, N, self.net.nx)
+        self._W_stack, self.Rb, self.lam_R, self.lam_Q, self.diag_Q, self.diag_R, self._q_flat = consts
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
         self._coordinate_box = self._coordinate_rows()
         self.upper = math.inf
@@ -706,7 +740,10 @@ class CellSearch:
         """
         v = np.clip(np.asarray(u, dtype=np.float64).reshape(-1), self.p.lower.reshape(-1), self.p.upper.reshape(-1))
         xs = self.p.rollout(v)
-        value = self.p.cost(v, xs)
+        return self._offer(v, xs, self.p.cost(v, xs), certify, error)
+
+    def _offer(self, v: FloatArray, xs: FloatArray, value: float, certify: Certifier | None, error: float) -> str:
+        """:meth:`offer` of controls ``v`` ``(d,)`` inside the box, with their rollout ``xs`` and cost ``value``."""
         if value >= self.upper:
             return "ignored"
         if self.p.violation(v, self.scenarios, xs) > self.p.feas_tol:
@@ -1136,11 +1173,12 @@ class CellSearch:
         return lower
 
     # ------------------------------------------------------------------ leaves
-    def _leaf(self, cell: _Cell) -> tuple[float, FloatArray | None, float]:
+    def _leaf(self, cell: _Cell) -> tuple[float, tuple[FloatArray, float, FloatArray] | None]:
         """Solve a leaf exactly: one QP per activation pattern (over all copies).
 
-        Returns the certified lower bound of the leaf, its best candidate and the
-        candidate's affine-model error against ``NNDM.rollout``.
+        Returns the certified lower bound of the leaf and, unless no pattern has a
+        solution, its best candidate ``(u, error, xs)``: the controls, the affine model's
+        error against ``NNDM.rollout`` and that rollout.
         """
         p, d = self.p, self.d
         keep, live = self._live_copies(cell)
@@ -1181,7 +1219,7 @@ class CellSearch:
         box_low = np.maximum(A, 0.0) @ lo + np.minimum(A, 0.0) @ hi
         sel = np.flatnonzero(~np.any(box_low > b_true + 1e-12 * (1 + np.abs(b_true)), axis=1))
         if sel.size == 0:
-            return math.inf, None, 0.0
+            return math.inf, None
         k0 = combos[0, sel]
         out = self.qp.solve_batch(Hq0[k0], gq0[k0], cq0[k0], lo, hi, A[sel], b_tight[sel], b_true[sel])
         # a QP no solver could solve proves nothing beyond the cell's bound
@@ -1189,10 +1227,11 @@ class CellSearch:
         vals = np.where(out.ok & ~np.isnan(out.u[:, 0]), out.value, math.inf)
         best = int(np.argmin(vals))
         if not vals[best] < math.inf:
-            return lower, None, 0.0
+            return lower, None
         best_u = out.u[best]
         pred = nom.M[k0[best]] @ best_u + nom.m[k0[best]]
-        return lower, best_u, float(np.abs(pred - p.rollout(best_u)).max())
+        xs = p.rollout(best_u)
+        return lower, (best_u, float(np.abs(pred - xs).max()), xs)
 
     # ------------------------------------------------------------------ the loop
     def run(self, certify: Certifier | None = None, quick: Callable[[FloatArray], bool] | None = None) -> CellResult:
@@ -1355,14 +1394,18 @@ class CellSearch:
         self.leaves += 1
         keep, _ = self._live_copies(cell)
         self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cell.copies[c].unstable for c in keep))
-        lower, u, err = self._leaf(cell)
+        lower, found = self._leaf(cell)
         if lower == math.inf:
             return "drop"
         cell.lb = max(cell.lb, lower)
         gap = self.gap_tol()
-        if u is not None and self.p.cost(u) < self.upper - gap and self.offer(u, certify, err) == "cut":
-            # new scenarios: the leaf is solved again with them
-            return "push"
+        # the leaf's point is inside the cell, hence the box: offer() would clip nothing
+        if found is not None:
+            u, err, xs = found
+            cost = self.p.cost(u, xs)
+            if cost < self.upper - gap and self._offer(u, xs, cost, certify, err) == "cut":
+                # new scenarios: the leaf is solved again with them
+                return "push"
         if cell.lb >= self.upper - self.gap_tol():
             return "drop"
         # the leaf's best point was not usable (infeasible by rounding at a kink, or not

@@ -500,8 +500,8 @@ def _solve_2d_batch(
     Kinv_a = rows @ Kinv  # row i: K^-1 a_i (K symmetric)
     # on row i's line: u = -K^-1 (g + mu a_i) with a_i' u = h_i
     den = (rows * Kinv_a).sum(axis=2)
-    line_ok = den > 0.0
-    mu = (-(rows @ Kinv_g[:, :, None])[:, :, 0] - rhs) / np.where(line_ok, den, 1.0)
+    # a row whose line has no minimizer (den <= 0: a zero row) gives a NaN candidate, never feasible
+    mu = (-(rows @ Kinv_g[:, :, None])[:, :, 0] - rhs) / np.where(den > 0.0, den, np.nan)
     on_line = -Kinv_g[:, None, :] - mu[:, :, None] * Kinv_a
     # vertices: rows i < j, by Cramer's rule
     i, j = _PAIRS[M] if M in _PAIRS else _pairs(M)
@@ -511,11 +511,10 @@ def _solve_2d_batch(
     vert_ok = np.abs(det) > 1e-12 * row_max[:, i] * row_max[:, j]
     hi_, hj_ = rhs[:, i], rhs[:, j]
     vx = np.stack([hi_ * rj[:, :, 1] - hj_ * ri[:, :, 1], ri[:, :, 0] * hj_ - rj[:, :, 0] * hi_], axis=2)
-    vx /= np.where(vert_ok, det, 1.0)[:, :, None]
+    vx /= np.where(vert_ok, det, np.nan)[:, :, None]  # parallel rows: NaN, never feasible
     U = np.concatenate([-Kinv_g[:, None, :], on_line, vx], axis=1)  # (P, K, 2)
-    valid = np.concatenate([np.ones((P, 1), dtype=bool), line_ok, vert_ok], axis=1)
     slack_tol = 1e-12 * (1.0 + np.abs(rhs))
-    feasible = valid & np.all(U @ rows.transpose(0, 2, 1) - rhs[:, None, :] <= slack_tol[:, None, :], axis=2)
+    feasible = np.all(U @ rows.transpose(0, 2, 1) - rhs[:, None, :] <= slack_tol[:, None, :], axis=2)
     empty = (status == _SOLVED) & ~feasible.any(axis=1)
     if empty.any():
         rhs_true = np.concatenate([bc[empty], np.broadcast_to(box_rhs, (int(empty.sum()), 4))], axis=1)
@@ -554,7 +553,10 @@ def _solve_2d_batch(
     status[(status == _SOLVED) & negative] = _FALLBACK
     lam = np.maximum(lam_all[:, :m], 0.0)
     value = (u * Hu).sum(axis=1) + (g * u).sum(axis=1) + c
-    lower = _certified_lower_bounds(Hs, g, c, lo, hi, A, bc, u, lam)
+    # certified_lower_bound at (u, lam) with the true rows bc (u is in the box already)
+    lagr = value + (lam * ((A @ u[:, :, None])[:, :, 0] - bc)).sum(axis=1)
+    grad = 2.0 * Hu + g + (lam[:, None, :] @ A)[:, 0]
+    lower = lagr + np.minimum(grad * (lo - u), grad * (hi - u)).sum(axis=1)
     return status, u, value, np.minimum(lower, value)
 
 
@@ -562,6 +564,7 @@ _EYE2 = np.eye(2)
 _PLANE_BOX = np.vstack([np.eye(2), -np.eye(2)])
 _PAIRS: dict[int, tuple[Any, Any]] = {}
 _TRIPLES: dict[int, Any] = {}
+_NEXT, _LAST = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def _pairs(m: int) -> tuple[Any, Any]:
@@ -600,7 +603,7 @@ def _farkas_2d_batch(rows: FloatArray, rhs: FloatArray) -> Any:
     R = rows[:, trip]  # (P, T, 3, 2)
     x, y_ = R[..., 0], R[..., 1]
     # the minors (j k), (k i), (i j) of each triple
-    y = x[:, :, [1, 2, 0]] * y_[:, :, [2, 0, 1]] - y_[:, :, [1, 2, 0]] * x[:, :, [2, 0, 1]]
+    y = x[:, :, _NEXT] * y_[:, :, _LAST] - y_[:, :, _NEXT] * x[:, :, _LAST]
     y = y * np.where(y.sum(axis=2, keepdims=True) < 0.0, -1.0, 1.0)
     nonneg = np.all(y >= 0.0, axis=2) & np.any(y > 0.0, axis=2)
     h = rhs[:, trip]
