@@ -410,17 +410,79 @@ def _crown(
     return pre, _backward(net, net.hidden, relax, B)
 
 
-@dataclass
-class _CopyBounds:
-    """CROWN over one cell for one trajectory copy (nominal or a scenario)."""
+class _BoundsBatch:
+    """The arrays of one :func:`_cell_bounds` call, ``(B, ...)``, shared by its :class:`_CopyBounds` views."""
 
-    pre: list[list[tuple[FloatArray, FloatArray]]]  # [step][layer] -> (lo, hi), each (n_l,)
-    slo: FloatArray  # (N, n_x) state boxes of x_1..x_N
-    shi: FloatArray
-    lins: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]]  # x_i in [Ll u + ll, Lu u + lu]
-    unstable: int
-    # the same linear bounds stacked over the steps: (N, n_x, d), (N, n_x), (N, n_x, d), (N, n_x)
-    stacked: tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+    __slots__ = ("lins", "pres", "shi", "slo", "stacked")
+
+    def __init__(
+        self,
+        pres: list[list[tuple[FloatArray, FloatArray]]],
+        slo: FloatArray,
+        shi: FloatArray,
+        lins: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]],
+        stacked: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+    ) -> None:
+        self.pres, self.slo, self.shi, self.lins, self.stacked = pres, slo, shi, lins, stacked
+
+
+class _CopyBounds:
+    """CROWN over one cell for one trajectory copy (nominal or a scenario): item ``k`` of a :class:`_BoundsBatch`.
+
+    Attributes
+    ----------
+    slo, shi : ndarray, shape ``(N, n_x)``
+        State boxes of ``x_1..x_N``.
+    unstable : int
+    pre : list of list of (ndarray, ndarray)
+        ``[step][layer] -> (lo, hi)``, each ``(n_l,)`` (views made on first use: most
+        cells are pruned before anyone reads them).
+    lins : list of (ndarray, ndarray, ndarray, ndarray)
+        ``x_i`` in ``[Ll u + ll, Lu u + lu]`` per step.
+    stacked : tuple of ndarray
+        The same linear bounds stacked over the steps: ``(N, n_x, d), (N, n_x), (N, n_x, d), (N, n_x)``.
+    """
+
+    __slots__ = ("batch", "k", "shi", "slo", "unstable")
+
+    def __init__(self, batch: _BoundsBatch, k: int, unstable: int) -> None:
+        self.batch, self.k, self.unstable = batch, k, unstable
+        self.slo, self.shi = batch.slo[k], batch.shi[k]
+
+    @property
+    def pre(self) -> list[list[tuple[FloatArray, FloatArray]]]:
+        k = self.k
+        return [[(lo[k], hi[k]) for lo, hi in step] for step in self.batch.pres]
+
+    @property
+    def lins(self) -> list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]]:
+        k = self.k
+        return [(L1[k], l1[k], L2[k], l2[k]) for L1, l1, L2, l2 in self.batch.lins]
+
+    @property
+    def stacked(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        k, st = self.k, self.batch.stacked
+        return st[0][k], st[1][k], st[2][k], st[3][k]
+
+
+def _gather(copies: Sequence[_CopyBounds], field: str, t: int | None = None) -> FloatArray:
+    """``np.stack`` of one field (``"slo"``, ``"shi"`` or ``"stacked"`` item ``t``) over ``copies``.
+
+    When the copies are evenly spaced items of one batch (the nominal copies of the
+    cells of one :func:`_cell_bounds` call), a slice of the batch's array: no copy.
+    """
+    first = copies[0]
+    batch = first.batch
+    n = len(copies)
+    step = copies[1].k - first.k if n > 1 else 1
+    arr = getattr(batch, field) if t is None else batch.stacked[t]
+    if step > 0 and all(c.batch is batch and c.k == first.k + i * step for i, c in enumerate(copies)):
+        return arr[first.k : first.k + (n - 1) * step + 1 : step]
+    return np.stack([arr[c.k] if c.batch is batch else _field(c, field, t) for c in copies])
+
+
+def _field(cb: _CopyBounds, field: str, t: int | None) -> FloatArray:
+    return getattr(cb, field) if t is None else cb.stacked[t]
 
 
 def _einsum_mv(A: FloatArray, v: FloatArray) -> FloatArray:
@@ -502,13 +564,8 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
     stacked = tuple(np.stack([lin[t] for lin in lins_all], axis=1) for t in range(4))  # (B, N, ...)
     # unstable neurons per cell, counted in one pass over every (step, layer)
     unstable = sum(np.count_nonzero((a < 0.0) & (bb > 0.0), axis=1) for step in pres for a, bb in step)
-    out = []
-    for k in range(B):
-        pre_k = [[(lo_[k], hi_[k]) for lo_, hi_ in step] for step in pres]
-        lins_k = [(L1[k], l1[k], L2[k], l2[k]) for L1, l1, L2, l2 in lins_all]
-        st_k = (stacked[0][k], stacked[1][k], stacked[2][k], stacked[3][k])
-        out.append(_CopyBounds(pre_k, slo_s[k], shi_s[k], lins_k, int(unstable[k]), st_k))
-    return out
+    batch = _BoundsBatch(pres, slo_s, shi_s, lins_all, stacked)  # type: ignore[arg-type]
+    return [_CopyBounds(batch, k, n) for k, n in enumerate(unstable.tolist())]
 
 
 # ====================================================================== activation patterns
@@ -794,8 +851,8 @@ class CellSearch:
     def _box_lbs(self, lo: FloatArray, hi: FloatArray, noms: Sequence[_CopyBounds]) -> FloatArray:
         """:meth:`_box_lb` of a batch of cells ``(B, N, n_u)``, vectorized: shape ``(B,)``."""
         B = lo.shape[0]
-        slo = np.stack([cb.slo for cb in noms])  # (B, N, n_x)
-        shi = np.stack([cb.shi for cb in noms])
+        slo = _gather(noms, "slo")  # (B, N, n_x)
+        shi = _gather(noms, "shi")
         ref = self.p.refs[1:]
         dist = np.maximum(0.0, np.maximum(slo - ref, ref - shi))
         lb = np.full(B, self.c0)
@@ -861,12 +918,12 @@ class CellSearch:
         B, d, N = lo.shape[0], self.d, self.N
         K = N * self.net.nx
         # the N steps' coordinates flattened into one axis of K = N n_x state coordinates
-        Ll = np.stack([cb.stacked[0] for cb in noms]).reshape(B, K, d)
-        ll = np.stack([cb.stacked[1] for cb in noms]).reshape(B, K)
-        Lu = np.stack([cb.stacked[2] for cb in noms]).reshape(B, K, d)
-        lu = np.stack([cb.stacked[3] for cb in noms]).reshape(B, K)
-        box_lo = np.maximum(np.stack([cb.slo for cb in noms]), xlo).reshape(B, K)
-        box_hi = np.minimum(np.stack([cb.shi for cb in noms]), xhi).reshape(B, K)
+        Ll = _gather(noms, "stacked", 0).reshape(B, K, d)
+        ll = _gather(noms, "stacked", 1).reshape(B, K)
+        Lu = _gather(noms, "stacked", 2).reshape(B, K, d)
+        lu = _gather(noms, "stacked", 3).reshape(B, K)
+        box_lo = np.maximum(_gather(noms, "slo"), xlo).reshape(B, K)
+        box_hi = np.minimum(_gather(noms, "shi"), xhi).reshape(B, K)
         q = self._q_flat
         ref = self.p.refs[1:].reshape(K)
         ulo, uhi = lo.reshape(B, d), hi.reshape(B, d)
