@@ -957,7 +957,15 @@ class CellSearch:
         eye = np.eye(d)
         steps = np.array([1.0, 0.5, 0.25, 0.1])[:, None, None]
         rows = np.arange(B)
+        # a cell whose line search found nothing would find nothing again (same point)
+        stuck = np.zeros(B, dtype=bool)
         for _ in range(8):
+            # phi is C^1 (squared hinges): at its minimizer over the box the tangent-plane
+            # bound equals phi, so a cell whose bound is within rounding of phi is done
+            # (this saves the last round, which only confirmed it: 3-4 rounds -> 2-3)
+            gap = -np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1)
+            if np.all(stuck | (gap <= 1e-12 * (1.0 + np.abs(val)))):
+                break
             # Newton on the coordinates not pinned at a bound by their gradient
             pinned = ((u <= ulo) & (grad > 0)) | ((u >= uhi) & (grad < 0))
             mask = pinned[:, :, None] | pinned[:, None, :]
@@ -972,6 +980,7 @@ class CellSearch:
             better = best_val < val
             if not np.any(better & (best_val < val - 1e-15 * (1.0 + np.abs(val)))):
                 break
+            stuck |= ~better
             u = np.where(better[:, None], cand[pick, rows], u)
             val, grad, hess = phi(u)
         bound = np.asarray(val + np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1), dtype=np.float64)
