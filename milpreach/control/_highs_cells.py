@@ -318,7 +318,8 @@ class _Net:
         # CROWN's backward pass of layer j starts from [W_j; -W_j] (upper bounds of the
         # output and of its negation) with bias [b_j; -b_j]: the same for every cell
         self.lam0 = [np.concatenate([w, -w]) for w in self.W]
-        self.lam0_pos = [lam > 0.0 for lam in self.lam0]
+        # [max(L, 0), min(L, 0)]: the first step back of _backward in one product
+        self.lam0_split = [np.concatenate([np.maximum(lam, 0.0), np.minimum(lam, 0.0)], axis=1) for lam in self.lam0]
         self.bias0 = [np.concatenate([b, -b]) for b in self.b]
         self.abs_W0T = np.abs(self.W[0]).T
         self.W0T = self.W[0].T
@@ -338,34 +339,42 @@ def _relu_relaxation(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatA
 def _backward(
     net: _Net, j: int, relax: list[tuple[FloatArray, FloatArray, FloatArray]], batch: int
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Linear bounds ``(A_lo, b_lo, A_up, b_up)`` of affine layer ``j``'s output in the network input.
+    r"""Linear bounds ``(A_lo, b_lo, A_up, b_up)`` of affine layer ``j``'s output in the network input.
 
-    :func:`milpreach.bounds.crown._backward`, arranged for small batches: the first
-    step back starts from the batch-independent ``[W_j; -W_j]`` (its signs, which pick
-    each neuron's upper or lower line, are fixed), and every product with a weight
-    matrix is one matrix product over the flattened batch (numpy's stacked products of
-    small matrices loop per item): measured 0.43 ms against 0.73 ms for 33 cells of the
-    DubinsCar model.
+    :func:`milpreach.bounds.crown._backward`, arranged for small batches. The pass
+    starts from :math:`\Lambda = [W_j; -W_j]`, the same for every cell, so its first step
+    back through hidden layer :math:`i = j - 1` (slopes ``su``/``sl`` and intercept
+    ``tu`` per cell) is, with :math:`\Lambda^\pm` its positive and negative parts,
+
+    .. math:: \Lambda^+ \operatorname{diag}(s_u) W_i + \Lambda^- \operatorname{diag}(s_l) W_i
+              = [\Lambda^+\ \Lambda^-] \begin{bmatrix} \operatorname{diag}(s_u) W_i \\
+                \operatorname{diag}(s_l) W_i \end{bmatrix},
+
+    one matrix product for the whole batch (and likewise the bias), without the
+    ``(B, 2m, n)`` temporaries of the general step; later steps (signs that depend on
+    the cell) take the general step, with every weight product over the flattened batch.
     """
     m = net.W[j].shape[0]
-    lam: FloatArray = net.lam0[j]
-    bias = np.broadcast_to(net.bias0[j], (batch, 2 * m))
-    for i in range(j - 1, -1, -1):
+    if j == 0:  # no hidden layer before j: the bounds are the layer itself
+        lam = np.broadcast_to(net.lam0[j], (batch, 2 * m, net.lam0[j].shape[1]))
+        bias = np.broadcast_to(net.bias0[j], (batch, 2 * m))
+        return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
+    su, tu, sl = relax[j - 1]
+    Wi, bi = net.W[j - 1], net.b[j - 1]
+    n, n_in = Wi.shape
+    Y = np.concatenate([su.T[:, :, None] * Wi[:, None, :], sl.T[:, :, None] * Wi[:, None, :]])  # (2n, B, n_in)
+    lam = (net.lam0_split[j] @ Y.reshape(2 * n, batch * n_in)).reshape(2 * m, batch, n_in).transpose(1, 0, 2)
+    yb = np.concatenate([(tu + su * bi).T, (sl * bi).T])  # (2n, B)
+    bias = (net.lam0_split[j] @ yb).T + net.bias0[j]
+    for i in range(j - 2, -1, -1):
         su, tu, sl = relax[i]
         # positive coefficients take the upper line (slope su, intercept tu), negative the lower
-        if i == j - 1:
-            pos = net.lam0_pos[j]
-            bias = bias + tu @ np.maximum(lam, 0.0).T
-            lam = lam * np.where(pos, su[:, None, :], sl[:, None, :])
-        else:
-            pos = lam > 0.0
-            bias = bias + np.einsum("bkn,bn->bk", np.where(pos, lam, 0.0), tu)
-            lam = lam * np.where(pos, su[:, None, :], sl[:, None, :])
+        pos = lam > 0.0
+        bias = bias + np.einsum("bkn,bn->bk", np.where(pos, lam, 0.0), tu)
+        lam = lam * np.where(pos, su[:, None, :], sl[:, None, :])
         flat = lam.reshape(batch * 2 * m, -1)
         bias = bias + (flat @ net.b[i]).reshape(batch, 2 * m)
         lam = (flat @ net.W[i]).reshape(batch, 2 * m, -1)
-    if lam.ndim == 2:  # no hidden layer before j: the bounds are the layer itself
-        lam = np.broadcast_to(lam, (batch, *lam.shape))
     return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
 
 
