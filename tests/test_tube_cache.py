@@ -240,3 +240,136 @@ def test_lean_dare_fails_as_scipy_does() -> None:
         _dlqr_checked(A, B, Q, R, exactly_symmetric=True)
     assert str(lean_error.value) == str(scipy_error.value)
     assert str(lean_error.value).startswith("dlqr: ")
+
+
+@pytest.mark.parametrize("seed", range(24, 40))
+def test_lean_dare_is_scipys_to_the_bit_on_ill_scaled_and_one_state_systems(seed: int) -> None:
+    # one state, three inputs, near-unit-circle modes and Q of 1e-4 .. 1e4: every LAPACK path
+    from scipy.linalg import solve_discrete_are
+
+    from milpreach.control.tube_sets import _solve_dare
+
+    rng = np.random.default_rng(seed)
+    n = 1 + seed % 4
+    m = 1 + (seed // 4) % 3
+    A = np.eye(n) + 0.3 * rng.normal(size=(n, n))
+    if seed % 5 == 0:
+        A[:, 0] = 0.0
+        A[0, 0] = 0.999  # a slow mode, reached only through B
+    B = rng.normal(size=(n, m)) * 10.0 ** rng.uniform(-3, 1)
+    L = rng.normal(size=(n, n))
+    Q = (L @ L.T + 0.1 * np.eye(n)) * 10.0 ** rng.uniform(-4, 4)
+    Q = (Q + Q.T) / 2
+    R = np.diag(rng.uniform(0.01, 2.0, size=m))
+    np.testing.assert_array_equal(_solve_dare(A, B, Q, R), solve_discrete_are(A, B, Q, R))
+
+
+@pytest.mark.parametrize(
+    ("A", "B"),
+    [
+        (np.diag([1.5, 0.5]), np.array([[0.0], [1.0]])),  # the mode at 1.5 is not reached by B
+        (np.array([[2.0]]), np.zeros((1, 1))),  # one unstable state, no input
+    ],
+)
+def test_lean_dare_raises_scipys_errors(A: np.ndarray, B: np.ndarray) -> None:
+    from scipy.linalg import solve_discrete_are
+
+    from milpreach.control.tube_sets import _solve_dare
+
+    Q, R = np.eye(A.shape[0]), np.eye(B.shape[1])
+    with pytest.raises(np.linalg.LinAlgError) as scipy_error:
+        solve_discrete_are(A, B, Q, R)
+    with pytest.raises(np.linalg.LinAlgError) as lean_error:
+        _solve_dare(A, B, Q, R)
+    assert str(lean_error.value) == str(scipy_error.value) == "Failed to find a finite solution."
+    with pytest.raises(ValueError, match=re.escape("array must not contain infs or NaNs")):
+        _solve_dare(np.full_like(A, np.nan), B, Q, R)
+
+
+# ====================================================================== chunks of powers
+@pytest.mark.parametrize("first", [1, 5, 16, 40])
+def test_power_chunks_hold_consecutive_powers_side_by_side(first: int) -> None:
+    from milpreach.control.tube_sets import _PowerChunks
+
+    rng = np.random.default_rng(first)
+    A = 0.3 * rng.normal(size=(3, 3))
+    chunks = _PowerChunks(A, 100, first)
+    done = 0
+    for j in range(4):
+        powers = chunks.chunk(j)
+        assert powers is not None
+        k = powers.shape[1] - 1
+        assert k == min(first * 2**j, 100 - done)
+        for i in (0, k // 2, k):  # [r, i, c] is entry (r, c) of A^(done + i)
+            np.testing.assert_allclose(powers[:, i, :], np.linalg.matrix_power(A, done + i), rtol=1e-12, atol=1e-15)
+        done += k
+        if done >= 100:
+            assert chunks.chunk(j + 1) is None
+            break
+    np.testing.assert_allclose(chunks.table(2)[:, 2, :], A @ A, rtol=1e-14)
+
+
+def test_first_chunk_follows_the_decay_of_the_spectral_radius() -> None:
+    from milpreach.control.tube_sets import _FIRST_DECAY, _MAX_CHUNK, _first_chunk
+
+    assert _first_chunk(0.1, 3, 5000) == 16  # fast decay: the minimum
+    assert _first_chunk(0.5, 3, 5000) == 28  # 14 / (1 - 0.5)
+    assert _first_chunk(0.99, 3, 5000) == int(np.ceil(_FIRST_DECAY / 0.01))
+    assert _first_chunk(1.0 - 1e-9, 3, 5000) == _MAX_CHUNK
+    assert _first_chunk(0.99, 3, 50) == 50  # never past max_terms
+    assert _first_chunk(0.1, 20, 5000) == 20  # at least n: the relative radius reads A^0 .. A^(n-1)
+
+
+# ====================================================================== U ⊖ K Z ⊖ W
+@pytest.mark.parametrize("seed", range(8))
+def test_box_minus_is_pontryagin_difference(seed: int) -> None:
+    from milpreach.control.tube import _box_minus
+    from milpreach.sets import pontryagin_difference
+
+    rng = np.random.default_rng(seed)
+    n = 1 + seed % 3
+    U = Box(-rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 2.0, n))
+    for scale in (0.1, 0.5, 1.0, 3.0):
+        S = Zonotope(0.2 * rng.normal(size=n), scale * rng.normal(size=(n, 4)))
+        up = S.center + np.abs(S.generators).sum(axis=1)
+        down = -S.center + np.abs(S.generators).sum(axis=1)
+        expected = pontryagin_difference(U, S)
+        got = _box_minus(U.lower, U.upper, up, down)
+        assert (got is None) == (expected is None)
+        if got is not None and expected is not None:
+            np.testing.assert_array_equal(got.lower, expected.lower)
+            np.testing.assert_array_equal(got.upper, expected.upper)
+    # bounds crossing by rounding meet at their midpoint, as in pontryagin_difference
+    box = Box(np.full(n, -1.0), np.full(n, 1.0))
+    S = Box(np.full(n, -1.0 - 1e-14), np.full(n, 1.0))
+    expected = pontryagin_difference(box, S)
+    # a box's supports as pontryagin_difference computes them (the tube's for W)
+    got = _box_minus(box.lower, box.upper, S.center + S.radius, -S.center + S.radius)
+    assert got is not None and expected is not None
+    np.testing.assert_array_equal(got.lower, expected.lower)
+    np.testing.assert_array_equal(got.upper, expected.upper)
+    assert _box_minus(box.lower, box.upper, np.full(n, np.inf), np.ones(n)) is None
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_tube_sets_are_the_public_set_operations(seed: int) -> None:
+    from milpreach.sets import pontryagin_difference
+
+    prob = small_problem(seed)
+    rng = np.random.default_rng(seed)
+    for _ in range(3):
+        x, u = rng.uniform(-1, 1, size=2), rng.uniform(-1, 1, size=1)
+        tube = tube_sets_at(prob, x, u, cache=False)
+        K, _ = dlqr(tube.A, tube.B, prob.Q, prob.R)
+        np.testing.assert_array_equal(tube.K, K)
+        approx = mrpi_approximation(
+            tube.A + tube.B @ K, Zonotope.from_box(prob.W).linear_map(tube.B), 1e-2, 5000, relative=True
+        )
+        assert tube.info["mrpi_terms"] == approx.s and tube.info["mrpi_alpha"] == approx.alpha
+        np.testing.assert_array_equal(tube.Z.generators, approx.zonotope.generators)
+        np.testing.assert_array_equal(tube.state_shrink[0], tube.Z.support(prob.state_polytope().H))
+        U1 = pontryagin_difference(prob.U, tube.Z.linear_map(K))
+        expected = None if U1 is None else pontryagin_difference(U1, prob.W)
+        assert tube.controls is not None and isinstance(expected, Box)
+        np.testing.assert_array_equal(tube.controls.lower, expected.lower)
+        np.testing.assert_array_equal(tube.controls.upper, expected.upper)

@@ -10,7 +10,7 @@ import threading
 import time
 import weakref
 from collections import OrderedDict
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -38,7 +38,7 @@ from milpreach.control.mpc import (
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.tube_sets import _check_symmetric, _dlqr_checked, _mrpi_checked, blas_single_threaded
 from milpreach.errors import ShapeError, SolverError, ValidationError
-from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference
+from milpreach.sets import Box, HPolytope, Zonotope
 
 __all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at", "tube_sets_from_linearization"]
 
@@ -119,13 +119,18 @@ SET_CACHE_SIZE = 64
 class _ProblemData:
     """What the tube sets of one problem share across steps: computed once, then only read.
 
-    ``sets`` maps a linearization (the bytes of ``A``, ``B`` and the mRPI options) to its
-    :class:`TubeSets`, or to the type and message of the error it raised.
+    ``w_upper``, ``w_lower`` are the supports :math:`h_W(e_i)`, :math:`h_W(-e_i)` of the
+    disturbance box, as :func:`~milpreach.sets.pontryagin_difference` computes them
+    (``center ± center + radius``). ``sets`` maps a linearization (the bytes of ``A``,
+    ``B`` and the mRPI options) to its :class:`TubeSets`, or to the type and message of
+    the error it raised.
     """
 
     W: Zonotope
     blocks: list[tuple[HPolytope, int]]
     lqr_error: str | None
+    w_upper: FloatArray
+    w_lower: FloatArray
     sets: OrderedDict[tuple[bytes, float, bool, int], TubeSets | tuple[type[Exception], str]] = field(
         default_factory=OrderedDict
     )
@@ -147,9 +152,37 @@ def _problem_data(prob: RobustTracking) -> _ProblemData:
                 lqr_error = None
             except ValidationError as exc:
                 lqr_error = str(exc)
-            data = _ProblemData(Zonotope.from_box(prob.W), state_constraint_blocks(prob), lqr_error)
+            W = prob.W
+            data = _ProblemData(
+                Zonotope.from_box(W),
+                state_constraint_blocks(prob),
+                lqr_error,
+                readonly(W.center + W.radius),
+                readonly(-W.center + W.radius),
+            )
             _PROBLEMS[prob] = data
         return data
+
+
+def _box_minus(box_lower: FloatArray, box_upper: FloatArray, up: FloatArray, down: FloatArray) -> Box | None:
+    """``Box(box_lower, box_upper) ⊖ S`` from the supports ``up`` = :math:`h_S(e_i)`, ``down`` = :math:`h_S(-e_i)`.
+
+    :func:`~milpreach.sets.pontryagin_difference`'s box case, the same operations and
+    tolerance (bounds crossing by at most ``1e-12`` times the scale meet at their
+    midpoint), without its type checks and support products with the identity.
+    """
+    hi = box_upper - up
+    lo = box_lower + down
+    if not (np.all(np.isfinite(hi)) and np.all(np.isfinite(lo))):
+        return None
+    cross = lo - hi
+    if not np.any(cross > 0):  # the usual case: no bound crosses, nothing to meet
+        return Box._trusted(lo, hi)
+    scale = 1.0 + np.maximum(np.abs(box_lower), np.abs(box_upper))
+    if np.any(cross > 1e-12 * scale):
+        return None
+    mid = np.where(cross > 0, (lo + hi) / 2.0, 0.0)
+    return Box._trusted(np.where(cross > 0, mid, lo), np.where(cross > 0, mid, hi))
 
 
 def tube_sets_at(
@@ -204,10 +237,9 @@ def tube_sets_at(
     eps = check_positive_float("epsilon", epsilon)
     terms = check_positive_int("max_terms", max_terms)
     A, B = linearize(prob, x, u)
-    if not cache:
-        tube = tube_sets_from_linearization(prob, A, B, epsilon=eps, relative=relative, max_terms=terms)
-        return replace(tube, set_time=time.perf_counter() - t0, info={**tube.info, "sets_cached": False})
     data = _problem_data(prob)
+    if not cache:
+        return _timed(_fresh_sets(prob, data, A, B, eps, bool(relative), terms, t0), t0, cached=False)
     key = (A.tobytes() + B.tobytes(), eps, bool(relative), terms)
     with data.lock:
         found = data.sets.get(key)
@@ -215,7 +247,7 @@ def tube_sets_at(
             data.sets.move_to_end(key)
     if found is None:
         try:
-            found = tube_sets_from_linearization(prob, A, B, epsilon=eps, relative=relative, max_terms=terms)
+            found = _fresh_sets(prob, data, A, B, eps, bool(relative), terms, t0)
         except (ValidationError, SolverError) as exc:
             found = (type(exc), str(exc))
             with data.lock:
@@ -233,7 +265,17 @@ def tube_sets_at(
         raise kind(message)
     else:
         cached = True
-    return replace(found, set_time=time.perf_counter() - t0, info={**found.info, "sets_cached": cached})
+    return _timed(found, t0, cached=cached)
+
+
+def _timed(tube: TubeSets, t0: float, *, cached: bool) -> TubeSets:
+    """A copy of ``tube`` with the time since ``t0`` and ``info["sets_cached"]``.
+
+    The info is a fresh dict, so the cache's entry stays as stored.
+    """
+    info = {**tube.info, "sets_cached": cached}
+    set_time = time.perf_counter() - t0
+    return TubeSets(tube.A, tube.B, tube.K, tube.Z, tube.state_shrink, tube.controls, tube.state_empty, set_time, info)
 
 
 def tube_sets_from_linearization(
@@ -258,29 +300,43 @@ def tube_sets_from_linearization(
     A, B = readonly(as_matrix("A", A)), readonly(as_matrix("B", B))
     if A.shape != (nx, nx) or B.shape != (nx, nu):
         raise ShapeError(f"`A` and `B` have shapes {A.shape} and {B.shape}; expected ({nx}, {nx}) and ({nx}, {nu}).")
-    data = _problem_data(prob)
+    eps = check_positive_float("epsilon", epsilon)
+    terms = check_positive_int("max_terms", max_terms)
+    return _fresh_sets(prob, _problem_data(prob), A, B, eps, bool(relative), terms, t0)
+
+
+def _fresh_sets(
+    prob: RobustTracking,
+    data: _ProblemData,
+    A: FloatArray,
+    B: FloatArray,
+    eps: float,
+    relative: bool,
+    terms: int,
+    t0: float,
+) -> TubeSets:
+    """Steps 2-4 on checked inputs (``A``, ``B`` read-only, finite, of the problem's shapes).
+
+    ``set_time`` counts from ``t0``.
+    """
     if data.lqr_error is not None:
         raise ValidationError(data.lqr_error)
     with blas_single_threaded():
         K, _, rho = _dlqr_checked(A, B, prob.Q, prob.R, exactly_symmetric=True)
-        approx = _mrpi_checked(
-            A + B @ K,
-            rho,
-            data.W.linear_map(B),
-            check_positive_float("epsilon", epsilon),
-            check_positive_int("max_terms", max_terms),
-            relative,
-        )
+        W = data.W  # B W, as W.linear_map(B) computes it, without re-validating B
+        approx = _mrpi_checked(A + B @ K, rho, Zonotope._trusted(B @ W.center, B @ W.generators), eps, terms, relative)
         Z = approx.zonotope
         # h_Z(H_j) for every row: Zonotope.support's formula, without re-validating the rows
         shrink = tuple(readonly(P.H @ Z.center + np.abs(P.H @ Z.generators).sum(axis=1)) for P, _ in data.blocks)
         empty = any(_tightened_empty(P, s) for (P, _), s in zip(data.blocks, shrink, strict=True))
-        U1 = pontryagin_difference(prob.U, Z.linear_map(K))
-        controls = None if U1 is None else pontryagin_difference(U1, prob.W)
-    assert controls is None or isinstance(controls, Box)
-    set_time = time.perf_counter() - t0
+        # U ⊖ K Z ⊖ W: K Z's supports along ±e_i are K c ± the row sums of |K G|
+        Kc = K @ Z.center
+        spread = np.abs(K @ Z.generators).sum(axis=1)
+        U = prob.U
+        U1 = _box_minus(U.lower, U.upper, Kc + spread, -Kc + spread)
+        controls = None if U1 is None else _box_minus(U1.lower, U1.upper, data.w_upper, data.w_lower)
     info = {"mrpi_terms": approx.s, "mrpi_alpha": approx.alpha, "spectral_radius": approx.spectral_radius}
-    return TubeSets(A, B, K, Z, shrink, controls, empty, set_time, info)
+    return TubeSets(A, B, K, Z, shrink, controls, empty, time.perf_counter() - t0, info)
 
 
 @register("tube", "ipopt")
@@ -364,14 +420,16 @@ class TubeIpopt(IpoptStep):
         found = self._sets.get(key)
         cached = found is not None
         if found is None:
-            try:
-                found = tube_sets_from_linearization(
+            try:  # linearize's A, B are checked: tube_sets_from_linearization without re-validating them
+                found = _fresh_sets(
                     self.prob,
+                    _problem_data(self.prob),
                     A,
                     B,
-                    epsilon=self.mrpi_epsilon,
-                    relative=self.mrpi_relative,
-                    max_terms=self.mrpi_max_terms,
+                    self.mrpi_epsilon,
+                    self.mrpi_relative,
+                    self.mrpi_max_terms,
+                    t0,
                 )
             except (ValidationError, SolverError) as exc:
                 found = f"tube sets: {exc}"

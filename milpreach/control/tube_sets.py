@@ -281,9 +281,9 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     J[2 * m :, m : 2 * m] = -b.T
     # balancing that keeps the symplectic structure (diag(D, D^-1), powers of 2)
     M = np.abs(H) + np.abs(J)
-    np.fill_diagonal(M, 0.0)
-    if not np.isfinite(M).all():  # matrix_balance's check_finite
+    if not np.isfinite(M).all():  # SciPy's check of its inputs (every entry of a, b, q, r is in M)
         raise ValueError("array must not contain infs or NaNs")
+    np.fill_diagonal(M, 0.0)
     sca = lapack.dgebal(M, scale=1, permute=0)[3]  # matrix_balance(M, separate=1, permute=0)
     # gebal scales by powers of 2, so SciPy's allclose(sca, 1) is "every factor is 1"
     balanced = bool((sca != 1.0).any())
@@ -329,7 +329,8 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     alpha = ar + ai * 1.0j
     inside = np.zeros(size, dtype=bool)  # SciPy's _iuc: |alpha / beta| < 1, False for beta = 0
     finite = beta != 0
-    inside[finite] = abs(alpha[finite] / beta[finite]) < 1.0
+    with np.errstate(invalid="ignore"):  # 0 / 0 (a singular pencil) is not inside, as in SciPy
+        inside[finite] = abs(alpha[finite] / beta[finite]) < 1.0
     reordered = lapack.dtgsen(inside, AA, BB, vsl, vsr, ijob=0, lwork=4 * size + 16, liwork=1)
     u, info = reordered[6], reordered[-1]
     if info < 0:
@@ -343,6 +344,8 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     u00, u10 = u[:m, :m], u[m:, :m]
     # lu(u00) = P L U: getrf's factors (L below the diagonal, unit; U on and above it)
     # and its row swaps; the triangular solves read only their own triangle of `lu_`
+    if not np.isfinite(u00).all():  # lu's check_finite
+        raise ValueError("array must not contain infs or NaNs")
     lu_, pivots, _ = lapack.dgetrf(u00)
     order = np.arange(m)
     for i, p in enumerate(pivots):
@@ -355,6 +358,8 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
         cond = np.inf
     if 1 / cond < np.spacing(1.0):
         raise np.linalg.LinAlgError("Failed to find a finite solution.")
+    if not np.isfinite(u10).all():  # solve_triangular's check_finite
+        raise ValueError("array must not contain infs or NaNs")
     inner, _ = lapack.dtrtrs(lu_.T, u10.T, lower=1, trans=0, unitdiag=0)  # U^T y = u10^T
     solved, _ = lapack.dtrtrs(lu_.T, inner, lower=0, trans=0, unitdiag=1)  # L^T z = y
     x = np.empty((solved.shape[1], m))
