@@ -1007,11 +1007,15 @@ class CellSearch:
                 low = Hp @ cb.slo[r.step - 1] + Hn @ cb.shi[r.step - 1]
                 if np.any(low > r.h + tol):
                     return True
+        return self._controls_infeasible(cell_lo, cell_hi)
+
+    def _controls_infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray) -> bool:
+        """True when some row of ``G u <= g`` is violated on the whole cell."""
         G, g = self.p.G, self.p.g
         if G is not None and g is not None and G.shape[0]:
             lo, hi = cell_lo.reshape(-1), cell_hi.reshape(-1)
             low = np.maximum(G, 0.0) @ lo + np.minimum(G, 0.0) @ hi
-            if np.any(low > g + tol):
+            if np.any(low > g + self.p.feas_tol):
                 return True
         return False
 
@@ -1402,11 +1406,15 @@ class CellSearch:
         points as good). The root is then split at once — counted as one processed cell
         — unless it is pruned (infeasible, or bounded above the incumbent by its state
         boxes) or is itself a leaf, which takes the ordinary path (the children's CROWN
-        is then wasted: one batched call).
+        is then wasted: one batched call). A root that violates ``G u <= g`` everywhere
+        is bounded alone (for its unstable count).
         """
         root_lo, root_hi = np.array(self.p.lower), np.array(self.p.upper)
         levels = self._levels(1, 0)
         kids = self._bisect(root_lo.reshape(1, -1), root_hi.reshape(1, -1), levels)
+        if self._controls_infeasible(root_lo, root_hi):
+            # nothing to search (the root's CROWN still counts its unstable neurons)
+            kids = None
         if kids is not None:
             lo_all = np.concatenate([root_lo.reshape(1, -1), kids[0]]).reshape(-1, self.N, self.nu)
             hi_all = np.concatenate([root_hi.reshape(1, -1), kids[1]]).reshape(-1, self.N, self.nu)
