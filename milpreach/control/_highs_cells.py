@@ -1009,6 +1009,27 @@ class CellSearch:
                     return True
         return self._controls_infeasible(cell_lo, cell_hi)
 
+    def _infeasible_batch(self, lo: FloatArray, hi: FloatArray, bounds: Sequence[Sequence[_CopyBounds]]) -> Any:
+        """:meth:`_infeasible` of a batch of cells ``(B, N, n_u)``, vectorized: a bool array ``(B,)``."""
+        B = lo.shape[0]
+        out = np.zeros(B, dtype=bool)
+        tol = self.p.feas_tol
+        for c in range(len(bounds[0]) if B else 0):
+            copies = [b[c] for b in bounds]
+            rows = self.p.nominal_rows if c == 0 else self.p.scenario_rows
+            if not rows:
+                continue
+            slo, shi = _gather(copies, "slo"), _gather(copies, "shi")  # (B, N, n_x)
+            for r in rows:
+                low = slo[:, r.step - 1] @ np.maximum(r.H, 0.0).T + shi[:, r.step - 1] @ np.minimum(r.H, 0.0).T
+                out |= np.any(low > r.h + tol, axis=1)
+        G, g = self.p.G, self.p.g
+        if G is not None and g is not None and G.shape[0]:
+            lo2, hi2 = lo.reshape(B, -1), hi.reshape(B, -1)
+            low = lo2 @ np.maximum(G, 0.0).T + hi2 @ np.minimum(G, 0.0).T
+            out |= np.any(low > g + tol, axis=1)
+        return out
+
     def _controls_infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray) -> bool:
         """True when some row of ``G u <= g`` is violated on the whole cell."""
         G, g = self.p.G, self.p.g
@@ -1592,13 +1613,7 @@ class CellSearch:
             bounds = self._bounds(lo_all, hi_all, self.shifts)
         cut = self.upper - self.gap_tol()
         lb_all = np.maximum(lbs, self._box_lbs(lo_all, hi_all, [b[0] for b in bounds]))
-        # cells pruned by the cheap bound are never checked for infeasibility (32 checks cost
-        # more than one batched separable bound)
-        alive = [
-            k
-            for k in range(lo_all.shape[0])
-            if lb_all[k] < cut and not self._infeasible(lo_all[k], hi_all[k], bounds[k])
-        ]
+        alive = np.flatnonzero((lb_all < cut) & ~self._infeasible_batch(lo_all, hi_all, bounds)).tolist()
         sep, inside = None, None
         if self._coordinate_box is not None and alive:
             sep, inside = self._separable_lb(lo_all, hi_all, [b[0] for b in bounds])
