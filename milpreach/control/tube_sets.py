@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
+import math
 import sys
 import threading
 from collections.abc import Iterator
@@ -204,8 +206,10 @@ def _dlqr_checked(
             f"dlqr: the Riccati equation has no stabilising solution ({exc}); check that (A, B) is "
             "stabilisable and that no mode of A on the unit circle is unobservable through Q."
         ) from None
-    P = np.asarray((P + P.T) / 2.0, dtype=np.float64)
-    K = np.asarray(-np.linalg.solve(Rm + Bm.T @ P @ Bm, Bm.T @ P @ Am), dtype=np.float64)
+    if not exactly_symmetric:  # _solve_dare's (x + x^T) / 2 is symmetric to the bit already
+        P = np.asarray((P + P.T) / 2.0, dtype=np.float64)
+    BtP = Bm.T @ P  # (the left-to-right products of B^T P B and B^T P A share it)
+    K = np.asarray(-np.linalg.solve(Rm + BtP @ Bm, BtP @ Am), dtype=np.float64)
     rho = _spectral_radius(Am + Bm @ K)
     if not rho < 1.0:
         raise ValidationError(
@@ -243,6 +247,34 @@ def _dare_work(routine: str, rows: int, cols: int) -> int:
     return found
 
 
+# The constant part of _solve_dare's pencils, by the bytes of (q, r) and the shapes
+_PENCILS: dict[tuple[bytes, bytes, int, int], tuple[FloatArray, FloatArray]] = {}
+_PENCILS_SIZE = 32
+
+
+def _pencil_template(q: FloatArray, r: FloatArray, m: int, n: int) -> tuple[FloatArray, FloatArray]:
+    """SciPy's DARE pencil ``H``, ``J`` with the ``q``, ``r`` and identity blocks filled and zeros for ``a``, ``b``.
+
+    The tube solves the DARE of one problem's ``Q`` and ``R`` at every step, so these
+    blocks are written once per ``(Q, R)``: the same values in the same places as SciPy's.
+    Read-only; the caller copies them before filling in ``a`` and ``b``.
+    """
+    key = (q.tobytes(), r.tobytes(), m, n)
+    found = _PENCILS.get(key)
+    if found is None:
+        size = 2 * m + n
+        H = np.zeros((size, size))
+        H[m : 2 * m, :m] = -q
+        H[m : 2 * m, m : 2 * m] = np.eye(m)
+        H[2 * m :, 2 * m :] = r
+        J = np.zeros_like(H)
+        J[:m, :m] = np.eye(m)
+        if len(_PENCILS) >= _PENCILS_SIZE:  # a bound for callers with many (q, r); dicts are thread safe
+            _PENCILS.clear()
+        found = _PENCILS[key] = (readonly(H), readonly(J))
+    return found
+
+
 def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
     """``scipy.linalg.solve_discrete_are(a, b, q, r)`` (balanced, no ``e``, no ``s``) without its wrappers.
 
@@ -269,14 +301,11 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     from scipy.linalg import LinAlgWarning, lapack
 
     m, n = b.shape
-    H = np.zeros((2 * m + n, 2 * m + n))
+    H0, J0 = _pencil_template(q, r, m, n)
+    H = H0.copy()
     H[:m, :m] = a
     H[:m, 2 * m :] = b
-    H[m : 2 * m, :m] = -q
-    H[m : 2 * m, m : 2 * m] = np.eye(m)
-    H[2 * m :, 2 * m :] = r
-    J = np.zeros_like(H)
-    J[:m, :m] = np.eye(m)
+    J = J0.copy()
     J[m : 2 * m, m : 2 * m] = a.T
     J[2 * m :, m : 2 * m] = -b.T
     # balancing that keeps the symplectic structure (diag(D, D^-1), powers of 2)
@@ -284,13 +313,15 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     if not np.isfinite(M).all():  # SciPy's check of its inputs (every entry of a, b, q, r is in M)
         raise ValueError("array must not contain infs or NaNs")
     np.fill_diagonal(M, 0.0)
-    sca = lapack.dgebal(M, scale=1, permute=0)[3]  # matrix_balance(M, separate=1, permute=0)
-    # gebal scales by powers of 2, so SciPy's allclose(sca, 1) is "every factor is 1"
-    balanced = bool((sca != 1.0).any())
+    factors = lapack.dgebal(M, scale=1, permute=0)[3].tolist()  # matrix_balance(M, separate=1, permute=0)
+    # gebal scales by powers of 2, so SciPy's allclose(sca, 1) is "every factor is 1", and
+    # its log2 / round / 2 ** steps are exact: the same factors by Python's float arithmetic
+    # (round: half to even, as np.round)
+    balanced = any(f != 1.0 for f in factors)
     if balanced:
-        sca = np.log2(sca)
-        half = np.round((sca[m : 2 * m] - sca[:m]) / 2)
-        sca = 2 ** np.concatenate([half, -half, sca[2 * m :]])
+        logs = [math.log2(f) for f in factors]
+        half = [float(round((logs[m + i] - logs[i]) / 2)) for i in range(m)]
+        sca = np.array([2.0**h for h in half] + [2.0**-h for h in half] + factors[2 * m :])
         scale = sca[:, None] * np.reciprocal(sca)
         H *= scale
         J *= scale
@@ -433,6 +464,19 @@ def _disturbance(W: Zonotope | Box, n: int) -> Zonotope:
     return W
 
 
+@functools.lru_cache(maxsize=16)
+def _identity(n: int) -> FloatArray:
+    """The read-only ``n x n`` identity, one object per ``n`` (the unit box's generators and facets)."""
+    return readonly(np.eye(n))
+
+
+def _is_identity(G: FloatArray) -> bool:
+    """Whether ``G`` is the identity matrix (by identity of the object first: the widening's unit box)."""
+    n = G.shape[0]
+    eye = _identity(n)
+    return G is eye or (G.shape == (n, n) and bool(np.equal(G, eye).all()))
+
+
 def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Facet normals ``f_i`` and offsets ``g_i > 0`` of the full-dimensional zonotope ``G [-1, 1]^m``.
 
@@ -442,8 +486,8 @@ def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
     maximum over the facets is the same with half the products.
     """
     n = G.shape[0]
-    if G.shape == (n, n) and np.array_equal(G, np.eye(n)):  # the unit box: its facets are known
-        return np.eye(n), np.ones(n)
+    if _is_identity(G):  # the unit box: its facets are known
+        return _identity(n), np.ones(n)
     if G.shape == (n, n):
         # n generators spanning R^n (the tube's B W widened by the missing directions):
         # G [-1, 1]^n = {x : |G^-1 x| <= 1}, without the facet enumeration of
@@ -551,10 +595,10 @@ def _algorithm1(
     run with the same ``A`` and ``max_terms`` (default: chunks from 16 terms).
     """
     n, m = G.shape
-    normals, offsets = _facets(G)
     # G = I (the unit box, whose facets are the rows of I): the products with I below
     # are skipped, the same numbers (x * 1 + y * 0 is x exactly)
-    unit = G.shape == (n, n) and np.array_equal(G, np.eye(n)) and np.array_equal(normals, G)
+    unit = _is_identity(G)
+    normals, offsets = _facets(G)
     # The tests of eqs. (11) and (14) run on chunks of consecutive s at once: a few
     # matrix products per chunk instead of a few per term (the car near rest needs over
     # 1000 terms). Row sums are products with a vector of ones.
@@ -571,7 +615,9 @@ def _algorithm1(
         images = powers if unit else (powers.reshape(-1, n) @ G).reshape(n, k + 1, m)
         rows = (np.abs(images).reshape(-1, m) @ ones).reshape(n, k + 1)
         # eq. (13) for s = done+1 .. done+k: h_{F_s}(e_j) = sum over t < s of the row sums
-        support = support_e[:, None] + np.cumsum(rows[:, :k], axis=1)
+        support = np.cumsum(rows[:, :k], axis=1)
+        if done:  # (0 + x is x: the first chunk needs no offset)
+            support += support_e[:, None]
         M = support.max(axis=0)
         # eq. (11) for the same s: alpha(s) = max_i ||f_i^T A^s G||_1 / g_i
         if unit:
@@ -695,6 +741,7 @@ def _mrpi_checked(A: FloatArray, rho: float, Wz: Zonotope, eps: float, terms: in
     # one set of powers for the radius, the widening and the main run; the first chunk
     # sized from rho (see _FIRST_DECAY)
     powers_of = _PowerChunks(A, terms, _first_chunk(rho, n, terms))
+    powers_of.chunk(0)  # both runs start with it; it also holds A^0 .. A^(n-1) (n <= its size)
     if relative:
         # r_n = max_j h_{F_n}(e_j), summed over A^0 G .. A^(n-1) G
         first = powers_of.table(n - 1).reshape(-1, n) @ G
@@ -704,7 +751,7 @@ def _mrpi_checked(A: FloatArray, rho: float, Wz: Zonotope, eps: float, terms: in
     target = eps
     if N.shape[1]:
         # F_inf(unit box) bounded by the algorithm itself: h_{F_inf} <= M(s) / (1 - alpha)
-        _, a_box, _, m_box = _algorithm1(A, np.eye(n), 1.0, terms, powers_of)
+        _, a_box, _, m_box = _algorithm1(A, _identity(n), 1.0, terms, powers_of)
         m_bar = m_box / (1.0 - a_box)
         nu = float(np.abs(N).sum(axis=1).max())
         inflation = eps / (2.0 * nu * m_bar)
