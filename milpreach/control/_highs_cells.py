@@ -362,10 +362,17 @@ def _backward(
     su, tu, sl = relax[j - 1]
     Wi, bi = net.W[j - 1], net.b[j - 1]
     n, n_in = Wi.shape
-    Y = np.concatenate([su.T[:, :, None] * Wi[:, None, :], sl.T[:, :, None] * Wi[:, None, :]])  # (2n, B, n_in)
-    lam = (net.lam0_split[j] @ Y.reshape(2 * n, batch * n_in)).reshape(2 * m, batch, n_in).transpose(1, 0, 2)
-    yb = np.concatenate([(tu + su * bi).T, (sl * bi).T])  # (2n, B)
-    bias = (net.lam0_split[j] @ yb).T + net.bias0[j]
+    split = net.lam0_split[j]
+    if m > n_in:
+        # the scaled weights (2n, B, n_in) are smaller than the coefficients (B, 2m, n)
+        Y = np.concatenate([su.T[:, :, None] * Wi[:, None, :], sl.T[:, :, None] * Wi[:, None, :]])
+        lam = (split @ Y.reshape(2 * n, batch * n_in)).reshape(2 * m, batch, n_in).transpose(1, 0, 2)
+        bias = (split @ np.concatenate([(tu + su * bi).T, (sl * bi).T])).T + net.bias0[j]
+    else:
+        # few outputs (the last layer): the coefficients themselves are small
+        lam = net.lam0[j] * np.where(net.lam0[j] > 0.0, su[:, None, :], sl[:, None, :])
+        bias = tu @ split[:, :n].T + (lam.reshape(batch * 2 * m, n) @ bi).reshape(batch, 2 * m) + net.bias0[j]
+        lam = (lam.reshape(batch * 2 * m, n) @ Wi).reshape(batch, 2 * m, n_in)
     for i in range(j - 2, -1, -1):
         su, tu, sl = relax[i]
         # positive coefficients take the upper line (slope su, intercept tu), negative the lower
