@@ -949,24 +949,30 @@ class CellSearch:
         up_min = (Lu @ uc[:, :, None])[:, :, 0] - (np.abs(Lu) @ ur[:, :, None])[:, :, 0] + lu
         inside = np.all((low_max <= box_hi) & (up_min >= box_lo), axis=1)
 
-        def parts(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, Any, Any]:
-            # u is (..., B, d): the line search evaluates several candidates per cell at once
-            low = (Ll @ u[..., None])[..., 0] + ll
-            up = (Lu @ u[..., None])[..., 0] + lu
-            on_a, on_b = low > box_lo, up < box_hi
-            ea = np.maximum(0.0, np.where(on_a, low, box_lo) - ref)
-            eb = np.maximum(0.0, ref - np.where(on_b, up, box_hi))
-            val = self.c0 + (q * (ea * ea + eb * eb)).sum(axis=-1) + ((u @ Rb) * u).sum(axis=-1)
-            return val, ea * on_a, eb * on_b, on_a, on_b
+        # both sides in one system of 2K rows: the upper side negated, max(0, r - min(b, h)) =
+        # max(0, max(-b, -h) - (-r)), so that every row reads max(0, max(L u + l, box) - ref)
+        L2 = np.concatenate([Ll, -Lu], axis=1)  # (B, 2K, d)
+        l2 = np.concatenate([ll, -lu], axis=1)
+        box2 = np.concatenate([box_lo, -box_hi], axis=1)
+        ref2 = np.concatenate([ref, -ref])
+        q2 = np.concatenate([q, q])
+        L2T = L2.transpose(0, 2, 1)
+        R2 = 2.0 * Rb
+
+        def parts(u: FloatArray) -> tuple[FloatArray, FloatArray]:
+            # u is (..., B, d): the line search evaluates several candidates per cell at once;
+            # returns phi and, per row, its error e (0 where the box, not the bound, binds)
+            y = (L2 @ u[..., None])[..., 0] + l2
+            e = np.maximum(0.0, np.maximum(y, box2) - ref2)
+            val = self.c0 + (q2 * e * e).sum(axis=-1) + ((u @ Rb) * u).sum(axis=-1)
+            return val, e * (y > box2)
 
         def phi(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-            val, ea, eb, _, _ = parts(u)
-            wa, wb = 2.0 * q * ea, -2.0 * q * eb
-            grad = (wa[:, None, :] @ Ll)[:, 0] + (wb[:, None, :] @ Lu)[:, 0] + 2.0 * u @ Rb
-            ha = 2.0 * q * (ea > 0)
-            hb = 2.0 * q * (eb > 0)
-            hess = (Ll.transpose(0, 2, 1) * ha[:, None, :]) @ Ll + (Lu.transpose(0, 2, 1) * hb[:, None, :]) @ Lu
-            return val, grad, hess + 2.0 * Rb
+            val, e = parts(u)
+            w = 2.0 * q2 * e
+            grad = (w[:, None, :] @ L2)[:, 0] + u @ R2
+            hess = (L2T * (2.0 * q2 * (e > 0))[:, None, :]) @ L2
+            return val, grad, hess + R2
 
         u = (ulo + uhi) / 2.0
         val, grad, hess = phi(u)
