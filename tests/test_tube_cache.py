@@ -373,3 +373,25 @@ def test_tube_sets_are_the_public_set_operations(seed: int) -> None:
         assert tube.controls is not None and isinstance(expected, Box)
         np.testing.assert_array_equal(tube.controls.lower, expected.lower)
         np.testing.assert_array_equal(tube.controls.upper, expected.upper)
+
+
+# ====================================================================== LAPACK without numpy.linalg's wrappers
+@pytest.mark.parametrize("seed", range(6))
+def test_small_lapack_calls_are_numpys(seed: int) -> None:
+    from milpreach.control.tube_sets import _complement, _singular_values, _solve, _spectral_radius
+
+    rng = np.random.default_rng(seed)
+    n = 1 + seed % 4
+    A = rng.normal(size=(n, n)) * 10.0 ** (seed - 3)
+    b = rng.normal(size=(n, 2))
+    # the same LAPACK routines: equal to rounding on any build (bitwise on this one)
+    assert _spectral_radius(A) == pytest.approx(float(np.abs(np.linalg.eigvals(A)).max()), rel=1e-13)
+    np.testing.assert_allclose(_solve(A, b), np.linalg.solve(A, b), rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(_singular_values(A), np.linalg.svd(A, compute_uv=False), rtol=1e-13)
+    G = rng.normal(size=(n + 1, n))  # rank n in R^(n+1): a one-column complement
+    N = _complement(G)
+    assert N.shape == (n + 1, 1)
+    np.testing.assert_allclose(N.T @ N, np.eye(1), atol=1e-14)
+    np.testing.assert_allclose(G.T @ N, np.zeros((n, 1)), atol=1e-12 * np.abs(G).max())
+    with pytest.raises(np.linalg.LinAlgError, match=re.escape("Singular matrix")):
+        _solve(np.zeros((n, n)), b)

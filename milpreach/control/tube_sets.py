@@ -133,8 +133,41 @@ def _square(name: str, value: ArrayLike) -> FloatArray:
     return M
 
 
+# ====================================================================== small LAPACK calls
+# numpy.linalg's routines on 2x2 to 5x5 matrices spend most of their time in Python
+# (about 4-11 us against 1-4 us): the same LAPACK routines are called here through SciPy's
+# wrappers, on the finite inputs of this module. On this build NumPy's and SciPy's
+# OpenBLAS give the same bits for these calls (checked on 20 000 random matrices each);
+# in general they agree to rounding.
+@functools.cache
+def _lapack() -> Any:
+    from scipy.linalg import lapack
+
+    return lapack
+
+
 def _spectral_radius(A: FloatArray) -> float:
-    return float(np.abs(np.linalg.eigvals(A)).max())
+    """``max |eig(A)|`` as ``np.abs(np.linalg.eigvals(A)).max()``: ``dgeev``, then the complex modulus."""
+    wr, wi, _, _, info = _lapack().dgeev(A, compute_vl=0, compute_vr=0)
+    if info > 0:
+        raise np.linalg.LinAlgError("Eigenvalues did not converge")
+    return float(np.abs(wr + 1j * wi).max())
+
+
+def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``np.linalg.solve(a, b)`` for a 2-D ``b``: ``dgesv``."""
+    _, _, x, info = _lapack().dgesv(a, b)
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return np.asarray(x, dtype=np.float64)
+
+
+def _singular_values(a: FloatArray) -> FloatArray:
+    """``np.linalg.svd(a, compute_uv=False)``: ``dgesdd`` without vectors."""
+    _, sv, _, info = _lapack().dgesdd(a, compute_uv=0)
+    if info > 0:
+        raise np.linalg.LinAlgError("SVD did not converge")
+    return np.asarray(sv, dtype=np.float64)
 
 
 def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -209,7 +242,7 @@ def _dlqr_checked(
     if not exactly_symmetric:  # _solve_dare's (x + x^T) / 2 is symmetric to the bit already
         P = np.asarray((P + P.T) / 2.0, dtype=np.float64)
     BtP = Bm.T @ P  # (the left-to-right products of B^T P B and B^T P A share it)
-    K = np.asarray(-np.linalg.solve(Rm + BtP @ Bm, BtP @ Am), dtype=np.float64)
+    K = -_solve(Rm + BtP @ Bm, BtP @ Am)
     rho = _spectral_radius(Am + Bm @ K)
     if not rho < 1.0:
         raise ValidationError(
@@ -382,7 +415,7 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     for i, p in enumerate(pivots):
         order[i], order[p] = order[p], order[i]
     upper = np.triu(lu_)
-    singular = np.linalg.svd(upper, compute_uv=False)  # numpy.linalg.cond(uu), as SciPy
+    singular = _singular_values(upper)  # numpy.linalg.cond(uu)'s, as SciPy
     with np.errstate(all="ignore"):
         cond = singular[0] / singular[-1]
     if np.isnan(cond) and not np.isnan(upper).any():
@@ -493,7 +526,7 @@ def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
         # G [-1, 1]^n = {x : |G^-1 x| <= 1}, without the facet enumeration of
         # to_hpolytope (130 us); eq. (11) divides each normal by its offset, so the
         # scaling of the normals does not change alpha
-        return np.asarray(np.linalg.inv(G), dtype=np.float64), np.ones(n)
+        return _solve(G, _identity(n)), np.ones(n)  # np.linalg.inv(G): dgesv with the identity
     P = Zonotope._trusted(np.zeros(G.shape[0]), G).to_hpolytope()
     return P.H, P.h
 
@@ -649,7 +682,9 @@ def _complement(G: FloatArray) -> FloatArray:
     n = G.shape[0]
     if G.shape[1] == 0:
         return np.eye(n)
-    U, sv, _ = np.linalg.svd(G, full_matrices=True)
+    U, sv, _, info = _lapack().dgesdd(G, compute_uv=1, full_matrices=1)  # np.linalg.svd(G)
+    if info > 0:
+        raise np.linalg.LinAlgError("SVD did not converge")
     rank = int((sv > 1e-10 * sv.max()).sum())
     return U[:, rank:]
 
