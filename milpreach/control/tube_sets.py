@@ -345,7 +345,7 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     M = np.abs(H) + np.abs(J)
     if not np.isfinite(M).all():  # SciPy's check of its inputs (every entry of a, b, q, r is in M)
         raise ValueError("array must not contain infs or NaNs")
-    np.fill_diagonal(M, 0.0)
+    M.ravel()[:: M.shape[0] + 1] = 0.0  # np.fill_diagonal(M, 0.0) (M is contiguous: ravel is a view)
     factors = lapack.dgebal(M, scale=1, permute=0)[3].tolist()  # matrix_balance(M, separate=1, permute=0)
     # gebal scales by powers of 2, so SciPy's allclose(sca, 1) is "every factor is 1", and
     # its log2 / round / 2 ** steps are exact: the same factors by Python's float arithmetic
@@ -414,12 +414,11 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     order = np.arange(m)
     for i, p in enumerate(pivots):
         order[i], order[p] = order[p], order[i]
-    upper = np.triu(lu_)
+    upper = np.where(_strictly_lower(m), 0.0, lu_)  # np.triu(lu_), its own where
     singular = _singular_values(upper)  # numpy.linalg.cond(uu)'s, as SciPy
-    with np.errstate(all="ignore"):
-        cond = singular[0] / singular[-1]
-    if np.isnan(cond) and not np.isnan(upper).any():
-        cond = np.inf
+    # cond = s_max / s_min, inf for a singular (finite) upper, as numpy.linalg.cond
+    largest, smallest = float(singular[0]), float(singular[-1])
+    cond = math.inf if smallest == 0.0 else largest / smallest
     if 1 / cond < np.spacing(1.0):
         raise np.linalg.LinAlgError("Failed to find a finite solution.")
     if not np.isfinite(u10).all():  # solve_triangular's check_finite
@@ -501,6 +500,14 @@ def _disturbance(W: Zonotope | Box, n: int) -> Zonotope:
 def _identity(n: int) -> FloatArray:
     """The read-only ``n x n`` identity, one object per ``n`` (the unit box's generators and facets)."""
     return readonly(np.eye(n))
+
+
+@functools.lru_cache(maxsize=16)
+def _strictly_lower(n: int) -> FloatArray:
+    """The mask below the diagonal of an ``n x n`` matrix, as ``np.triu`` builds it (``np.tri(n, k=-1)``)."""
+    mask = np.tri(n, n, k=-1, dtype=bool)
+    mask.flags.writeable = False
+    return mask
 
 
 def _is_identity(G: FloatArray) -> bool:
@@ -590,7 +597,7 @@ class _PowerChunks:
         while have <= k:
             step = table[:, (have - 1) * n : have * n] @ self.A  # A^have
             count = min(have, k + 1 - have)
-            table[:, have * n : (have + count) * n] = step @ table[:, : count * n]
+            np.matmul(step, table[:, : count * n], out=table[:, have * n : (have + count) * n])
             have += count
         self._table = table
 
@@ -648,7 +655,7 @@ def _algorithm1(
         images = powers if unit else (powers.reshape(-1, n) @ G).reshape(n, k + 1, m)
         rows = (np.abs(images).reshape(-1, m) @ ones).reshape(n, k + 1)
         # eq. (13) for s = done+1 .. done+k: h_{F_s}(e_j) = sum over t < s of the row sums
-        support = np.cumsum(rows[:, :k], axis=1)
+        support = np.add.accumulate(rows[:, :k], axis=1)  # np.cumsum, without its wrapper
         if done:  # (0 + x is x: the first chunk needs no offset)
             support += support_e[:, None]
         M = support.max(axis=0)
@@ -656,7 +663,7 @@ def _algorithm1(
         if unit:
             alphas = rows[:, 1:].max(axis=0)
         else:
-            faces = (normals @ powers.reshape(n, -1)).reshape(-1, n) @ G  # f_i^T A^(done+i) G
+            faces = (normals @ images.reshape(n, -1)).reshape(-1, m)  # f_i^T (A^(done+i) G), one product
             sums = (np.abs(faces) @ ones).reshape(-1, k + 1)[:, 1:]
             alphas = (sums / offsets[:, None]).max(axis=0)
         # eq. (14): alpha / (1 - alpha) * M(s) <= epsilon, written without the division
