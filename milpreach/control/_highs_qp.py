@@ -484,87 +484,103 @@ def _solve_2d_batch(
     value, lower : ndarray, shape ``(P,)``
         The objective at ``u`` and its certified lower bound (meaningful where solved).
     """
+    # Every array is split by coordinate ((P, ...) per coordinate): numpy's reductions
+    # over an axis of length 2 and its stacked 2x2 products cost more than the arithmetic.
     P, m = A.shape[0], A.shape[1]
-    Hs = (H + H.transpose(0, 2, 1)) / 2.0
-    h00, h11, h01 = Hs[:, 0, 0], Hs[:, 1, 1], Hs[:, 0, 1]
+    h00, h11 = H[:, 0, 0], H[:, 1, 1]
+    h01 = (H[:, 0, 1] + H[:, 1, 0]) / 2.0
     det_h = h00 * h11 - h01 * h01
-    status = np.where((h00 > 0.0) & (det_h > 1e-14 * (h00 * h11)), _SOLVED, _FALLBACK)
-    # K = 2 H and its inverse in closed form, adj(H) / (2 det H) with adj(H) = tr(H) I - H
-    det_s = np.where(status == _SOLVED, det_h, 1.0)
-    Kinv = ((h00 + h11)[:, None, None] * _EYE2 - Hs) / (2.0 * det_s)[:, None, None]
-    rows = np.concatenate([A, np.broadcast_to(_PLANE_BOX, (P, 4, 2))], axis=1)  # (P, M, 2)
+    ok_h = (h00 > 0.0) & (det_h > 1e-14 * (h00 * h11))
+    status = np.where(ok_h, _SOLVED, _FALLBACK)
+    # K = 2 H and its inverse in closed form
+    inv = 1.0 / (2.0 * np.where(ok_h, det_h, 1.0))
+    k00, k11, k01 = (h11 * inv)[:, None], (h00 * inv)[:, None], (-h01 * inv)[:, None]
+    g0, g1 = g[:, 0], g[:, 1]
+    ax = np.concatenate([A[:, :, 0], np.broadcast_to(_BOX_X, (P, 4))], axis=1)  # (P, M): the rows, box last
+    ay = np.concatenate([A[:, :, 1], np.broadcast_to(_BOX_Y, (P, 4))], axis=1)
     box_rhs = np.concatenate([hi, -lo])
-    rhs = np.concatenate([b, np.broadcast_to(box_rhs, (P, 4))], axis=1)  # (P, M)
+    rhs = np.concatenate([b, np.broadcast_to(box_rhs, (P, 4))], axis=1)
     M = m + 4
-    Kinv_g = (Kinv @ g[:, :, None])[:, :, 0]
-    Kinv_a = rows @ Kinv  # row i: K^-1 a_i (K symmetric)
-    # on row i's line: u = -K^-1 (g + mu a_i) with a_i' u = h_i
-    den = (rows * Kinv_a).sum(axis=2)
-    # a row whose line has no minimizer (den <= 0: a zero row) gives a NaN candidate, never feasible
-    mu = (-(rows @ Kinv_g[:, :, None])[:, :, 0] - rhs) / np.where(den > 0.0, den, np.nan)
-    on_line = -Kinv_g[:, None, :] - mu[:, :, None] * Kinv_a
-    # vertices: rows i < j, by Cramer's rule
+    # the unconstrained minimizer -K^-1 g
+    c0x, c0y = -(k00[:, 0] * g0 + k01[:, 0] * g1), -(k01[:, 0] * g0 + k11[:, 0] * g1)
+    # on row i's line: u = -K^-1 (g + mu a_i) with a_i' u = h_i (no minimizer: NaN, never feasible)
+    kax, kay = k00 * ax + k01 * ay, k01 * ax + k11 * ay  # K^-1 a_i
+    den = ax * kax + ay * kay
+    mu = (ax * c0x[:, None] + ay * c0y[:, None] - rhs) / np.where(den > 0.0, den, np.nan)
+    lx, ly = c0x[:, None] - mu * kax, c0y[:, None] - mu * kay
+    # vertices: rows i < j, by Cramer's rule (parallel rows: NaN)
     i, j = _PAIRS[M] if M in _PAIRS else _pairs(M)
-    ri, rj = rows[:, i], rows[:, j]
-    det = ri[:, :, 0] * rj[:, :, 1] - ri[:, :, 1] * rj[:, :, 0]
-    row_max = np.abs(rows).max(axis=2)
-    vert_ok = np.abs(det) > 1e-12 * row_max[:, i] * row_max[:, j]
-    hi_, hj_ = rhs[:, i], rhs[:, j]
-    vx = np.stack([hi_ * rj[:, :, 1] - hj_ * ri[:, :, 1], ri[:, :, 0] * hj_ - rj[:, :, 0] * hi_], axis=2)
-    vx /= np.where(vert_ok, det, np.nan)[:, :, None]  # parallel rows: NaN, never feasible
-    U = np.concatenate([-Kinv_g[:, None, :], on_line, vx], axis=1)  # (P, K, 2)
+    axi, axj, ayi, ayj, hi_, hj_ = ax[:, i], ax[:, j], ay[:, i], ay[:, j], rhs[:, i], rhs[:, j]
+    det = axi * ayj - ayi * axj
+    row_max = np.maximum(np.abs(ax), np.abs(ay))
+    dd = np.where(np.abs(det) > 1e-12 * row_max[:, i] * row_max[:, j], det, np.nan)
+    Ux = np.concatenate([c0x[:, None], lx, (hi_ * ayj - hj_ * ayi) / dd], axis=1)  # (P, K)
+    Uy = np.concatenate([c0y[:, None], ly, (axi * hj_ - axj * hi_) / dd], axis=1)
     slack_tol = 1e-12 * (1.0 + np.abs(rhs))
-    feasible = np.all(U @ rows.transpose(0, 2, 1) - rhs[:, None, :] <= slack_tol[:, None, :], axis=2)
+    slack = Ux[:, :, None] * ax[:, None, :] + Uy[:, :, None] * ay[:, None, :] - rhs[:, None, :]
+    feasible = np.all(slack <= slack_tol[:, None, :], axis=2)
     empty = (status == _SOLVED) & ~feasible.any(axis=1)
     if empty.any():
+        rows_e = np.stack([ax[empty], ay[empty]], axis=2)
         rhs_true = np.concatenate([bc[empty], np.broadcast_to(box_rhs, (int(empty.sum()), 4))], axis=1)
-        status[empty] = np.where(_farkas_2d_batch(rows[empty], rhs_true), _INFEASIBLE, _FALLBACK)
-    vals = np.where(feasible, ((U @ Hs) * U).sum(axis=2) + (U @ g[:, :, None])[:, :, 0], np.inf)
+        status[empty] = np.where(_farkas_2d_batch(rows_e, rhs_true), _INFEASIBLE, _FALLBACK)
+    h00c, h11c, h01c, g0c, g1c = h00[:, None], h11[:, None], h01[:, None], g0[:, None], g1[:, None]
+    cost = Ux * (h00c * Ux + 2.0 * h01c * Uy) + Uy * (h11c * Uy) + g0c * Ux + g1c * Uy
     # among equal costs the first candidate, as a loop over the candidates would pick
-    u = np.clip(U[np.arange(P), np.argmin(vals, axis=1)], lo, hi)
+    pick = np.argmin(np.where(feasible, cost, np.inf), axis=1)
+    rP = np.arange(P)
+    ux = np.minimum(np.maximum(Ux[rP, pick], lo[0]), hi[0])
+    uy = np.minimum(np.maximum(Uy[rP, pick], lo[1]), hi[1])
     # multipliers of the rows active at u, from 2 H u + g + rows_act' lam = 0
-    Hu = (Hs @ u[:, :, None])[:, :, 0]
-    act = ((rows @ u[:, :, None])[:, :, 0] - rhs >= -1e-9 * (1.0 + np.abs(rhs))) & (status == _SOLVED)[:, None]
+    Hux, Huy = h00 * ux + h01 * uy, h01 * ux + h11 * uy
+    act = (ax * ux[:, None] + ay * uy[:, None] - rhs >= -1e-9 * (1.0 + np.abs(rhs))) & (status == _SOLVED)[:, None]
     n_act = act.sum(axis=1)
-    r = -(2.0 * Hu + g)
+    rx, ry = -(2.0 * Hux + g0), -(2.0 * Huy + g1)
     lam_all = np.zeros((P, M))
     first = np.argmax(act, axis=1)
     one = np.flatnonzero(n_act == 1)
     if one.size:
-        a1 = rows[one, first[one]]
-        lam_all[one, first[one]] = (a1 * r[one]).sum(axis=1) / (a1 * a1).sum(axis=1)
+        f1 = first[one]
+        a1x, a1y = ax[one, f1], ay[one, f1]
+        lam_all[one, f1] = (a1x * rx[one] + a1y * ry[one]) / (a1x * a1x + a1y * a1y)
     two = np.flatnonzero(n_act == 2)
     if two.size:
-        # two active rows: Ra' sol = r, Ra = [a; e], by Cramer's rule unless they are parallel
-        last = M - 1 - np.argmax(act[two, ::-1], axis=1)
-        a, e, rr = rows[two, first[two]], rows[two, last], r[two]
-        d2 = a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]
-        ok2 = np.abs(d2) > 1e-12 * np.maximum(np.abs(a).max(axis=1), np.abs(e).max(axis=1)) ** 2
+        # two active rows: [a e] sol = r by Cramer's rule unless they are parallel
+        f2, last = first[two], M - 1 - np.argmax(act[two, ::-1], axis=1)
+        a_x, a_y, e_x, e_y = ax[two, f2], ay[two, f2], ax[two, last], ay[two, last]
+        r_x, r_y = rx[two], ry[two]
+        d2 = a_x * e_y - a_y * e_x
+        big = np.maximum(np.maximum(np.abs(a_x), np.abs(a_y)), np.maximum(np.abs(e_x), np.abs(e_y)))
+        ok2 = np.abs(d2) > 1e-12 * big * big
         d2 = np.where(ok2, d2, 1.0)
-        lam_all[two, first[two]] = np.where(ok2, (rr[:, 0] * e[:, 1] - rr[:, 1] * e[:, 0]) / d2, 0.0)
-        lam_all[two, last] = np.where(ok2, (a[:, 0] * rr[:, 1] - a[:, 1] * rr[:, 0]) / d2, 0.0)
+        lam_all[two, f2] = np.where(ok2, (r_x * e_y - r_y * e_x) / d2, 0.0)
+        lam_all[two, last] = np.where(ok2, (a_x * r_y - a_y * r_x) / d2, 0.0)
         n_act[two[~ok2]] = 3  # left to least squares
     for p in np.flatnonzero(n_act >= 3):
         idx = np.flatnonzero(act[p])
-        sol, *_ = np.linalg.lstsq(rows[p, idx].T, r[p], rcond=None)
+        sol, *_ = np.linalg.lstsq(np.stack([ax[p, idx], ay[p, idx]]), np.array([rx[p], ry[p]]), rcond=None)
         lam_all[p, idx] = sol
     scale = 1.0 + np.where(act, np.abs(lam_all), 0.0).max(axis=1)
     negative = np.any(act & (lam_all < -1e-7 * scale[:, None]), axis=1)
     status[(status == _SOLVED) & negative] = _FALLBACK
     lam = np.maximum(lam_all[:, :m], 0.0)
-    value = (u * Hu).sum(axis=1) + (g * u).sum(axis=1) + c
+    value = ux * Hux + uy * Huy + g0 * ux + g1 * uy + c
     # certified_lower_bound at (u, lam) with the true rows bc (u is in the box already)
-    lagr = value + (lam * ((A @ u[:, :, None])[:, :, 0] - bc)).sum(axis=1)
-    grad = 2.0 * Hu + g + (lam[:, None, :] @ A)[:, 0]
-    lower = lagr + np.minimum(grad * (lo - u), grad * (hi - u)).sum(axis=1)
-    return status, u, value, np.minimum(lower, value)
+    A0, A1 = A[:, :, 0], A[:, :, 1]
+    lagr = value + (lam * (A0 * ux[:, None] + A1 * uy[:, None] - bc)).sum(axis=1)
+    gx = 2.0 * Hux + g0 + (lam * A0).sum(axis=1)
+    gy = 2.0 * Huy + g1 + (lam * A1).sum(axis=1)
+    lower = (
+        lagr
+        + np.minimum(gx * (lo[0] - ux), gx * (hi[0] - ux))
+        + np.minimum(gy * (lo[1] - uy), gy * (hi[1] - uy))
+    )
+    return status, np.stack([ux, uy], axis=1), value, np.minimum(lower, value)
 
 
-_EYE2 = np.eye(2)
-_PLANE_BOX = np.vstack([np.eye(2), -np.eye(2)])
+_BOX_X, _BOX_Y = np.array([1.0, 0.0, -1.0, 0.0]), np.array([0.0, 1.0, 0.0, -1.0])
 _PAIRS: dict[int, tuple[Any, Any]] = {}
 _TRIPLES: dict[int, Any] = {}
-_NEXT, _LAST = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def _pairs(m: int) -> tuple[Any, Any]:
@@ -600,15 +616,17 @@ def _farkas_2d_batch(rows: FloatArray, rhs: FloatArray) -> Any:
     if m < 3:
         return np.zeros(P, dtype=bool)
     trip = _triples(m)  # (T, 3)
-    R = rows[:, trip]  # (P, T, 3, 2)
-    x, y_ = R[..., 0], R[..., 1]
-    # the minors (j k), (k i), (i j) of each triple
-    y = x[:, :, _NEXT] * y_[:, :, _LAST] - y_[:, :, _NEXT] * x[:, :, _LAST]
-    y = y * np.where(y.sum(axis=2, keepdims=True) < 0.0, -1.0, 1.0)
-    nonneg = np.all(y >= 0.0, axis=2) & np.any(y > 0.0, axis=2)
-    h = rhs[:, trip]
-    scale = (np.abs(y) * (1.0 + np.abs(h))).sum(axis=2)
-    return np.any(nonneg & ((y * h).sum(axis=2) < -1e-9 * scale), axis=1)
+    x, y_ = rows[:, :, 0], rows[:, :, 1]
+    xi, xj, xk = x[:, trip[:, 0]], x[:, trip[:, 1]], x[:, trip[:, 2]]
+    yi, yj, yk = y_[:, trip[:, 0]], y_[:, trip[:, 1]], y_[:, trip[:, 2]]
+    # the minors (j k), (k i), (i j) of each triple, oriented to a nonnegative sum
+    m0, m1, m2 = xj * yk - yj * xk, xk * yi - yk * xi, xi * yj - yi * xj
+    sign = np.where(m0 + m1 + m2 < 0.0, -1.0, 1.0)
+    m0, m1, m2 = m0 * sign, m1 * sign, m2 * sign
+    nonneg = (m0 >= 0.0) & (m1 >= 0.0) & (m2 >= 0.0) & ((m0 > 0.0) | (m1 > 0.0) | (m2 > 0.0))
+    h0, h1, h2 = rhs[:, trip[:, 0]], rhs[:, trip[:, 1]], rhs[:, trip[:, 2]]
+    scale = np.abs(m0) * (1.0 + np.abs(h0)) + np.abs(m1) * (1.0 + np.abs(h1)) + np.abs(m2) * (1.0 + np.abs(h2))
+    return np.any(nonneg & (m0 * h0 + m1 * h1 + m2 * h2 < -1e-9 * scale), axis=1)
 
 
 def _clarabel() -> object:
