@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
-from milpreach.control._highs_qp import SmallQP, _farkas_2d, _solve_2d, sparse_qp_lower_bound
+from milpreach.bounds.crown import crown_preactivations
+from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell, _crown, _Net
+from milpreach.control._highs_qp import SmallQP, _farkas_2d, _farkas_2d_batch, _solve_2d, sparse_qp_lower_bound
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
 from milpreach.solvers.status import SolveStatus
@@ -256,3 +257,137 @@ def test_farkas_certificates_in_the_plane() -> None:
     assert not _farkas_2d(strip, np.concatenate([box_rhs, [0.3 + 1e-6, -0.3]]))
     # ... and empty when reversed
     assert _farkas_2d(strip, np.concatenate([box_rhs, [0.3 - 1e-6, -0.3]]))
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_a_batch_of_qps_gives_what_the_qps_give_one_at_a_time(d: int) -> None:
+    # SmallQP.solve_batch (one vectorized face enumeration for d = 2) against solve() per
+    # QP, on one shape: feasible and infeasible QPs, an indefinite H (the solver's path),
+    # a constant row (dropped by the scalar path), and rows tightened below the certified
+    # right-hand sides as the leaves pass them.
+    rng = np.random.default_rng(d)
+    P, m = 24, 4
+    Ls = rng.normal(size=(P, d, d))
+    H = Ls.transpose(0, 2, 1) @ Ls + 0.05 * np.eye(d)
+    if d > 1:
+        H[3] = np.diag(np.r_[1.0, np.zeros(d - 1)])  # singular: the batch leaves it to the scalar path
+    g = rng.normal(size=(P, d)) * 3.0
+    c = rng.normal(size=P)
+    lo, hi = -rng.uniform(0.2, 2.0, d), rng.uniform(0.2, 2.0, d)
+    A = rng.normal(size=(P, m, d))
+    A[5, 1] = 0.0  # a constant row 0 u <= b
+    b_true = rng.normal(size=(P, m)) * 0.5 + np.where(np.arange(P) % 4 == 0, -2.0, 0.3)[:, None]
+    b_true[5, 1] = 0.1
+    b = b_true - 1e-10
+    batch = SmallQP("highs")
+    out = batch.solve_batch(H, g, c, lo, hi, A, b, b_true)
+    assert batch.solves == P
+    single = SmallQP("highs")
+    found_infeasible = found_feasible = False
+    for p in range(P):
+        ref = single.solve(H[p], g[p], float(c[p]), lo, hi, A[p], b[p], b_true[p])
+        assert bool(out.feasible[p]) == ref.feasible and bool(out.ok[p]) == ref.ok
+        found_infeasible |= not ref.feasible
+        if ref.u is None:
+            assert np.all(np.isnan(out.u[p]))
+            continue
+        found_feasible = True
+        np.testing.assert_allclose(out.u[p], ref.u, rtol=1e-9, atol=1e-9)
+        assert out.value[p] == pytest.approx(ref.value, rel=1e-9, abs=1e-9)
+        assert out.lower[p] == pytest.approx(ref.lower, rel=1e-9, abs=1e-9)
+        assert out.lower[p] <= out.value[p] + 1e-12
+    assert found_feasible and found_infeasible
+
+
+def test_farkas_certificates_of_a_batch_are_those_of_each_system() -> None:
+    rng = np.random.default_rng(3)
+    rows = rng.normal(size=(40, 6, 2))
+    rhs = rng.normal(size=(40, 6))
+    batch = _farkas_2d_batch(rows, rhs)
+    assert batch.tolist() == [_farkas_2d(rows[p], rhs[p]) for p in range(40)]
+    assert batch.any() and not batch.all()
+
+
+@pytest.mark.parametrize("hidden", [(), (8,), (16, 8), (6, 6, 6)])
+def test_the_cells_crown_equals_crown_preactivations(hidden: tuple[int, ...]) -> None:
+    # _crown (the cell search's CROWN, arranged for small batches) against the library's,
+    # with batches of 1, 33 and 300 boxes (past the chunk size)
+    dyn = random_nndm(len(hidden), hidden=hidden)
+    net = _Net(dyn)
+    rng = np.random.default_rng(len(hidden))
+    for B in (1, 33, 300):
+        c = rng.normal(size=(B, 4))
+        r = rng.uniform(0.0, 1.0, (B, 4))
+        pre_ref, _, out_ref = crown_preactivations(dyn.net, c - r, c + r)
+        pre, out = _crown(net, c - r, c + r)
+        assert len(pre) == len(pre_ref) == len(hidden)
+        for (lo, hi), (lo_r, hi_r) in zip(pre, pre_ref, strict=True):
+            np.testing.assert_allclose(lo, lo_r, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(hi, hi_r, rtol=1e-12, atol=1e-12)
+        for a, a_r in zip(out, out_ref, strict=True):
+            assert a.shape == a_r.shape
+            np.testing.assert_allclose(a, a_r, rtol=1e-12, atol=1e-12)
+
+
+def test_a_batch_of_cells_is_infeasible_where_each_cell_is() -> None:
+    # _infeasible_batch against _infeasible per cell, with scenario copies and G rows
+    problem = problem_of(4, bound=0.4, scenario_rows=True)
+    problem = CellProblem(
+        **{f: getattr(problem, f) for f in ("dyn", "x", "refs", "Q", "Qf", "R", "lower", "upper")},
+        nominal_rows=problem.nominal_rows,
+        scenario_rows=problem.scenario_rows,
+        G=np.array([[1.0, 1.0, 0.0, 0.0]]),
+        g=np.array([1.5]),
+    )
+    rng = np.random.default_rng(4)
+    search = CellSearch(problem, CellOptions(), [rng.uniform(-0.3, 0.3, (2, 2))])
+    c = rng.uniform(-2.0, 2.0, (40, 2, 2))
+    r = rng.uniform(0.05, 0.5, (40, 2, 2))
+    lo, hi = np.maximum(c - r, -2.0), np.minimum(c + r, 2.0)
+    bounds = search._bounds(lo, hi, search.shifts)
+    batch = search._infeasible_batch(lo, hi, bounds)
+    assert batch.tolist() == [search._infeasible(lo[k], hi[k], bounds[k]) for k in range(40)]
+    assert batch.any() and not batch.all()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_root_split_at_once_reports_the_roots_unstable_neurons(seed: int) -> None:
+    # the root is bounded together with its children and split without its own bounds:
+    # the binaries reported are still those of the root box, and the optimum is the
+    # search's (compared with a search whose leaves are tiny, max_patterns = 2)
+    problem = problem_of(seed, N=1, hidden=(16, 16))
+    search = CellSearch(problem, CellOptions())
+    res = search.run()
+    root = search._bounds(problem.lower[None], problem.upper[None], search.shifts)[0]
+    assert res.root_unstable == sum(cb.unstable for cb in root) > CellOptions().max_patterns.bit_length()
+    assert res.closed
+    other = CellSearch(problem, CellOptions(max_patterns=2)).run()
+    assert other.closed
+    assert res.upper == pytest.approx(other.upper, rel=1e-7, abs=1e-9)
+
+
+def test_a_root_with_few_patterns_is_solved_as_a_leaf() -> None:
+    # three hidden neurons: at most 8 patterns, so the root takes the ordinary path (one
+    # leaf, no split), and the leaf's optimum is below every sampled feasible cost
+    problem = problem_of(0, N=1, bound=3.0, hidden=(3,))
+    search = CellSearch(problem, CellOptions())
+    res = search.run()
+    assert res.closed and res.leaves == 1 and res.nodes == 1
+    us = np.random.default_rng(0).uniform(-2.0, 2.0, (4000, 2))
+    assert res.upper <= feasible_costs(problem, us, ()).min() + 1e-9
+
+
+def test_a_root_outside_the_control_rows_is_infeasible_without_children() -> None:
+    # G u <= g excludes the whole box: nothing is searched, the binaries are the root's
+    base = problem_of(1, N=1, hidden=(16, 16))
+    problem = CellProblem(
+        **{f: getattr(base, f) for f in ("dyn", "x", "refs", "Q", "Qf", "R", "lower", "upper")},
+        nominal_rows=base.nominal_rows,
+        G=np.array([[1.0, 0.0]]),
+        g=np.array([-3.0]),
+    )
+    search = CellSearch(problem, CellOptions())
+    res = search.run()
+    assert res.status is SolveStatus.INFEASIBLE and res.nodes == 0 and res.lower == math.inf
+    root = search._bounds(problem.lower[None], problem.upper[None], search.shifts)[0]
+    assert res.root_unstable == sum(cb.unstable for cb in root) > 0
