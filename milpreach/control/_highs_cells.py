@@ -1669,4 +1669,7 @@ class CellSearch:
             return
         certify, quick = self._certify, self._quick
         if certify is None or (quick is not None and quick(U[k])):
-            self.offer(U[k])
+            # the points are inside their cells, hence the box (offer would clip nothing),
+            # and xs[k] is their NNDM rollout already
+            v = U[k].reshape(-1).copy()
+            self._offer(v, xs[k], p.cost(v, xs[k]), None, 0.0)
