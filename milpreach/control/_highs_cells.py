@@ -492,7 +492,9 @@ def _gather(copies: Sequence[_CopyBounds], field: str, t: int | None = None) -> 
     n = len(copies)
     step = copies[1].k - first.k if n > 1 else 1
     arr = getattr(batch, field) if t is None else batch.stacked[t]
-    if step > 0 and all(c.batch is batch and c.k == first.k + i * step for i, c in enumerate(copies)):
+    # (comprehensions, not a generator: this runs for every batch of new cells)
+    ks = [c.k for c in copies]
+    if step > 0 and ks == list(range(first.k, first.k + n * step, step)) and len({id(c.batch) for c in copies}) == 1:
         return arr[first.k : first.k + (n - 1) * step + 1 : step]
     return np.stack([arr[c.k] if c.batch is batch else _field(c, field, t) for c in copies])
 
