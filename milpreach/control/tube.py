@@ -120,8 +120,8 @@ class _ProblemData:
     """What the tube sets of one problem share across steps: computed once, then only read.
 
     ``w_upper``, ``w_lower`` are the supports :math:`h_W(e_i)`, :math:`h_W(-e_i)` of the
-    disturbance box, as :func:`~milpreach.sets.pontryagin_difference` computes them
-    (``center ± center + radius``). ``sets`` maps a linearization (the bytes of ``A``,
+    disturbance box as :func:`~milpreach.sets.pontryagin_difference` computes them
+    (``W.center + W.radius`` and ``-W.center + W.radius``). ``sets`` maps a linearization (the bytes of ``A``,
     ``B`` and the mRPI options) to its :class:`TubeSets`, or to the type and message of
     the error it raised.
     """

@@ -314,13 +314,15 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
     The same steps and LAPACK routines, with the same arguments, as SciPy's
     ``_solve_discrete_are`` (SciPy 1.x: the balanced symplectic pencil, deflated by a QR
     of its ``R`` columns, the ordered QZ, the stable subspace; Arnold and Laub 1984),
-    hence the same ``P`` to the bit: ``dgebal``, ``dgeqrf``/``dorgqr``, ``dgges`` then
-    ``dtgsen``, ``dgetrf``, ``dtrtrs`` called directly (SciPy's own LAPACK), with
-    ``numpy.linalg``'s singular values for the conditioning test as SciPy uses. What is
-    left out is the Python around them: SciPy's argument checks, batching decorators,
-    the re-validation in ``matrix_balance``, ``qr``, ``ordqz``, ``lu`` and
-    ``solve_triangular`` (about 200 of 300 us per call on the tube's 2x2 and 3x3
-    systems). The checks it skips are passed by construction by a
+    hence the same ``P`` to the bit (checked on 4000 random systems of 1 to 5 states,
+    failures included): ``dgebal``, ``dgeqrf``/``dorgqr``, ``dgges`` then ``dtgsen``,
+    ``dgetrf``, ``dtrtrs`` called directly (SciPy's own LAPACK), and the singular values
+    of the conditioning test by ``dgesdd``. What is left out is the Python around them:
+    SciPy's argument checks, batching decorators, the re-validation in
+    ``matrix_balance``, ``qr``, ``ordqz``, ``lu`` and ``solve_triangular``, and the
+    ``Q``/``R`` blocks of the pencil are written once per ``(Q, R)``
+    (:func:`_pencil_template`): about 100 us per call instead of SciPy's 290 us on the
+    tube's 2x2 and 3x3 systems. The checks it skips are passed by construction by a
     :class:`~milpreach.control.problem.RobustTracking`'s exactly symmetric ``Q``, ``R``;
     non-finite entries still fail as in SciPy.
 
