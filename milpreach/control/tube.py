@@ -121,9 +121,9 @@ class _ProblemData:
 
     ``w_upper``, ``w_lower`` are the supports :math:`h_W(e_i)`, :math:`h_W(-e_i)` of the
     disturbance box as :func:`~milpreach.sets.pontryagin_difference` computes them
-    (``W.center + W.radius`` and ``-W.center + W.radius``). ``sets`` maps a linearization (the bytes of ``A``,
-    ``B`` and the mRPI options) to its :class:`TubeSets`, or to the type and message of
-    the error it raised.
+    (``W.center + W.radius`` and ``-W.center + W.radius``). ``sets`` maps a
+    linearization (the bytes of ``A``, ``B`` and the mRPI options) to its
+    :class:`TubeSets`, or to the type and message of the error it raised.
     """
 
     W: Zonotope
