@@ -395,3 +395,25 @@ def test_small_lapack_calls_are_numpys(seed: int) -> None:
     np.testing.assert_allclose(G.T @ N, np.zeros((n, 1)), atol=1e-12 * np.abs(G).max())
     with pytest.raises(np.linalg.LinAlgError, match=re.escape("Singular matrix")):
         _solve(np.zeros((n, n)), b)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_controls_are_two_pontryagin_differences(seed: int) -> None:
+    from milpreach.control.tube import _controls, _problem_data
+    from milpreach.sets import pontryagin_difference
+
+    prob = small_problem(seed)  # U = [-2, 2], W = [-0.05, 0.05]
+    data = _problem_data(prob)
+    rng = np.random.default_rng(seed)
+    # from wide margins to U ⊖ S just empty, and U ⊖ S ⊖ W crossing by rounding only
+    for width in (0.1, 1.0, 1.9, 1.95, 2.0 - 0.05 * (1 - 1e-14), 2.5):
+        S = Zonotope(np.array([0.01 * rng.normal()]), np.array([[width]]))
+        up = S.center + np.abs(S.generators).sum(axis=1)
+        down = -S.center + np.abs(S.generators).sum(axis=1)
+        U1 = pontryagin_difference(prob.U, S)
+        expected = None if U1 is None else pontryagin_difference(U1, prob.W)
+        got = _controls(prob.U, up, down, data)
+        assert (got is None) == (expected is None)
+        if got is not None and expected is not None:
+            np.testing.assert_array_equal(got.lower, expected.lower)
+            np.testing.assert_array_equal(got.upper, expected.upper)

@@ -185,6 +185,22 @@ def _box_minus(box_lower: FloatArray, box_upper: FloatArray, up: FloatArray, dow
     return Box._trusted(np.where(cross > 0, mid, lo), np.where(cross > 0, mid, hi))
 
 
+def _controls(U: Box, up: FloatArray, down: FloatArray, data: _ProblemData) -> Box | None:
+    """``U ⊖ S ⊖ W`` from the supports of ``S`` (``up``: :math:`h_S(e_i)`, ``down``: :math:`h_S(-e_i)`).
+
+    Two :func:`_box_minus` in a row; when no bound crosses in either (the usual case) the
+    same numbers are formed once, without the intermediate box.
+    """
+    hi = U.upper - up
+    lo = U.lower + down
+    hi_w = hi - data.w_upper
+    lo_w = lo + data.w_lower
+    if np.isfinite(hi_w).all() and np.isfinite(lo_w).all() and (lo <= hi).all() and (lo_w <= hi_w).all():
+        return Box._trusted(lo_w, hi_w)
+    U1 = _box_minus(U.lower, U.upper, up, down)
+    return None if U1 is None else _box_minus(U1.lower, U1.upper, data.w_upper, data.w_lower)
+
+
 def tube_sets_at(
     prob: RobustTracking,
     x: ArrayLike,
@@ -326,15 +342,23 @@ def _fresh_sets(
         W = data.W  # B W, as W.linear_map(B) computes it, without re-validating B
         approx = _mrpi_checked(A + B @ K, rho, Zonotope._trusted(B @ W.center, B @ W.generators), eps, terms, relative)
         Z = approx.zonotope
+        c, G = Z.center, Z.generators
+        # A centred W gives a centred Z (the tube's): then the products with c are zeros,
+        # and adding them changes no bit of the sums of absolute values below
+        centred = not c.any()
         # h_Z(H_j) for every row: Zonotope.support's formula, without re-validating the rows
-        shrink = tuple(readonly(P.H @ Z.center + np.abs(P.H @ Z.generators).sum(axis=1)) for P, _ in data.blocks)
+        shrink = tuple(
+            readonly(np.abs(P.H @ G).sum(axis=1) if centred else P.H @ c + np.abs(P.H @ G).sum(axis=1))
+            for P, _ in data.blocks
+        )
         empty = any(_tightened_empty(P, s) for (P, _), s in zip(data.blocks, shrink, strict=True))
         # U ⊖ K Z ⊖ W: K Z's supports along ±e_i are K c ± the row sums of |K G|
-        Kc = K @ Z.center
-        spread = np.abs(K @ Z.generators).sum(axis=1)
-        U = prob.U
-        U1 = _box_minus(U.lower, U.upper, Kc + spread, -Kc + spread)
-        controls = None if U1 is None else _box_minus(U1.lower, U1.upper, data.w_upper, data.w_lower)
+        spread = np.abs(K @ G).sum(axis=1)
+        if centred:
+            controls = _controls(prob.U, spread, spread, data)
+        else:
+            Kc = K @ c
+            controls = _controls(prob.U, Kc + spread, -Kc + spread, data)
     info = {"mrpi_terms": approx.s, "mrpi_alpha": approx.alpha, "spectral_radius": approx.spectral_radius}
     return TubeSets(A, B, K, Z, shrink, controls, empty, time.perf_counter() - t0, info)
 
