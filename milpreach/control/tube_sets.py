@@ -560,7 +560,7 @@ def _alpha(power: FloatArray, G: FloatArray, normals: FloatArray, offsets: Float
 
 def _first_chunk(rho: float, n: int, max_terms: int) -> int:
     """Terms in the first batch of :class:`_PowerChunks`: ``_FIRST_DECAY / (1 - rho)``, at least 16 and ``n``."""
-    guess = _MAX_CHUNK if rho >= 1.0 - _FIRST_DECAY / _MAX_CHUNK else int(np.ceil(_FIRST_DECAY / (1.0 - rho)))
+    guess = _MAX_CHUNK if rho >= 1.0 - _FIRST_DECAY / _MAX_CHUNK else math.ceil(_FIRST_DECAY / (1.0 - rho))
     return max(1, min(max_terms, max(16, n, guess)))
 
 
@@ -570,9 +570,9 @@ class _PowerChunks:
     Chunk ``j`` holds :math:`A^{d_j + i}`, ``i = 0..k_j``, with ``d_j`` the terms of the
     earlier chunks, as an array of shape ``(n, k_j + 1, n)``: ``[r, i, c]`` is entry
     ``(r, c)`` of :math:`A^{d_j + i}`. That is the matrix
-    :math:`[A^{d_j}, A^{d_j + 1}, \dots]` of shape ``(n, (k_j + 1) n)``, so products on
-    either side with every power are single matrix products: ``normals @ chunk`` and
-    ``chunk.reshape(-1, n) @ G``. The first chunk has ``first`` terms, the next ones
+    :math:`[A^{d_j}, A^{d_j + 1}, \dots]` of shape ``(n, (k_j + 1) n)``, so products with
+    every power on either side are single matrix products: ``chunk.reshape(-1, n) @ G``
+    on the right, ``A^d @ table`` (the next chunk) on the left. The first chunk has ``first`` terms, the next ones
     double up to :data:`_MAX_CHUNK`; they stop at ``max_terms``. The widened tube runs
     the algorithm twice on the same ``A`` (the unit box for the widening, then ``W_0``);
     both read the same arrays.
