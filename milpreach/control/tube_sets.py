@@ -392,11 +392,10 @@ def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> F
         )
     elif info == size + 3:
         raise np.linalg.LinAlgError("Reordering failed in <s,d,c,z>tgsen")
-    alpha = ar + ai * 1.0j
-    inside = np.zeros(size, dtype=bool)  # SciPy's _iuc: |alpha / beta| < 1, False for beta = 0
-    finite = beta != 0
-    with np.errstate(invalid="ignore"):  # 0 / 0 (a singular pencil) is not inside, as in SciPy
-        inside[finite] = abs(alpha[finite] / beta[finite]) < 1.0
+    # SciPy's _iuc: |alpha / beta| < 1, False for beta = 0. The same complex division on
+    # every entry: beta = 0 gives inf or nan, never inside, without _iuc's mask
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inside = np.abs((ar + ai * 1.0j) / beta) < 1.0
     reordered = lapack.dtgsen(inside, AA, BB, vsl, vsr, ijob=0, lwork=4 * size + 16, liwork=1)
     u, info = reordered[6], reordered[-1]
     if info < 0:
