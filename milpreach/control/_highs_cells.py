@@ -976,6 +976,7 @@ class CellSearch:
             hess = (L2T * (2.0 * q2 * (e > 0))[:, None, :]) @ L2
             return val, grad, hess + R2
 
+        cut = self.upper - self.gap_tol()
         u = (ulo + uhi) / 2.0
         val, grad, hess = phi(u)
         eye = np.eye(d)
@@ -986,9 +987,10 @@ class CellSearch:
         for _ in range(8):
             # phi is C^1 (squared hinges): at its minimizer over the box the tangent-plane
             # bound equals phi, so a cell whose bound is within rounding of phi is done
-            # (this saves the last round, which only confirmed it: 3-4 rounds -> 2-3)
+            # (this saves the last round, which only confirmed it: 3-4 rounds -> 2-3); so
+            # is a cell whose bound already prunes it
             gap = -np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1)
-            if np.all(stuck | (gap <= 1e-12 * (1.0 + np.abs(val)))):
+            if np.all(stuck | (gap <= 1e-12 * (1.0 + np.abs(val))) | (val - gap >= cut)):
                 break
             # Newton on the coordinates not pinned at a bound by their gradient
             pinned = ((u <= ulo) & (grad > 0)) | ((u >= uhi) & (grad < 0))
@@ -1310,15 +1312,16 @@ class CellSearch:
         cq0 = self.c0 + np.einsum("pni,pni->p", es, We)
         # every combination of the copies' patterns (the last copy fastest, as itertools.product)
         combos = np.indices([pt.M.shape[0] for pt in pats]).reshape(len(pats), -1)
+        # one copy: the combinations are its patterns in order (no gathers)
+        pick = [slice(None) if len(pats) == 1 else combos[c] for c in range(len(pats))]
         # pattern rows are a partition, not constraints of the problem: never tightened
-        A_parts = [pt.SA[combos[c]] for c, pt in enumerate(pats)]
-        b_parts = [pt.Sb[combos[c]] for c, pt in enumerate(pats)]
+        A_parts = [pt.SA[pick[c]] for c, pt in enumerate(pats)]
+        b_parts = [pt.Sb[pick[c]] for c, pt in enumerate(pats)]
         n_part = sum(a.shape[1] for a in A_parts)
         for c, pt in enumerate(pats):
             for r in live[c]:
-                Mr = pt.M[combos[c], r.step]
-                A_parts.append(np.einsum("rj,pjd->prd", r.H, Mr))
-                b_parts.append(r.h - pt.m[combos[c], r.step] @ r.H.T)
+                A_parts.append(np.einsum("rj,pjd->prd", r.H, pt.M[pick[c], r.step]))
+                b_parts.append(r.h - pt.m[pick[c], r.step] @ r.H.T)
         n_combo = combos.shape[1]
         G, gg = p.G, p.g
         if G is not None and gg is not None and G.shape[0]:
@@ -1336,7 +1339,10 @@ class CellSearch:
         if sel.size == 0:
             return math.inf, None
         k0 = combos[0, sel]
-        out = self.qp.solve_batch(Hq0[k0], gq0[k0], cq0[k0], lo, hi, A[sel], b_tight[sel], b_true[sel])
+        if sel.size == n_combo and len(pats) == 1:
+            out = self.qp.solve_batch(Hq0, gq0, cq0, lo, hi, A, b_tight, b_true)
+        else:
+            out = self.qp.solve_batch(Hq0[k0], gq0[k0], cq0[k0], lo, hi, A[sel], b_tight[sel], b_true[sel])
         # a QP no solver could solve proves nothing beyond the cell's bound
         lower = float(np.min(np.where(out.ok, out.lower, cell.lb)))
         vals = np.where(out.ok & ~np.isnan(out.u[:, 0]), out.value, math.inf)
