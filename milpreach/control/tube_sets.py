@@ -588,18 +588,21 @@ class _PowerChunks:
         self._power: FloatArray | None = None  # A^done; None for the identity
 
     def _grow(self, k: int) -> None:
-        r"""Widen the table to :math:`[A^0, \dots, A^k]`: each round multiplies the blocks so far by the next power."""
+        r"""Widen the table to :math:`[A^0, \dots, A^k]`: each round multiplies the blocks so far by the last power."""
         n = self.A.shape[0]
-        have = self._table.shape[1] // n
-        if have > k:
+        top = self._table.shape[1] // n - 1  # the table holds A^0 .. A^top
+        if top >= k:
             return
         table = np.empty((n, (k + 1) * n))
-        table[:, : have * n] = self._table
-        while have <= k:
-            step = table[:, (have - 1) * n : have * n] @ self.A  # A^have
-            count = min(have, k + 1 - have)
-            np.matmul(step, table[:, : count * n], out=table[:, have * n : (have + count) * n])
-            have += count
+        table[:, : (top + 1) * n] = self._table
+        if top == 0:
+            table[:, n : 2 * n] = self.A
+            top = 1
+        while top < k:  # A^(top+i) = A^top A^i for i = 1 .. count: one product per round
+            count = min(top, k - top)
+            step = table[:, top * n : (top + 1) * n]
+            np.matmul(step, table[:, n : (count + 1) * n], out=table[:, (top + 1) * n : (top + count + 1) * n])
+            top += count
         self._table = table
 
     def table(self, k: int) -> FloatArray:
@@ -640,6 +643,7 @@ def _algorithm1(
     # are skipped, the same numbers (x * 1 + y * 0 is x exactly)
     unit = _is_identity(G)
     normals, offsets = _facets(G)
+    square = G.shape == (n, n)  # then the offsets are ones (G^-1's rows): x / 1 is x
     # The tests of eqs. (11) and (14) run on chunks of consecutive s at once: a few
     # matrix products per chunk instead of a few per term (the car near rest needs over
     # 1000 terms). Row sums are products with a vector of ones.
@@ -666,7 +670,7 @@ def _algorithm1(
         else:
             faces = (normals @ images.reshape(n, -1)).reshape(-1, m)  # f_i^T (A^(done+i) G), one product
             sums = (np.abs(faces) @ ones).reshape(-1, k + 1)[:, 1:]
-            alphas = (sums / offsets[:, None]).max(axis=0)
+            alphas = (sums if square else sums / offsets[:, None]).max(axis=0)
         # eq. (14): alpha / (1 - alpha) * M(s) <= epsilon, written without the division
         hit = np.flatnonzero(alphas <= epsilon / (epsilon + M))
         if hit.size:
