@@ -546,31 +546,35 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
         Qm = eye + dt * A_up[:, :, :nx]
         Pu = dt * A_lo[:, :, nx:]
         Qu = dt * A_up[:, :, nx:]
-        xc, xr = (Rlo + Rhi) / 2.0, (Rhi - Rlo) / 2.0
-        uc, ur = c[:, cols], r[:, cols]
-        ps_lo = (
-            _einsum_mv(P, xc) - _einsum_mv(np.abs(P), xr) + _einsum_mv(Pu, uc) - _einsum_mv(np.abs(Pu), ur) + dt * b_lo
-        )
-        ps_hi = (
-            _einsum_mv(Qm, xc)
-            + _einsum_mv(np.abs(Qm), xr)
-            + _einsum_mv(Qu, uc)
-            + _einsum_mv(np.abs(Qu), ur)
-            + dt * b_up
-        )
         Pp, Pn = np.maximum(P, 0.0), np.minimum(P, 0.0)
         Qp, Qn = np.maximum(Qm, 0.0), np.minimum(Qm, 0.0)
-        nLl = Pp @ Ll + Pn @ Lu
+        if i == 0:
+            # x_0 is a point: the linear bounds of x_0 are 0 u + x_0
+            nLl, nLu = np.zeros((B, nx, d)), np.zeros((B, nx, d))
+        else:
+            nLl = Pp @ Ll + Pn @ Lu
+            nLu = Qp @ Lu + Qn @ Ll
         nll = _einsum_mv(Pp, ll) + _einsum_mv(Pn, lu) + dt * b_lo
-        nLu = Qp @ Lu + Qn @ Ll
         nlu = _einsum_mv(Qp, lu) + _einsum_mv(Qn, ll) + dt * b_up
         nLl[:, :, cols] += Pu
         nLu[:, :, cols] += Qu
         Ll, ll, Lu, lu = nLl, nll, nLu, nlu
         rec_lo = _einsum_mv(Ll, c) - _einsum_mv(np.abs(Ll), r) + ll
         rec_hi = _einsum_mv(Lu, c) + _einsum_mv(np.abs(Lu), r) + lu
-        Rlo = np.maximum(rec_lo, ps_lo)
-        Rhi = np.minimum(rec_hi, ps_hi)
+        if i == 0:
+            # from a point the one-step concretization is the recursion's box itself
+            Rlo, Rhi = rec_lo, rec_hi
+        else:
+            xc, xr = (Rlo + Rhi) / 2.0, (Rhi - Rlo) / 2.0
+            uc, ur = c[:, cols], r[:, cols]
+            ps_lo = (
+                _einsum_mv(P, xc) - _einsum_mv(np.abs(P), xr) + _einsum_mv(Pu, uc) - _einsum_mv(np.abs(Pu), ur)
+            ) + dt * b_lo
+            ps_hi = (
+                _einsum_mv(Qm, xc) + _einsum_mv(np.abs(Qm), xr) + _einsum_mv(Qu, uc) + _einsum_mv(np.abs(Qu), ur)
+            ) + dt * b_up
+            Rlo = np.maximum(rec_lo, ps_lo)
+            Rhi = np.minimum(rec_hi, ps_hi)
         # two sound boxes of one set cannot be disjoint; rounding can cross them
         Rlo, Rhi = np.minimum(Rlo, Rhi), np.maximum(Rlo, Rhi)
         slo_all.append(Rlo)
