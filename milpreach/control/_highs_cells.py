@@ -61,6 +61,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from milpreach._validation import FloatArray, readonly
+from milpreach.bounds.crown import relu_relaxation
 from milpreach.control._highs_qp import SmallQP, sparse_qp_lower_bound
 from milpreach.nndm import NNDM
 from milpreach.solvers.status import SolveStatus
@@ -325,17 +326,6 @@ class _Net:
         self.W0T = self.W[0].T
 
 
-def _relu_relaxation(lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """CROWN's relaxation of ``relu`` on ``[lo, hi]`` (:func:`milpreach.bounds.crown.relu_relaxation`)."""
-    unstable = (lo < 0.0) & (hi > 0.0)
-    active = (lo >= 0.0).astype(np.float64)
-    denom = np.where(unstable, hi - lo, 1.0)
-    su = np.where(unstable, hi / denom, active)
-    tu = np.where(unstable, -hi * lo / denom, 0.0)
-    sl = np.where(unstable, (hi > -lo).astype(np.float64), active)
-    return su, tu, sl
-
-
 def _backward(
     net: _Net, j: int, relax: list[tuple[FloatArray, FloatArray, FloatArray]], batch: int
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -422,7 +412,7 @@ def _crown(
             lo = _einsum_mv(A_lo, c) + b_lo - _einsum_mv(np.abs(A_lo), r)
             hi = _einsum_mv(A_up, c) + b_up + _einsum_mv(np.abs(A_up), r)
         pre.append((lo, hi))
-        relax.append(_relu_relaxation(lo, hi))
+        relax.append(relu_relaxation(lo, hi))
     return pre, _backward(net, net.hidden, relax, B)
 
 
@@ -611,7 +601,8 @@ def _patterns(net: _Net, x: FloatArray, shift: FloatArray, bounds: _CopyBounds) 
     nx, dt = net.nx, net.dt
     d = N * nu
     # the unstable neurons of each (step, layer), numbered in that order
-    unstable = [[np.flatnonzero((lo < 0.0) & (hi > 0.0)) for lo, hi in bounds.pre[i]] for i in range(N)]
+    pre = bounds.pre  # (a view built per access)
+    unstable = [[np.flatnonzero((lo < 0.0) & (hi > 0.0)) for lo, hi in pre[i]] for i in range(N)]
     k = sum(js.size for step in unstable for js in step)
     P = 1 << k
     on_all = ((np.arange(P)[:, None] >> np.arange(k)[None, :]) & 1).astype(bool)  # (P, k): pattern bits
@@ -629,7 +620,7 @@ def _patterns(net: _Net, x: FloatArray, shift: FloatArray, bounds: _CopyBounds) 
         for layer in range(net.hidden):
             A = net.W[layer] @ A
             a = a @ net.W[layer].T + net.b[layer]
-            lo = bounds.pre[i][layer][0]
+            lo = pre[i][layer][0]
             js = unstable[i][layer]
             mask = np.broadcast_to(lo >= 0.0, (P, lo.size)).copy()
             if js.size:
@@ -1186,6 +1177,7 @@ class CellSearch:
         u_cols = np.arange(d)
         for c, live_rows in zip(keep, live, strict=True):
             cb, shift = cell.copies[c], self.shifts[c]
+            cb_pre = cb.pre
             x_cols: FloatArray | None = None  # columns of x_i (None: x_0, a constant)
             for i in range(N):
                 ui = u_cols[i * nu : (i + 1) * nu]
@@ -1199,7 +1191,7 @@ class CellSearch:
                 for layer in range(net.hidden):
                     if layer:
                         Win, const = net.W[layer], net.b[layer].copy()
-                    lo, hi = cb.pre[i][layer]
+                    lo, hi = cb_pre[i][layer]
                     n_l = lo.size
                     a_cols = ncol + np.arange(n_l)
                     ncol += n_l
