@@ -23,7 +23,7 @@ from milpreach._validation import (
 )
 from milpreach.errors import ShapeError, SolverError, ValidationError
 
-__all__ = ["Box", "HPolytope", "Zonotope", "pontryagin_difference"]
+__all__ = ["Box", "HPolytope", "Zonotope", "pontryagin_difference", "shrunk_box"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -102,9 +102,7 @@ class Box:
             los = [np.broadcast_to(b.lower, (n, b.dim)) for b in boxes]
             his = [np.broadcast_to(b.upper, (n, b.dim)) for b in boxes]
             return cls._trusted(np.concatenate(los, axis=1), np.concatenate(his, axis=1))
-        return cls._trusted(
-            np.concatenate([b.lower for b in boxes]), np.concatenate([b.upper for b in boxes])
-        )
+        return cls._trusted(np.concatenate([b.lower for b in boxes]), np.concatenate([b.upper for b in boxes]))
 
     @classmethod
     def hull(cls, points: ArrayLike) -> Box:
@@ -739,9 +737,28 @@ class HPolytope:
 
 
 # ====================================================================== Pontryagin difference
-def pontryagin_difference(
-    A: Box | HPolytope, B: Box | Zonotope | HPolytope
-) -> Box | HPolytope | None:
+def shrunk_box(lower: FloatArray, upper: FloatArray, up: FloatArray, down: FloatArray) -> Box | None:
+    r"""``Box(lower, upper) ⊖ S`` from the supports of ``S``: ``up`` = :math:`h_S(e_i)`, ``down`` = :math:`h_S(-e_i)`.
+
+    The box case of :func:`pontryagin_difference` for callers that already have the
+    supports (no validation): None when a support is infinite or the bounds cross by more
+    than ``1e-12`` times the scale of the box; bounds crossing by less meet at their midpoint.
+    """
+    hi = upper - up
+    lo = lower + down
+    if not (np.all(np.isfinite(hi)) and np.all(np.isfinite(lo))):
+        return None  # S unbounded (or empty) along some axis
+    cross = lo - hi
+    if not np.any(cross > 0):  # the usual case: nothing crosses
+        return Box._trusted(lo, hi)
+    scale = 1.0 + np.maximum(np.abs(lower), np.abs(upper))
+    if np.any(cross > 1e-12 * scale):
+        return None
+    mid = np.where(cross > 0, (lo + hi) / 2.0, 0.0)
+    return Box._trusted(np.where(cross > 0, mid, lo), np.where(cross > 0, mid, hi))
+
+
+def pontryagin_difference(A: Box | HPolytope, B: Box | Zonotope | HPolytope) -> Box | HPolytope | None:
     r"""The Pontryagin difference :math:`A \ominus B = \{x : x + b \in A \;\forall b \in B\}`.
 
     Parameters
@@ -769,16 +786,7 @@ def pontryagin_difference(
         a = _single_box("A", A)
         _same_dim("pontryagin_difference", a, B)
         eye = np.eye(a.dim)
-        up = a.upper - _support(B, eye)
-        lo = a.lower + _support(B, -eye)
-        if not (np.all(np.isfinite(up)) and np.all(np.isfinite(lo))):
-            return None  # B unbounded (or empty) along some axis
-        scale = 1.0 + np.maximum(np.abs(a.lower), np.abs(a.upper))
-        cross = lo - up
-        if np.any(cross > 1e-12 * scale):
-            return None
-        mid = np.where(cross > 0, (lo + up) / 2.0, 0.0)
-        return Box._trusted(np.where(cross > 0, mid, lo), np.where(cross > 0, mid, up))
+        return shrunk_box(a.lower, a.upper, _support(B, eye), _support(B, -eye))
     if isinstance(A, HPolytope):
         _same_dim("pontryagin_difference", A, B)
         shrink = _support(B, A.H) if A.n_constraints else np.zeros(0)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
 from milpreach.errors import ShapeError, ValidationError
-from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference
+from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference, shrunk_box
 
 
 def random_directions(n: int, k: int, seed: int = 0) -> np.ndarray:
@@ -333,8 +333,7 @@ class TestZonotopePoints:
 
     def test_to_hpolytope_needs_full_dimension(self) -> None:
         msg = (
-            "Zonotope.to_hpolytope needs a full-dimensional zonotope; "
-            "its 2 generators span a space of dimension 1 < 2."
+            "Zonotope.to_hpolytope needs a full-dimensional zonotope; its 2 generators span a space of dimension 1 < 2."
         )
         with pytest.raises(ValidationError, match=re.escape(msg)):
             Zonotope([0.0, 0.0], [[1.0, 2.0], [1.0, 2.0]]).to_hpolytope()
@@ -424,6 +423,21 @@ class TestPontryagin:
         np.testing.assert_allclose(out.lower, box.center, atol=1e-15)
         assert out.volume() == 0.0
 
+    def test_shrunk_box_from_supports(self) -> None:
+        # [l + h_S(-e), u - h_S(e)]: supports up = (0.5, 0.25), down = (1.0, 0.0)
+        out = shrunk_box(np.array([0.0, -1.0]), np.array([4.0, 1.0]), np.array([0.5, 0.25]), np.array([1.0, 0.0]))
+        assert isinstance(out, Box)
+        np.testing.assert_array_equal(out.lower, [1.0, -1.0])
+        np.testing.assert_array_equal(out.upper, [3.5, 0.75])
+        # bounds crossing by rounding (1e-14, under 1e-12 of the scale) meet at their midpoint
+        lo, hi = np.array([-1.0]), np.array([1.0])
+        point = shrunk_box(lo, hi, np.array([1.0 + 1e-14]), np.array([1.0]))
+        assert point is not None
+        assert point.lower[0] == point.upper[0] == pytest.approx(-0.5e-14, abs=1e-16)
+        # crossing by more is empty, and so is an infinite support
+        assert shrunk_box(lo, hi, np.array([1.5]), np.array([1.0])) is None
+        assert shrunk_box(lo, hi, np.array([np.inf]), np.array([0.0])) is None
+
     def test_empty_difference_is_none(self) -> None:
         assert pontryagin_difference(Box([0.0], [1.0]), Box([-1.0], [1.0])) is None
         P = HPolytope.from_box(Box([0.0, 0.0], [1.0, 1.0]))
@@ -442,9 +456,13 @@ class TestPontryagin:
         # (A ⊖ B) ⊕ B ⊆ A, sampled
         rng = np.random.default_rng(0)
         base = Box([-8.0, -6.0], [9.0, 7.0])
-        A: Box | HPolytope = base if kind == "box" else HPolytope(
-            np.concatenate([np.eye(2), -np.eye(2), [[1.0, 1.0], [1.0, -2.0]]]),
-            np.concatenate([base.upper, -base.lower, [10.0, 12.0]]),
+        A: Box | HPolytope = (
+            base
+            if kind == "box"
+            else HPolytope(
+                np.concatenate([np.eye(2), -np.eye(2), [[1.0, 1.0], [1.0, -2.0]]]),
+                np.concatenate([base.upper, -base.lower, [10.0, 12.0]]),
+            )
         )
         diff = pontryagin_difference(A, zono2)
         assert diff is not None

@@ -321,36 +321,6 @@ def test_first_chunk_follows_the_decay_of_the_spectral_radius() -> None:
 
 
 # ====================================================================== U ⊖ K Z ⊖ W
-@pytest.mark.parametrize("seed", range(8))
-def test_box_minus_is_pontryagin_difference(seed: int) -> None:
-    from milpreach.control.tube import _box_minus
-    from milpreach.sets import pontryagin_difference
-
-    rng = np.random.default_rng(seed)
-    n = 1 + seed % 3
-    U = Box(-rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 2.0, n))
-    for scale in (0.1, 0.5, 1.0, 3.0):
-        S = Zonotope(0.2 * rng.normal(size=n), scale * rng.normal(size=(n, 4)))
-        up = S.center + np.abs(S.generators).sum(axis=1)
-        down = -S.center + np.abs(S.generators).sum(axis=1)
-        expected = pontryagin_difference(U, S)
-        got = _box_minus(U.lower, U.upper, up, down)
-        assert (got is None) == (expected is None)
-        if got is not None and expected is not None:
-            np.testing.assert_array_equal(got.lower, expected.lower)
-            np.testing.assert_array_equal(got.upper, expected.upper)
-    # bounds crossing by rounding meet at their midpoint, as in pontryagin_difference
-    box = Box(np.full(n, -1.0), np.full(n, 1.0))
-    S = Box(np.full(n, -1.0 - 1e-14), np.full(n, 1.0))
-    expected = pontryagin_difference(box, S)
-    # a box's supports as pontryagin_difference computes them (the tube's for W)
-    got = _box_minus(box.lower, box.upper, S.center + S.radius, -S.center + S.radius)
-    assert got is not None and expected is not None
-    np.testing.assert_array_equal(got.lower, expected.lower)
-    np.testing.assert_array_equal(got.upper, expected.upper)
-    assert _box_minus(box.lower, box.upper, np.full(n, np.inf), np.ones(n)) is None
-
-
 @pytest.mark.parametrize("seed", [0, 3])
 def test_tube_sets_are_the_public_set_operations(seed: int) -> None:
     from milpreach.sets import pontryagin_difference

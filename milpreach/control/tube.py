@@ -38,7 +38,7 @@ from milpreach.control.mpc import (
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.tube_sets import _check_symmetric, _dlqr_checked, _mrpi_checked, blas_single_threaded
 from milpreach.errors import ShapeError, SolverError, ValidationError
-from milpreach.sets import Box, HPolytope, Zonotope
+from milpreach.sets import Box, HPolytope, Zonotope, shrunk_box
 
 __all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at", "tube_sets_from_linearization"]
 
@@ -164,31 +164,10 @@ def _problem_data(prob: RobustTracking) -> _ProblemData:
         return data
 
 
-def _box_minus(box_lower: FloatArray, box_upper: FloatArray, up: FloatArray, down: FloatArray) -> Box | None:
-    """``Box(box_lower, box_upper) ⊖ S`` from the supports ``up`` = :math:`h_S(e_i)`, ``down`` = :math:`h_S(-e_i)`.
-
-    :func:`~milpreach.sets.pontryagin_difference`'s box case, the same operations and
-    tolerance (bounds crossing by at most ``1e-12`` times the scale meet at their
-    midpoint), without its type checks and support products with the identity.
-    """
-    hi = box_upper - up
-    lo = box_lower + down
-    if not (np.all(np.isfinite(hi)) and np.all(np.isfinite(lo))):
-        return None
-    cross = lo - hi
-    if not np.any(cross > 0):  # the usual case: no bound crosses, nothing to meet
-        return Box._trusted(lo, hi)
-    scale = 1.0 + np.maximum(np.abs(box_lower), np.abs(box_upper))
-    if np.any(cross > 1e-12 * scale):
-        return None
-    mid = np.where(cross > 0, (lo + hi) / 2.0, 0.0)
-    return Box._trusted(np.where(cross > 0, mid, lo), np.where(cross > 0, mid, hi))
-
-
 def _controls(U: Box, up: FloatArray, down: FloatArray, data: _ProblemData) -> Box | None:
     """``U ⊖ S ⊖ W`` from the supports of ``S`` (``up``: :math:`h_S(e_i)`, ``down``: :math:`h_S(-e_i)`).
 
-    Two :func:`_box_minus` in a row; when no bound crosses in either (the usual case) the
+    Two :func:`~milpreach.sets.shrunk_box` in a row; when no bound crosses in either (the usual case) the
     same numbers are formed once, without the intermediate box.
     """
     hi = U.upper - up
@@ -197,8 +176,8 @@ def _controls(U: Box, up: FloatArray, down: FloatArray, data: _ProblemData) -> B
     lo_w = lo + data.w_lower
     if np.isfinite(hi_w).all() and np.isfinite(lo_w).all() and (lo <= hi).all() and (lo_w <= hi_w).all():
         return Box._trusted(lo_w, hi_w)
-    U1 = _box_minus(U.lower, U.upper, up, down)
-    return None if U1 is None else _box_minus(U1.lower, U1.upper, data.w_upper, data.w_lower)
+    U1 = shrunk_box(U.lower, U.upper, up, down)
+    return None if U1 is None else shrunk_box(U1.lower, U1.upper, data.w_upper, data.w_lower)
 
 
 def tube_sets_at(
