@@ -1436,9 +1436,10 @@ class CellSearch:
     ) -> int:
         """Bound the root box and fill the heap; returns the root's unstable neurons over all copies.
 
-        The root is bounded in one batched CROWN call with the children its split would
-        make (:meth:`_bisect`, as many as :meth:`_split` makes of a lone cell): on the
-        shipped models the root has far too many activation patterns for a leaf, and its
+        At ``N = 1`` the root is bounded in one batched CROWN call with the children its
+        split would make (:meth:`_bisect`, as many as :meth:`_split` makes of a lone
+        cell); at ``N > 1`` they are bounded after it. On the shipped models the root
+        has far too many activation patterns for a leaf, and its
         separable bound, heuristic point and relaxation QP would only delay the split
         that follows (its children's bounds are at least as tight, and their heuristic
         points as good). The root is then split at once — counted as one processed cell
@@ -1453,7 +1454,11 @@ class CellSearch:
         if self._controls_infeasible(root_lo, root_hi):
             # nothing to search (the root's CROWN still counts its unstable neurons)
             kids = None
-        if kids is not None:
+        # one CROWN call for the root and its children pays at N = 1 (short searches); at
+        # N > 1 the root goes alone first, so that a root proven infeasible by its state
+        # boxes (reach-linear's at N = 3) costs no children
+        speculate = kids is not None and self.N == 1
+        if kids is not None and speculate:
             lo_all = np.concatenate([root_lo.reshape(1, -1), kids[0]]).reshape(-1, self.N, self.nu)
             hi_all = np.concatenate([root_hi.reshape(1, -1), kids[1]]).reshape(-1, self.N, self.nu)
         else:
@@ -1471,11 +1476,12 @@ class CellSearch:
         if lb >= self.upper - self.gap_tol() or self._infeasible(root_lo, root_hi, bounds[0]):
             return root_unstable
         self.nodes += 1
-        n_kids = lo_all.shape[0] - 1
-        for k, child in self._new_cells(lo_all[1:], hi_all[1:], np.full(n_kids, lb), bounds[1:]):
+        kid_lo, kid_hi = kids[0].reshape(-1, self.N, self.nu), kids[1].reshape(-1, self.N, self.nu)
+        kid_bounds = bounds[1:] if speculate else self._bounds(kid_lo, kid_hi, self.shifts)
+        for k, child in self._new_cells(kid_lo, kid_hi, np.full(kid_lo.shape[0], lb), kid_bounds):
             child.splits = levels
             heapq.heappush(heap, (child.lb, next(counter), child))
-            self._offer_centre(lo_all[1 + k], hi_all[1 + k], certify, quick)
+            self._offer_centre(kid_lo[k], kid_hi[k], certify, quick)
         return root_unstable
 
     def _n_patterns(self, cell: _Cell) -> int:
