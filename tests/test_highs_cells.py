@@ -108,13 +108,80 @@ def test_triangle_bound_is_exact_without_unstable_neurons() -> None:
 def test_searches_with_and_without_the_triangle_bound_find_the_same_optimum(seed: int) -> None:
     problem = problem_of(seed, hidden=(6, 6))
     plain = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=None)).run()
-    tri = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0))
+    tri = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False))
     res = tri.run()
     assert plain.status is res.status is SolveStatus.OPTIMAL
     assert tri.info["triangle_qps"] > 0
     assert res.upper == pytest.approx(plain.upper, abs=1e-7)
     assert res.lower <= plain.upper + 1e-7 and plain.lower <= res.upper + 1e-7
     assert res.u is not None and problem.violation(res.u) <= problem.feas_tol
+
+
+def _root_cell(search: CellSearch) -> _Cell:
+    lo, hi = search.p.lower.copy(), search.p.upper.copy()
+    return _Cell(lo, hi, -np.inf, search._bounds(lo[None], hi[None], search.shifts)[0])
+
+
+def test_the_triangle_bound_is_solved_only_where_the_crown_qp_leaves_the_cell_open() -> None:
+    # The root box of a random net has far more than 16 activation patterns: a large cell.
+    problem = problem_of(0, bound=50.0)
+    options = CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False)
+    search = CellSearch(problem, options)
+    search.nodes = 1
+    crown = search._relaxation_lb(_root_cell(search))
+    assert math.isfinite(crown)
+    # an incumbent below CROWN's bound: its QP prunes the cell, no triangle QP is solved
+    search.upper = crown - 1.0
+    cell = _root_cell(search)
+    assert search._process(cell, None) == "push"
+    assert cell.lb == pytest.approx(crown) and "triangle_qps" not in search.info
+    # no incumbent: the triangle QP bounds the cell too, at least as high as CROWN's
+    search = CellSearch(problem, options)
+    search.nodes = 1
+    cell = _root_cell(search)
+    assert search._process(cell, None) == "push"
+    assert search.info["triangle_qps"] == 1
+    assert cell.lb >= crown - 1e-6 * (1.0 + abs(crown))
+    # the adaptive rule before it switches on: CROWN's QP alone
+    search = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0))
+    search.nodes = 1
+    cell = _root_cell(search)
+    search._process(cell, None)
+    assert "triangle_qps" not in search.info and cell.lb == pytest.approx(crown)
+
+
+def test_the_adaptive_rule_switches_on_once_the_open_cells_stop_decreasing() -> None:
+    search = CellSearch(problem_of(0), CellOptions(triangle_after=8000))
+    dummy = object()
+
+    def look(nodes: int, lbs: list[float]) -> bool:
+        search.nodes = nodes
+        search._watch_frontier([(lb, k, dummy) for k, lb in enumerate(lbs)])  # type: ignore[misc]
+        return search._tri_on
+
+    assert not look(7999, [0.0] * 500)  # before triangle_after: not even counted
+    assert not look(8000, [0.0] * 300)  # the first count
+    assert not look(9000, [0.0] * 900)  # within the window of 2048 cells: no new count
+    assert not look(10048, [0.0] * 200)  # fewer open cells: CROWN's bounds converge
+    # an incumbent of 1.0: the 150 cells bounded above it are not open any more
+    search.upper = 1.0
+    assert not look(12096, [0.0] * 199 + [2.0] * 150)
+    assert "triangle_on_at" not in search.info
+    assert look(14144, [0.0] * 199 + [0.5])  # as many as at the last count
+    assert search.info["triangle_on_at"] == 14144
+    assert look(14145, [])  # on for the rest of the search
+
+
+def test_the_triangle_bound_is_never_switched_on_without_triangle_after() -> None:
+    for adaptive in (True, False):
+        search = CellSearch(problem_of(0), CellOptions(triangle_after=None, triangle_adaptive=adaptive))
+        for nodes in range(0, 20000, 2048):
+            search.nodes = nodes
+            search._watch_frontier([(0.0, 0, object())])  # type: ignore[list-item]
+        assert "triangle_on_at" not in search.info
+        search.nodes = 1
+        search._process(_root_cell(search), None)
+        assert "triangle_qps" not in search.info
 
 
 # ====================================================================== the sparse QP bound

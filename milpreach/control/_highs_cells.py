@@ -26,10 +26,10 @@ module splits the box into cells:
   exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated;
 - other cells are bisected along their widest coordinate (several times in one round
   while the frontier is small); cells whose bound cannot beat the incumbent are pruned;
-- once a search runs into thousands of cells (deep networks, where CROWN's
-  per-coordinate bounds are loose), a cell too large for a leaf is bounded by the QP over
-  the triangle relaxation of all its neurons (:meth:`CellSearch._triangle_lb`), certified
-  the same way;
+- once the open cells stop decreasing after thousands of cells (deep networks, where
+  CROWN's per-coordinate bounds stay loose on small cells), a cell too large for a leaf
+  that CROWN's QP leaves open is bounded by the QP over the triangle relaxation of all its
+  neurons (:meth:`CellSearch._triangle_lb`), certified the same way;
 - the minimizers of the cells' relaxations are tried as incumbents (primal heuristic).
 
 A leaf's best point is offered to a *certifier* (the adversary of the ``exact``
@@ -202,11 +202,20 @@ class CellOptions:
         cells are queued: measured 0.6-0.75x the time of a fixed 8 on a 3-step search of
         11 000 cells, the same cells either way).
     triangle_after : int or None
-        After this many cells, a cell too large for a leaf is bounded by the triangle
-        relaxation QP (:meth:`CellSearch._triangle_lb`: every neuron of every live copy,
-        a few ms per cell) instead of the QP over CROWN's linear bounds; None: never.
-        Steps that close within the first cells (nearly all) never pay for it; on the
-        searches of 10^4-10^5 cells it replaces many cells by one bound.
+        No cell is bounded by the triangle relaxation QP (:meth:`CellSearch._triangle_lb`:
+        every neuron of every live copy, 3-10 ms per cell where a cell otherwise takes
+        0.4-0.9 ms) within the first this many cells; None: never. Steps that close
+        within them (nearly all) never pay for it.
+    triangle_adaptive : bool
+        True: after ``triangle_after`` cells, switch the triangle QP on only once the
+        open cells stop decreasing (:meth:`CellSearch._watch_frontier`); False: on from
+        ``triangle_after`` cells, whatever the search does (a fixed threshold). Either
+        way it bounds only the cells too large for a leaf that CROWN's QP left open.
+        Fixed thresholds win or lose by 2-3x on models of the same shapes: measured
+        (CPU seconds of one step, 2000 against None) 11.4 against 4.2 and 10.0 against
+        2.9 on two 3-hidden-layer steps, 15 against 26 and 34 against not closed after
+        56 s (125 000 cells) on two others, 2x on the Pendulum at N = 5; the adaptive
+        rule took 5.4, 3.9, 15.9 and 54.7 s there, and the time of None on the Pendulum.
     """
 
     max_patterns: int = 16
@@ -217,7 +226,8 @@ class CellOptions:
     qp: str = "highs"
     min_width: float = 1e-9
     batch: int = 8
-    triangle_after: int | None = 2000
+    triangle_after: int | None = 8000
+    triangle_adaptive: bool = True
 
 
 @dataclass(frozen=True)
@@ -541,6 +551,10 @@ Certifier = Callable[[FloatArray], Certification]
 _MAX_LEVELS = 5
 _SPLIT_TARGET = 4
 
+# The adaptive triangle rule (CellSearch._watch_frontier) compares the open cells every
+# _FRONTIER_WINDOW cells processed.
+_FRONTIER_WINDOW = 2048
+
 
 class CellSearch:
     """Branch and bound over control cells for one :class:`CellProblem`.
@@ -584,6 +598,9 @@ class CellSearch:
         self._certify: Certifier | None = None
         self._quick: Callable[[FloatArray], bool] | None = None
         self._sep_points = np.zeros((0, self.d))
+        # the triangle rule (see _watch_frontier)
+        self._tri_on = not options.triangle_adaptive
+        self._frontier: tuple[int, int] | None = None  # (cells processed, open cells) at the last look
 
     # ------------------------------------------------------------------ scenarios
     def _add_shift(self, w: FloatArray) -> bool:
@@ -1202,21 +1219,30 @@ class CellSearch:
             n_pat <<= min(cell.copies[c].unstable, 62)
         if n_pat > o.max_patterns:
             n = len(cell.copies)
-            after = o.triangle_after
-            if cell.triangle < n and after is not None and self.nodes > after:
-                cell.triangle = cell.relaxed = n
-                bound = self._triangle_lb(cell)
-            elif cell.relaxed < n:
+            raised = False
+            if cell.relaxed < n:
                 cell.relaxed = n
                 bound = self._relaxation_lb(cell)
-            else:
-                return "split"
-            if bound == math.inf:
-                return "drop"
-            if bound > cell.lb:
-                cell.lb = bound
-                return "push"
-            return "split"
+                if bound == math.inf:
+                    return "drop"
+                raised = bound > cell.lb
+                cell.lb = max(cell.lb, bound)
+            after = o.triangle_after
+            # the triangle QP only where CROWN's QP left the cell open (it costs 5-20 of them)
+            if (
+                self._tri_on
+                and cell.triangle < n
+                and after is not None
+                and self.nodes > after
+                and cell.lb < self.upper - self.gap_tol()
+            ):
+                cell.triangle = n
+                bound = self._triangle_lb(cell)
+                if bound == math.inf:
+                    return "drop"
+                if bound > cell.lb:
+                    cell.lb, raised = bound, True
+            return "push" if raised else "split"
         self.leaves += 1
         self.max_leaf_unstable = max(self.max_leaf_unstable, sum(cell.copies[c].unstable for c in keep))
         lower, u, err = self._leaf(cell)
@@ -1232,6 +1258,35 @@ class CellSearch:
         # the leaf's best point was not usable (infeasible by rounding at a kink, or not
         # certified without a new scenario): split it, or give up on it when too narrow
         return "split"
+
+    def _watch_frontier(self, heap: list[tuple[float, int, _Cell]]) -> None:
+        """The adaptive triangle rule: switch the triangle QP on once the open cells stop decreasing.
+
+        From ``triangle_after`` cells on, every ``_FRONTIER_WINDOW`` cells, the queued
+        cells whose bound is below the incumbent are counted. When they are at least as
+        many as at the last count, splitting under CROWN's bounds opens cells as fast as
+        it closes them, and the triangle QP bounds every large cell that CROWN's QP leaves
+        open for the rest of the search. A search that converges under CROWN's bounds
+        (its queue shrinking from its peak on) never pays for triangle QPs (3-10 ms each,
+        5-15 cells' time), which save their cost only where CROWN's bounds stay loose.
+
+        Measured, a queue of open cells against the cells processed: rising to a peak
+        (1 300-5 300 open cells at 2 500-6 000 cells) and then falling on the steps where
+        the triangle QP lost (the Pendulum at N = 5 and two 3-hidden-layer steps), flat
+        at 2 200-3 000 from 3 000 cells on, or rising by 0.75 per cell, on the two where
+        it won. Decided on counts alone, so a search is reproducible.
+        """
+        after = self.o.triangle_after
+        if self._tri_on or after is None or self.nodes < after:
+            return
+        if self._frontier is not None and self.nodes < self._frontier[0] + _FRONTIER_WINDOW:
+            return
+        cut = self.upper - self.gap_tol()
+        n_open = sum(1 for item in heap if item[0] < cut)
+        if self._frontier is not None and n_open >= self._frontier[1]:
+            self._tri_on = True
+            self.info["triangle_on_at"] = self.nodes
+        self._frontier = (self.nodes, n_open)
 
     def _offer_centre(
         self, lo: FloatArray, hi: FloatArray, certify: Certifier | None, quick: Callable[[FloatArray], bool] | None
@@ -1292,6 +1347,7 @@ class CellSearch:
             parents += [cell] * lo.shape[0]
         if not parents:
             return
+        self._watch_frontier(heap)
         lo_all = np.concatenate(los).reshape(-1, self.N, self.nu)
         hi_all = np.concatenate(his).reshape(-1, self.N, self.nu)
         lbs = np.array([c.lb for c in parents])
