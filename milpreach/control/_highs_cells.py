@@ -214,8 +214,10 @@ class CellOptions:
         Fixed thresholds win or lose by 2-3x on models of the same shapes: measured
         (CPU seconds of one step, 2000 against None) 11.4 against 4.2 and 10.0 against
         2.9 on two 3-hidden-layer steps, 15 against 26 and 34 against not closed after
-        56 s (125 000 cells) on two others, 2x on the Pendulum at N = 5; the adaptive
-        rule took 5.4, 3.9, 15.9 and 54.7 s there, and the time of None on the Pendulum.
+        56 s (125 000 cells) on two others, 41-44 against 22-28 on three Pendulum N = 5
+        searches. The adaptive rule processes the same cells as None on the first two
+        and on the Pendulum, and took 15.9 s and 54.7 s (closed, 23 800 cells) on the
+        other two.
     """
 
     max_patterns: int = 16
