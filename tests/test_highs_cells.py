@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from milpreach.bounds.crown import crown_preactivations
-from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell, _crown, _Net
+from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
 from milpreach.control._highs_qp import SmallQP, _farkas_2d, _farkas_2d_batch, _solve_2d, sparse_qp_lower_bound
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
@@ -373,27 +372,6 @@ def test_farkas_certificates_of_a_batch_are_those_of_each_system() -> None:
     batch = _farkas_2d_batch(rows, rhs)
     assert batch.tolist() == [_farkas_2d(rows[p], rhs[p]) for p in range(40)]
     assert batch.any() and not batch.all()
-
-
-@pytest.mark.parametrize("hidden", [(), (8,), (16, 8), (6, 6, 6)])
-def test_the_cells_crown_equals_crown_preactivations(hidden: tuple[int, ...]) -> None:
-    # _crown (the cell search's CROWN, arranged for small batches) against the library's,
-    # with batches of 1, 33 and 300 boxes (past the chunk size)
-    dyn = random_nndm(len(hidden), hidden=hidden)
-    net = _Net(dyn)
-    rng = np.random.default_rng(len(hidden))
-    for B in (1, 33, 300):
-        c = rng.normal(size=(B, 4))
-        r = rng.uniform(0.0, 1.0, (B, 4))
-        pre_ref, _, out_ref = crown_preactivations(dyn.net, c - r, c + r)
-        pre, out = _crown(net, c - r, c + r)
-        assert len(pre) == len(pre_ref) == len(hidden)
-        for (lo, hi), (lo_r, hi_r) in zip(pre, pre_ref, strict=True):
-            np.testing.assert_allclose(lo, lo_r, rtol=1e-12, atol=1e-12)
-            np.testing.assert_allclose(hi, hi_r, rtol=1e-12, atol=1e-12)
-        for a, a_r in zip(out, out_ref, strict=True):
-            assert a.shape == a_r.shape
-            np.testing.assert_allclose(a, a_r, rtol=1e-12, atol=1e-12)
 
 
 def test_a_batch_of_cells_is_infeasible_where_each_cell_is() -> None:

@@ -61,7 +61,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from milpreach._validation import FloatArray, readonly
-from milpreach.bounds.crown import relu_relaxation
+from milpreach.bounds.crown import crown_preactivations
 from milpreach.control._highs_qp import SmallQP, sparse_qp_lower_bound
 from milpreach.nndm import NNDM
 from milpreach.solvers.status import SolveStatus
@@ -328,104 +328,6 @@ class _Net:
         self.W = [np.asarray(w) for w in dyn.net.weights]
         self.b = [np.asarray(b) for b in dyn.net.biases]
         self.hidden = len(self.W) - 1
-        # CROWN's backward pass of layer j starts from [W_j; -W_j] (upper bounds of the
-        # output and of its negation) with bias [b_j; -b_j]: the same for every cell
-        self.lam0 = [np.concatenate([w, -w]) for w in self.W]
-        # [max(L, 0), min(L, 0)]: the first step back of _backward in one product
-        self.lam0_split = [np.concatenate([np.maximum(lam, 0.0), np.minimum(lam, 0.0)], axis=1) for lam in self.lam0]
-        self.bias0 = [np.concatenate([b, -b]) for b in self.b]
-        self.abs_W0T = np.abs(self.W[0]).T
-        self.W0T = self.W[0].T
-
-
-def _backward(
-    net: _Net, j: int, relax: list[tuple[FloatArray, FloatArray, FloatArray]], batch: int
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    r"""Linear bounds ``(A_lo, b_lo, A_up, b_up)`` of affine layer ``j``'s output in the network input.
-
-    :func:`milpreach.bounds.crown._backward`, arranged for small batches. The pass
-    starts from :math:`\Lambda = [W_j; -W_j]`, the same for every cell, so its first step
-    back through hidden layer :math:`i = j - 1` (slopes ``su``/``sl`` and intercept
-    ``tu`` per cell) is, with :math:`\Lambda^\pm` its positive and negative parts,
-
-    .. math:: \Lambda^+ \operatorname{diag}(s_u) W_i + \Lambda^- \operatorname{diag}(s_l) W_i
-              = [\Lambda^+\ \Lambda^-] \begin{bmatrix} \operatorname{diag}(s_u) W_i \\
-                \operatorname{diag}(s_l) W_i \end{bmatrix},
-
-    one matrix product for the whole batch (and likewise the bias), without the
-    ``(B, 2m, n)`` temporaries of the general step; later steps (signs that depend on
-    the cell) take the general step, with every weight product over the flattened batch.
-    """
-    m = net.W[j].shape[0]
-    if j == 0:  # no hidden layer before j: the bounds are the layer itself
-        lam = np.broadcast_to(net.lam0[j], (batch, 2 * m, net.lam0[j].shape[1]))
-        bias = np.broadcast_to(net.bias0[j], (batch, 2 * m))
-        return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
-    su, tu, sl = relax[j - 1]
-    Wi, bi = net.W[j - 1], net.b[j - 1]
-    n, n_in = Wi.shape
-    split = net.lam0_split[j]
-    if m > n_in:
-        # the scaled weights (2n, B, n_in) are smaller than the coefficients (B, 2m, n)
-        Y = np.concatenate([su.T[:, :, None] * Wi[:, None, :], sl.T[:, :, None] * Wi[:, None, :]])
-        lam = (split @ Y.reshape(2 * n, batch * n_in)).reshape(2 * m, batch, n_in).transpose(1, 0, 2)
-        bias = (split @ np.concatenate([(tu + su * bi).T, (sl * bi).T])).T + net.bias0[j]
-    else:
-        # few outputs (the last layer): the coefficients themselves are small
-        lam = net.lam0[j] * np.where(net.lam0[j] > 0.0, su[:, None, :], sl[:, None, :])
-        bias = tu @ split[:, :n].T + (lam.reshape(batch * 2 * m, n) @ bi).reshape(batch, 2 * m) + net.bias0[j]
-        lam = (lam.reshape(batch * 2 * m, n) @ Wi).reshape(batch, 2 * m, n_in)
-    for i in range(j - 2, -1, -1):
-        su, tu, sl = relax[i]
-        # positive coefficients take the upper line (slope su, intercept tu), negative the lower
-        pos = lam > 0.0
-        bias = bias + np.einsum("bkn,bn->bk", np.where(pos, lam, 0.0), tu)
-        lam = lam * np.where(pos, su[:, None, :], sl[:, None, :])
-        flat = lam.reshape(batch * 2 * m, -1)
-        bias = bias + (flat @ net.b[i]).reshape(batch, 2 * m)
-        lam = (flat @ net.W[i]).reshape(batch, 2 * m, -1)
-    return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
-
-
-# Batches are bounded in chunks: temporaries that stay in cache are faster (as in bounds/crown.py)
-_CHUNK = 128
-
-
-def _crown(
-    net: _Net, lower: FloatArray, upper: FloatArray
-) -> tuple[list[tuple[FloatArray, FloatArray]], tuple[FloatArray, FloatArray, FloatArray, FloatArray]]:
-    """CROWN over input boxes ``(B, n_in)``: every hidden layer's pre-activation bounds and the output's linear bounds.
-
-    The same bounds as :func:`milpreach.bounds.crown.crown_preactivations` (up to
-    rounding), computed by :func:`_backward`.
-    """
-    B = lower.shape[0]
-    if B > _CHUNK:
-        parts = [_crown(net, lower[i : i + _CHUNK], upper[i : i + _CHUNK]) for i in range(0, B, _CHUNK)]
-        cat = np.concatenate
-        pre_c = [(cat([q[0][h][0] for q in parts]), cat([q[0][h][1] for q in parts])) for h in range(net.hidden)]
-        return pre_c, (
-            cat([q[1][0] for q in parts]),
-            cat([q[1][1] for q in parts]),
-            cat([q[1][2] for q in parts]),
-            cat([q[1][3] for q in parts]),
-        )
-    c = (lower + upper) / 2.0
-    r = (upper - lower) / 2.0
-    pre: list[tuple[FloatArray, FloatArray]] = []
-    relax: list[tuple[FloatArray, FloatArray, FloatArray]] = []
-    for j in range(net.hidden):
-        if j == 0:  # the first layer is affine in the input: interval arithmetic is exact
-            mid = c @ net.W0T + net.b[0]
-            rad = r @ net.abs_W0T
-            lo, hi = mid - rad, mid + rad
-        else:
-            A_lo, b_lo, A_up, b_up = _backward(net, j, relax, B)
-            lo = _einsum_mv(A_lo, c) + b_lo - _einsum_mv(np.abs(A_lo), r)
-            hi = _einsum_mv(A_up, c) + b_up + _einsum_mv(np.abs(A_up), r)
-        pre.append((lo, hi))
-        relax.append(relu_relaxation(lo, hi))
-    return pre, _backward(net, net.hidden, relax, B)
 
 
 class _BoundsBatch:
@@ -542,7 +444,7 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
         cols = slice(i * nu, (i + 1) * nu)
         zlo = np.concatenate([Rlo, slo_c[:, i]], axis=1)
         zhi = np.concatenate([Rhi, shi_c[:, i]], axis=1)
-        pre, (A_lo, b_lo, A_up, b_up) = _crown(net, zlo, zhi)
+        pre, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(net.net, zlo, zhi)
         pres.append(pre)
         P = eye + dt * A_lo[:, :, :nx]
         Qm = eye + dt * A_up[:, :, :nx]
