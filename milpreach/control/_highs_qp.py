@@ -771,9 +771,13 @@ def sparse_qp_lower_bound(
     rhs = np.concatenate([e, b, hi, -lo])
     settings = clarabel.DefaultSettings()  # type: ignore[attr-defined]
     settings.verbose = False
-    settings.tol_gap_abs = 1e-10
-    settings.tol_gap_rel = 1e-10
-    settings.tol_feas = 1e-10
+    # looser than the dense QPs' 1e-10: only the certified bound below is used, and its
+    # loss of tightness (about the tolerance) costs no cells, while the last interior-point
+    # iterations do cost time (measured: 10-13% of two 3-hidden-layer N = 3 steps whose
+    # cells are mostly triangle QPs, the same cells)
+    settings.tol_gap_abs = 1e-7
+    settings.tol_gap_rel = 1e-7
+    settings.tol_feas = 1e-8
     cones = [clarabel.ZeroConeT(k), clarabel.NonnegativeConeT(m + 2 * n)]  # type: ignore[attr-defined]
     Hc = sp.coo_array(H)
     up = Hc.row <= Hc.col
