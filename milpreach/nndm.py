@@ -119,14 +119,23 @@ class NNDM:
         k = U.shape[-2]
         batched = X0.ndim == 2 or U.ndim == 3
         n = max(X0.shape[0] if X0.ndim == 2 else 1, U.shape[0] if U.ndim == 3 else 1)
-        X = np.broadcast_to(np.atleast_2d(X0), (n, self.state_dim)).copy()
-        U3 = np.broadcast_to(U if U.ndim == 3 else U[None], (n, k, self.control_dim))
-        traj = np.empty((n, k + 1, self.state_dim))
-        traj[:, 0] = X
-        for i in range(k):
-            X = self._step(X, U3[:, i])
-            traj[:, i + 1] = X
+        X = np.broadcast_to(np.atleast_2d(X0), (n, self.state_dim))
+        traj = self._rollout(X, np.broadcast_to(U if U.ndim == 3 else U[None], (n, k, self.control_dim)))
         return traj if batched else traj[0]
+
+    def _rollout(self, X0: FloatArray, U: FloatArray) -> FloatArray:
+        """Trusted batched rollout: ``X0`` ``(n, n_x)``, ``U`` ``(n, k, n_u)`` already perturbed -> ``(n, k + 1, n_x)``.
+
+        :meth:`rollout`'s arithmetic without its validation, for inner code on numbers it
+        validated or made (the MPC steps call it several times per step).
+        """
+        n, k = U.shape[0], U.shape[1]
+        traj = np.empty((n, k + 1, self.state_dim))
+        traj[:, 0] = X = X0
+        for i in range(k):
+            X = self._step(X, U[:, i])
+            traj[:, i + 1] = X
+        return traj
 
     def _controls(self, name: str, value: Any) -> FloatArray:
         arr = as_float_array(name, value)

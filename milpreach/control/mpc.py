@@ -373,15 +373,10 @@ def _casadi_serialized(method: Callable[..., Any]) -> Callable[..., Any]:
 def _rollout(dyn: Any, x: FloatArray, u: FloatArray) -> FloatArray:
     """``dyn.rollout(x, u)`` for trusted ``x`` ``(n_x,)`` and ``u`` ``(N, n_u)``, shape ``(N + 1, n_x)``.
 
-    The same arithmetic as :meth:`NNDM.rollout` (equal to the last bit) without its input
-    validation, which cost 0.08 ms of a 2 ms step; the controllers call it on numbers they
-    validated or made.
+    :meth:`NNDM._rollout`: the same arithmetic without the input validation, which cost
+    0.08 ms of a 2 ms step; the controllers call it on numbers they validated or made.
     """
-    xs = np.empty((u.shape[0] + 1, x.shape[0]))
-    xs[0] = x
-    for i in range(u.shape[0]):
-        xs[i + 1] = xs[i] + dyn.dt * dyn.net.forward(np.concatenate([xs[i], u[i]])[None])[0]
-    return xs
+    return np.asarray(dyn._rollout(x[None], u[None])[0])
 
 
 class _BufferedFunction:
