@@ -208,92 +208,38 @@ def test_shared_powers_and_the_unit_box_give_the_loop_s(seed: int) -> None:
     np.testing.assert_array_equal(alone[2], main[2])
 
 
-# ====================================================================== the DARE without SciPy's checks
-@pytest.mark.parametrize("seed", range(8))
-def test_lean_dare_is_scipys_to_the_bit(seed: int) -> None:
-    from scipy.linalg import solve_discrete_are
-
-    from milpreach.control.tube_sets import _solve_dare
-
+# ====================================================================== the gain on checked inputs
+@pytest.mark.parametrize("seed", range(4))
+def test_checked_dlqr_is_dlqr(seed: int) -> None:
+    # the tube's path (inputs checked once per problem) gives dlqr's K and P, and the
+    # stabilizing closed loop: P solves the DARE, A + B K is Schur stable
     rng = np.random.default_rng(seed)
     n, m = 2 + seed % 3, 1 + seed % 2
     A = np.eye(n) + 0.3 * rng.normal(size=(n, n))
     B = rng.normal(size=(n, m))
     L = rng.normal(size=(n, n))
-    Q = (L @ L.T + 0.1 * np.eye(n)) * 10.0 ** (seed - 4)  # scales that make SciPy balance
+    Q = (L @ L.T + 0.1 * np.eye(n)) * 10.0 ** (seed - 2)
     Q = (Q + Q.T) / 2
     R = np.diag(rng.uniform(0.01, 2.0, size=m))
-    assert_scipys_dare(_solve_dare(A, B, Q, R), solve_discrete_are(A, B, Q, R))
-    K, P, _ = _dlqr_checked(A, B, Q, R, exactly_symmetric=True)
+    K, P, rho = _dlqr_checked(A, B, Q, R)
     K2, P2 = dlqr(A, B, Q, R)
     np.testing.assert_array_equal(K, K2)
     np.testing.assert_array_equal(P, P2)
+    residual = Q + A.T @ P @ A - A.T @ P @ B @ np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A) - P
+    assert np.abs(residual).max() <= 1e-9 * (1.0 + np.abs(P).max())
+    assert rho == pytest.approx(float(np.abs(np.linalg.eigvals(A + B @ K)).max()), rel=1e-12) and rho < 1.0
 
 
-def assert_scipys_dare(got: np.ndarray, expected: np.ndarray) -> None:
-    """The lean DARE against SciPy's: the same LAPACK calls in the same order, so bitwise here.
-
-    Bitwise equality holds for the SciPy this was written against (1.17); another SciPy
-    may reorder its steps, so the test asks for agreement to rounding of the solution's
-    scale, which is what the tube needs.
-    """
-    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-12 * float(np.abs(expected).max()))
-
-
-def test_lean_dare_fails_as_scipy_does() -> None:
+def test_checked_dlqr_fails_as_dlqr_does() -> None:
     # an unstabilisable pair: the mode at 1.5 is not reached by B
     A, B = np.diag([1.5, 0.5]), np.array([[0.0], [1.0]])
     Q, R = np.eye(2), np.eye(1)
-    with pytest.raises(ValidationError) as scipy_error:
+    with pytest.raises(ValidationError) as public_error:
         dlqr(A, B, Q, R)
-    with pytest.raises(ValidationError) as lean_error:
-        _dlqr_checked(A, B, Q, R, exactly_symmetric=True)
-    assert str(lean_error.value) == str(scipy_error.value)
-    assert str(lean_error.value).startswith("dlqr: ")
-
-
-@pytest.mark.parametrize("seed", range(24, 40))
-def test_lean_dare_is_scipys_to_the_bit_on_ill_scaled_and_one_state_systems(seed: int) -> None:
-    # one state, three inputs, near-unit-circle modes and Q of 1e-4 .. 1e4: every LAPACK path
-    from scipy.linalg import solve_discrete_are
-
-    from milpreach.control.tube_sets import _solve_dare
-
-    rng = np.random.default_rng(seed)
-    n = 1 + seed % 4
-    m = 1 + (seed // 4) % 3
-    A = np.eye(n) + 0.3 * rng.normal(size=(n, n))
-    if seed % 5 == 0:
-        A[:, 0] = 0.0
-        A[0, 0] = 0.999  # a slow mode, reached only through B
-    B = rng.normal(size=(n, m)) * 10.0 ** rng.uniform(-3, 1)
-    L = rng.normal(size=(n, n))
-    Q = (L @ L.T + 0.1 * np.eye(n)) * 10.0 ** rng.uniform(-4, 4)
-    Q = (Q + Q.T) / 2
-    R = np.diag(rng.uniform(0.01, 2.0, size=m))
-    assert_scipys_dare(_solve_dare(A, B, Q, R), solve_discrete_are(A, B, Q, R))
-
-
-@pytest.mark.parametrize(
-    ("A", "B"),
-    [
-        (np.diag([1.5, 0.5]), np.array([[0.0], [1.0]])),  # the mode at 1.5 is not reached by B
-        (np.array([[2.0]]), np.zeros((1, 1))),  # one unstable state, no input
-    ],
-)
-def test_lean_dare_raises_scipys_errors(A: np.ndarray, B: np.ndarray) -> None:
-    from scipy.linalg import solve_discrete_are
-
-    from milpreach.control.tube_sets import _solve_dare
-
-    Q, R = np.eye(A.shape[0]), np.eye(B.shape[1])
-    with pytest.raises(np.linalg.LinAlgError) as scipy_error:
-        solve_discrete_are(A, B, Q, R)
-    with pytest.raises(np.linalg.LinAlgError) as lean_error:
-        _solve_dare(A, B, Q, R)
-    assert str(lean_error.value) == str(scipy_error.value) == "Failed to find a finite solution."
-    with pytest.raises(ValueError, match=re.escape("array must not contain infs or NaNs")):
-        _solve_dare(np.full_like(A, np.nan), B, Q, R)
+    with pytest.raises(ValidationError) as checked_error:
+        _dlqr_checked(A, B, Q, R)
+    assert str(checked_error.value) == str(public_error.value)
+    assert str(checked_error.value).startswith("dlqr: ")
 
 
 # ====================================================================== chunks of powers
@@ -358,7 +304,7 @@ def test_tube_sets_are_the_public_set_operations(seed: int) -> None:
 # ====================================================================== LAPACK without numpy.linalg's wrappers
 @pytest.mark.parametrize("seed", range(6))
 def test_small_lapack_calls_are_numpys(seed: int) -> None:
-    from milpreach.control.tube_sets import _complement, _singular_values, _solve, _spectral_radius
+    from milpreach.control.tube_sets import _complement, _solve, _spectral_radius
 
     rng = np.random.default_rng(seed)
     n = 1 + seed % 4
@@ -367,7 +313,6 @@ def test_small_lapack_calls_are_numpys(seed: int) -> None:
     # the same LAPACK routines: equal to rounding on any build (bitwise on this one)
     assert _spectral_radius(A) == pytest.approx(float(np.abs(np.linalg.eigvals(A)).max()), rel=1e-13)
     np.testing.assert_allclose(_solve(A, b), np.linalg.solve(A, b), rtol=1e-12, atol=1e-300)
-    np.testing.assert_allclose(_singular_values(A), np.linalg.svd(A, compute_uv=False), rtol=1e-13)
     G = rng.normal(size=(n + 1, n))  # rank n in R^(n+1): a one-column complement
     N = _complement(G)
     assert N.shape == (n + 1, 1)

@@ -317,7 +317,7 @@ def _fresh_sets(
     if data.lqr_error is not None:
         raise ValidationError(data.lqr_error)
     with blas_single_threaded():
-        K, _, rho = _dlqr_checked(A, B, prob.Q, prob.R, exactly_symmetric=True)
+        K, _, rho = _dlqr_checked(A, B, prob.Q, prob.R)
         W = data.W  # B W, as W.linear_map(B) computes it, without re-validating B
         approx = _mrpi_checked(A + B @ K, rho, Zonotope._trusted(B @ W.center, B @ W.generators), eps, terms, relative)
         Z = approx.zonotope

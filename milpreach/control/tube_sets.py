@@ -162,14 +162,6 @@ def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.asarray(x, dtype=np.float64)
 
 
-def _singular_values(a: FloatArray) -> FloatArray:
-    """``np.linalg.svd(a, compute_uv=False)``: ``dgesdd`` without vectors."""
-    _, sv, _, info = _lapack().dgesdd(a, compute_uv=0)
-    if info > 0:
-        raise np.linalg.LinAlgError("SVD did not converge")
-    return np.asarray(sv, dtype=np.float64)
-
-
 def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> tuple[FloatArray, FloatArray]:
     r"""Infinite-horizon discrete-time LQR gain, with the sign convention ``u = K x``.
 
@@ -221,26 +213,22 @@ def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> tuple[FloatA
 
 
 def _dlqr_checked(
-    Am: FloatArray, Bm: FloatArray, Qm: FloatArray, Rm: FloatArray, *, exactly_symmetric: bool = False
+    Am: FloatArray, Bm: FloatArray, Qm: FloatArray, Rm: FloatArray
 ) -> tuple[FloatArray, FloatArray, float]:
     """:func:`dlqr` on checked inputs (shapes, symmetry, ``R > 0``); also the spectral radius of ``A + B K``.
 
     The tube checks ``Q`` and ``R`` once per problem, not once per step (about 60 us).
-    ``exactly_symmetric``: ``Q`` and ``R`` equal their transposes bitwise and all four
-    are finite (a :class:`~milpreach.control.problem.RobustTracking`'s are), so
-    SciPy's argument checks can be skipped (:func:`_solve_dare`).
+    ``P`` is SciPy's ``solve_discrete_are`` (already symmetric: it returns ``(x + x^T) / 2``).
     """
     from scipy.linalg import solve_discrete_are
 
     try:
-        P = _solve_dare(Am, Bm, Qm, Rm) if exactly_symmetric else solve_discrete_are(Am, Bm, Qm, Rm)
+        P = np.asarray(solve_discrete_are(Am, Bm, Qm, Rm), dtype=np.float64)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ValidationError(
             f"dlqr: the Riccati equation has no stabilising solution ({exc}); check that (A, B) is "
             "stabilisable and that no mode of A on the unit circle is unobservable through Q."
         ) from None
-    if not exactly_symmetric:  # _solve_dare's (x + x^T) / 2 is symmetric to the bit already
-        P = np.asarray((P + P.T) / 2.0, dtype=np.float64)
     BtP = Bm.T @ P  # (the left-to-right products of B^T P B and B^T P A share it)
     K = -_solve(Rm + BtP @ Bm, BtP @ Am)
     rho = _spectral_radius(Am + Bm @ K)
@@ -250,194 +238,6 @@ def _dlqr_checked(
             "check that (A, B) is stabilisable."
         )
     return readonly(K), readonly(P), rho
-
-
-# LAPACK workspace sizes of _solve_dare, by routine and shape: the sizes SciPy's own
-# workspace queries return (asked once; the answer depends on the shape only)
-_DARE_WORK: dict[tuple[str, int, int], int] = {}
-
-
-def _no_sort(*_: Any) -> None:
-    """The ordering callback of an unsorted ``dgges`` (never called with ``sort_t=0``)."""
-    return None
-
-
-def _dare_work(routine: str, rows: int, cols: int) -> int:
-    """The optimal ``lwork`` of ``dgeqrf`` / ``dorgqr`` / ``dgges`` for this shape (the query SciPy makes)."""
-    key = (routine, rows, cols)
-    found = _DARE_WORK.get(key)
-    if found is None:
-        from scipy.linalg import lapack
-
-        a = np.zeros((rows, cols), order="F")
-        if routine == "geqrf":
-            work = lapack.dgeqrf(a, lwork=-1)[-2]
-        elif routine == "orgqr":
-            work = lapack.dorgqr(a, np.zeros(cols), lwork=-1)[-2]
-        else:
-            work = lapack.dgges(_no_sort, a, a, lwork=-1)[-2]
-        found = _DARE_WORK[key] = int(work[0])
-    return found
-
-
-# The constant part of _solve_dare's pencils, by the bytes of (q, r) and the shapes
-_PENCILS: dict[tuple[bytes, bytes, int, int], tuple[FloatArray, FloatArray]] = {}
-_PENCILS_SIZE = 32
-
-
-def _pencil_template(q: FloatArray, r: FloatArray, m: int, n: int) -> tuple[FloatArray, FloatArray]:
-    """SciPy's DARE pencil ``H``, ``J`` with the ``q``, ``r`` and identity blocks filled and zeros for ``a``, ``b``.
-
-    The tube solves the DARE of one problem's ``Q`` and ``R`` at every step, so these
-    blocks are written once per ``(Q, R)``: the same values in the same places as SciPy's.
-    Read-only; the caller copies them before filling in ``a`` and ``b``.
-    """
-    key = (q.tobytes(), r.tobytes(), m, n)
-    found = _PENCILS.get(key)
-    if found is None:
-        size = 2 * m + n
-        H = np.zeros((size, size))
-        H[m : 2 * m, :m] = -q
-        H[m : 2 * m, m : 2 * m] = np.eye(m)
-        H[2 * m :, 2 * m :] = r
-        J = np.zeros_like(H)
-        J[:m, :m] = np.eye(m)
-        if len(_PENCILS) >= _PENCILS_SIZE:  # a bound for callers with many (q, r); dicts are thread safe
-            _PENCILS.clear()
-        found = _PENCILS[key] = (readonly(H), readonly(J))
-    return found
-
-
-def _solve_dare(a: FloatArray, b: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
-    """``scipy.linalg.solve_discrete_are(a, b, q, r)`` (balanced, no ``e``, no ``s``) without its wrappers.
-
-    The same steps and LAPACK routines, with the same arguments, as SciPy's
-    ``_solve_discrete_are`` (SciPy 1.x: the balanced symplectic pencil, deflated by a QR
-    of its ``R`` columns, the ordered QZ, the stable subspace; Arnold and Laub 1984),
-    hence the same ``P`` to the bit (checked on 4000 random systems of 1 to 5 states,
-    failures included): ``dgebal``, ``dgeqrf``/``dorgqr``, ``dgges`` then ``dtgsen``,
-    ``dgetrf``, ``dtrtrs`` called directly (SciPy's own LAPACK), and the singular values
-    of the conditioning test by ``dgesdd``. What is left out is the Python around them:
-    SciPy's argument checks, batching decorators, the re-validation in
-    ``matrix_balance``, ``qr``, ``ordqz``, ``lu`` and ``solve_triangular``, and the
-    ``Q``/``R`` blocks of the pencil are written once per ``(Q, R)``
-    (:func:`_pencil_template`): about 100 us per call instead of SciPy's 290 us on the
-    tube's 2x2 and 3x3 systems. The checks it skips are passed by construction by a
-    :class:`~milpreach.control.problem.RobustTracking`'s exactly symmetric ``Q``, ``R``;
-    non-finite entries still fail as in SciPy.
-
-    Raises
-    ------
-    numpy.linalg.LinAlgError, ValueError
-        With SciPy's messages, when no finite stabilising solution is found.
-    """
-    import warnings
-
-    from scipy.linalg import LinAlgWarning, lapack
-
-    m, n = b.shape
-    H0, J0 = _pencil_template(q, r, m, n)
-    H = H0.copy()
-    H[:m, :m] = a
-    H[:m, 2 * m :] = b
-    J = J0.copy()
-    J[m : 2 * m, m : 2 * m] = a.T
-    J[2 * m :, m : 2 * m] = -b.T
-    # balancing that keeps the symplectic structure (diag(D, D^-1), powers of 2)
-    M = np.abs(H) + np.abs(J)
-    if not np.isfinite(M).all():  # SciPy's check of its inputs (every entry of a, b, q, r is in M)
-        raise ValueError("array must not contain infs or NaNs")
-    M.ravel()[:: M.shape[0] + 1] = 0.0  # np.fill_diagonal(M, 0.0) (M is contiguous: ravel is a view)
-    factors = lapack.dgebal(M, scale=1, permute=0)[3].tolist()  # matrix_balance(M, separate=1, permute=0)
-    # gebal scales by powers of 2, so SciPy's allclose(sca, 1) is "every factor is 1", and
-    # its log2 / round / 2 ** steps are exact: the same factors by Python's float arithmetic
-    # (round: half to even, as np.round)
-    balanced = any(f != 1.0 for f in factors)
-    if balanced:
-        logs = [math.log2(f) for f in factors]
-        half = [float(round((logs[m + i] - logs[i]) / 2)) for i in range(m)]
-        sca = np.array([2.0**h for h in half] + [2.0**-h for h in half] + factors[2 * m :])
-        scale = sca[:, None] * np.reciprocal(sca)
-        H *= scale
-        J *= scale
-    # deflate the pencil by the R columns: qr(H[:, -n:])'s full Q, by geqrf then orgqr
-    rows = 2 * m + n
-    qr_, tau, _, _ = lapack.dgeqrf(H[:, -n:], lwork=_dare_work("geqrf", rows, n))
-    full = np.empty((rows, rows), order="F")
-    full[:, :n] = qr_
-    q_of_qr, _, _ = lapack.dorgqr(full, tau, lwork=_dare_work("orgqr", rows, rows), overwrite_a=1)
-    H = q_of_qr[:, n:].T.dot(H[:, : 2 * m])
-    J = q_of_qr[:, n:].T.dot(J[:, : 2 * m])
-    # ordqz(H, J, sort="iuc"): the QZ by gges, its eigenvalues inside the unit circle first by tgsen
-    size = 2 * m
-    AA, BB, _, ar, ai, beta, vsl, vsr, _, info = lapack.dgges(
-        _no_sort, H, J, lwork=_dare_work("gges", size, size), overwrite_a=1, overwrite_b=1, sort_t=0
-    )
-    if info < 0:
-        raise ValueError(f"Illegal value in argument {-info} of gges")
-    if 0 < info <= size:
-        warnings.warn(
-            "The QZ iteration failed. (a,b) are not in Schur form, but ALPHAR(j), ALPHAI(j), and "
-            f"BETA(j) should be correct for J={info - 1},...,N",
-            LinAlgWarning,
-            stacklevel=3,
-        )
-    elif info == size + 1:
-        raise np.linalg.LinAlgError("Something other than QZ iteration failed")
-    elif info == size + 2:
-        raise np.linalg.LinAlgError(
-            "After reordering, roundoff changed values of some complex eigenvalues so that leading "
-            "eigenvalues in the Generalized Schur form no longer satisfy sort=True. This could also "
-            "be due to scaling."
-        )
-    elif info == size + 3:
-        raise np.linalg.LinAlgError("Reordering failed in <s,d,c,z>tgsen")
-    # SciPy's _iuc: |alpha / beta| < 1, False for beta = 0. The same complex division on
-    # every entry: beta = 0 gives inf or nan, never inside, without _iuc's mask
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inside = np.abs((ar + ai * 1.0j) / beta) < 1.0
-    reordered = lapack.dtgsen(inside, AA, BB, vsl, vsr, ijob=0, lwork=4 * size + 16, liwork=1)
-    u, info = reordered[6], reordered[-1]
-    if info < 0:
-        raise ValueError(f"Illegal value in argument {-info} of tgsen")
-    if info == 1:
-        raise ValueError(
-            "Reordering of (A, B) failed because the transformed matrix pair (A, B) would be too far "
-            "from generalized Schur form; the problem is very ill-conditioned. (A, B) may have been "
-            "partially reordered."
-        )
-    u00, u10 = u[:m, :m], u[m:, :m]
-    # lu(u00) = P L U: getrf's factors (L below the diagonal, unit; U on and above it)
-    # and its row swaps; the triangular solves read only their own triangle of `lu_`
-    if not np.isfinite(u00).all():  # lu's check_finite
-        raise ValueError("array must not contain infs or NaNs")
-    lu_, pivots, _ = lapack.dgetrf(u00)
-    order = np.arange(m)
-    for i, p in enumerate(pivots):
-        order[i], order[p] = order[p], order[i]
-    upper = np.where(_strictly_lower(m), 0.0, lu_)  # np.triu(lu_), its own where
-    singular = _singular_values(upper)  # numpy.linalg.cond(uu)'s, as SciPy
-    # cond = s_max / s_min, inf for a singular (finite) upper, as numpy.linalg.cond
-    largest, smallest = float(singular[0]), float(singular[-1])
-    cond = math.inf if smallest == 0.0 else largest / smallest
-    if 1 / cond < np.spacing(1.0):
-        raise np.linalg.LinAlgError("Failed to find a finite solution.")
-    if not np.isfinite(u10).all():  # solve_triangular's check_finite
-        raise ValueError("array must not contain infs or NaNs")
-    inner, _ = lapack.dtrtrs(lu_.T, u10.T, lower=1, trans=0, unitdiag=0)  # U^T y = u10^T
-    solved, _ = lapack.dtrtrs(lu_.T, inner, lower=0, trans=0, unitdiag=1)  # L^T z = y
-    x = np.empty((solved.shape[1], m))
-    x[:, order] = solved.T  # (.).dot(P^T): P^T permutes the columns, exactly
-    if balanced:
-        x *= sca[:m, None] * sca[:m]
-    # the deviation from symmetry flags eigenvalues near the unit circle (SciPy's test,
-    # with numpy.linalg.norm's 1-norm: the largest column sum)
-    u_sym = u00.T.dot(u10)
-    n_u_sym = np.abs(u_sym).sum(axis=0).max()
-    u_sym = u_sym - u_sym.T
-    if np.abs(u_sym).sum(axis=0).max() > max(np.spacing(1000.0), 0.1 * n_u_sym):
-        raise np.linalg.LinAlgError("The associated symplectic pencil has eigenvalues too close to the unit circle")
-    return np.asarray((x + x.T) / 2, dtype=np.float64)
 
 
 # ====================================================================== mRPI
@@ -501,14 +301,6 @@ def _disturbance(W: Zonotope | Box, n: int) -> Zonotope:
 def _identity(n: int) -> FloatArray:
     """The read-only ``n x n`` identity, one object per ``n`` (the unit box's generators and facets)."""
     return readonly(np.eye(n))
-
-
-@functools.lru_cache(maxsize=16)
-def _strictly_lower(n: int) -> FloatArray:
-    """The mask below the diagonal of an ``n x n`` matrix, as ``np.triu`` builds it (``np.tri(n, k=-1)``)."""
-    mask = np.tri(n, n, k=-1, dtype=bool)
-    mask.flags.writeable = False
-    return mask
 
 
 def _is_identity(G: FloatArray) -> bool:
