@@ -249,6 +249,64 @@ def test_a_large_frontier_bisects_once() -> None:
     assert len(heap) == 8
 
 
+def test_earlier_steps_controls_are_split_first_and_finer() -> None:
+    # N = 3, n_u = 2: u_0 drives the neurons of 3 steps, u_2 of one; widths relative to the
+    # root box are weighted by sqrt(3), sqrt(2), 1
+    problem = problem_of(0, N=3)
+    search = CellSearch(problem, CellOptions())
+    np.testing.assert_allclose(search.split_weight, np.sqrt([3.0, 3.0, 2.0, 2.0, 1.0, 1.0]))
+    lo, hi = problem.lower.reshape(1, -1), problem.upper.reshape(1, -1)
+
+    def coordinate_split(cell_lo: np.ndarray, cell_hi: np.ndarray) -> int:
+        kids = search._bisect(cell_lo, cell_hi, 1)
+        assert kids is not None
+        changed = np.flatnonzero(kids[0][0] != kids[0][1])  # the two children's lower corners
+        assert changed.size == 1
+        return int(changed[0])
+
+    assert coordinate_split(lo, hi) == 0  # all equally wide: the first step's
+    # step 0 halved (weighted 0.87), step 1 full (1.41): step 1
+    half0 = hi.copy()
+    half0[0, :2] = 0.0
+    assert coordinate_split(lo, half0) == 2
+    # steps 0 and 1 halved (0.87, 0.71), step 2 full (1): step 2
+    half01 = half0.copy()
+    half01[0, 2:4] = 0.0
+    assert coordinate_split(lo, half01) == 4
+
+
+def test_a_coordinate_narrower_than_min_width_is_not_split_whatever_its_weight() -> None:
+    problem = problem_of(0, N=3)
+    search = CellSearch(problem, CellOptions(min_width=0.3))
+    lo, hi = problem.lower.reshape(1, -1).copy(), problem.upper.reshape(1, -1).copy()
+    # step 0 at 0.25 of the root width (weighted 0.43 > 0.3, but itself below min_width),
+    # everything else at 0.2: no coordinate may be split
+    hi[0, :2] = lo[0, :2] + 0.25 * 4.0
+    hi[0, 2:] = lo[0, 2:] + 0.2 * 4.0
+    assert search._bisect(lo, hi, 1) is None
+    hi[0, 5] = lo[0, 5] + 0.4 * 4.0  # only u_2's second control is wide enough
+    kids = search._bisect(lo, hi, 3)
+    assert kids is not None
+    assert kids[0].shape[0] == 2  # one bisection, then nothing is wide enough
+    np.testing.assert_allclose(kids[0][1, 5] - kids[0][0, 5], 0.2 * 4.0)
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_the_optimum_does_not_depend_on_the_order_of_the_splits(seed: int) -> None:
+    problem = problem_of(seed, N=2, hidden=(6, 6))
+    weighted = CellSearch(problem, CellOptions()).run()
+    reversed_search = CellSearch(problem, CellOptions())
+    # the last step's controls first: other cells, the same certified optimum
+    reversed_search.split_weight = reversed_search.split_weight[::-1].copy()
+    other = reversed_search.run()
+    assert weighted.status is SolveStatus.OPTIMAL and other.status is SolveStatus.OPTIMAL
+    assert weighted.nodes != other.nodes
+    assert weighted.upper == pytest.approx(other.upper, rel=1e-7, abs=1e-7)
+    assert weighted.u is not None
+    # the answer is a real trajectory's cost
+    assert problem.cost(weighted.u.reshape(-1)) == pytest.approx(weighted.upper, rel=1e-9, abs=1e-9)
+
+
 def test_the_heuristic_offers_the_cheapest_candidate_and_only_if_it_improves() -> None:
     problem = problem_of(1, bound=50.0)
     search = CellSearch(problem, CellOptions())

@@ -24,8 +24,10 @@ module splits the box into cells:
 - a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
   neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
   exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated;
-- other cells are bisected along their widest coordinate (several times in one round
-  while the frontier is small); cells whose bound cannot beat the incumbent are pruned;
+- other cells are bisected along their widest coordinate relative to the root box, a
+  width of step ``i``'s controls weighted by ``sqrt(N - i)`` (they drive the neurons of
+  ``N - i`` steps), several times in one round while the frontier is small; cells whose
+  bound cannot beat the incumbent are pruned;
 - once the open cells stop decreasing after thousands of cells (deep networks, where
   CROWN's per-coordinate bounds stay loose on small cells), a cell too large for a leaf
   that CROWN's QP leaves open is bounded by the QP over the triangle relaxation of all its
@@ -688,6 +690,9 @@ class CellSearch:
         consts = _weights_of(problem.Q, problem.Qf, problem.R, N, self.net.nx)
         self._W_stack, self.Rb, self.lam_R, self.lam_Q, self.diag_Q, self.diag_R, self._q_flat = consts
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
+        # u_i drives the neurons of steps i..N-1 (N - i of them): the widest coordinate is
+        # taken relative to the root box and weighted by sqrt(N - i) (see _bisect)
+        self.split_weight = readonly(np.repeat(np.sqrt(np.arange(N, 0, -1, dtype=np.float64)), nu))
         self._coordinate_box = self._coordinate_rows()
         self.upper = math.inf
         self.best: FloatArray | None = None
@@ -1517,7 +1522,7 @@ class CellSearch:
         certify: Certifier | None,
         quick: Callable[[FloatArray], bool] | None,
     ) -> None:
-        """Bisect each cell along its widest coordinate (relative to the root box), or more than once.
+        """Bisect each cell along its widest weighted coordinate (:meth:`_bisect`), or more than once.
 
         While the frontier is small, each cell is bisected ``k <= 5`` times in one go
         (``2^k`` children, each level along the then widest coordinate) so that about
@@ -1561,6 +1566,23 @@ class CellSearch:
     def _bisect(self, lo: FloatArray, hi: FloatArray, levels: int) -> tuple[FloatArray, FloatArray] | None:
         """The children ``(2^k, d)`` of a cell ``(1, d)`` bisected ``k <= levels`` times, along the widest coordinates.
 
+        A coordinate's width is taken relative to the root box and weighted by
+        ``split_weight``: ``sqrt(N - i)`` for the controls of step ``i``, which drive the
+        neurons of ``N - i`` steps, so that the first steps' controls are split first
+        among equally wide ones and finer overall (at ``N = 5``, a first-step coordinate
+        of a quarter of the root's width is split before a last-step one of half).
+        Measured against the plain widest coordinate (cells, CPU s): Pendulum N = 5, 3
+        steps, tube 33 300 -> 16 700 cells (14.5 -> 7.4 s), exact 34 800 -> 20 500
+        (14.4 -> 9.1 s); four N = 3 steps of two controls on (16, 16, 16) networks 1-5%
+        fewer cells (6 600-23 700 cells; 55.3 -> 49.4 s on the slowest); ``N = 1``
+        unchanged (one weight, the same cells). Weights ``(N - i)^0.75`` and ``N - i``
+        took 9-12% fewer cells than ``sqrt`` on two Pendulum N = 5 steps but 13-47% more on
+        two of those N = 3 steps; the last steps first took 34-130% more. Strong branching
+        on the children's cheap bounds (all 2d halves in one CROWN call, split where the
+        worse child's bound rises most) took 7% more cells and 11x the CPU on one N = 3
+        step (without the triangle QP it had not closed after 83 000 cells).
+        Only widths above ``min_width`` compete.
+
         None when the cell is narrower than ``min_width`` everywhere (it is not split).
         """
         if float(((hi - lo)[0] / self.root_width).max()) <= self.o.min_width:
@@ -1569,7 +1591,7 @@ class CellSearch:
             width = (hi[0] - lo[0]) / self.root_width
             if width.max() <= self.o.min_width:
                 break
-            j = int(np.argmax(width))
+            j = int(np.argmax(np.where(width > self.o.min_width, width * self.split_weight, -1.0)))
             mid = (lo[:, j] + hi[:, j]) / 2.0
             lo = np.concatenate([lo, lo])
             hi = np.concatenate([hi, hi])
