@@ -1580,8 +1580,10 @@ class CellSearch:
         two of those N = 3 steps; the last steps first took 34-130% more. Strong branching
         on the children's cheap bounds (all 2d halves in one CROWN call, split where the
         worse child's bound rises most) took 7% more cells and 11x the CPU on one N = 3
-        step (without the triangle QP it had not closed after 83 000 cells).
-        Only widths above ``min_width`` compete.
+        step (without the triangle QP it had not closed after 83 000 cells). Splitting
+        where u_j widens CROWN's linear state bounds most (``sum |L_j| w_j``, free from
+        the cell's own bounds): 11% fewer cells than ``sqrt`` on the Pendulum, 2.4x more
+        on that N = 3 step. Only widths above ``min_width`` compete.
 
         None when the cell is narrower than ``min_width`` everywhere (it is not split).
         """
