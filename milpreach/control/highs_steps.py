@@ -212,9 +212,10 @@ class HighsStep(StepSolver):
         closes, so an ``exact`` answer is exact and the same on a fast machine and on a
         loaded one. Most steps close in well under a second, but at ``N = 3`` with two
         controls on a deep network (three hidden layers of 16, every neuron unstable over
-        the control box) a step takes thousands of cells and seconds to a minute (measured:
-        12-50 s CPU, 4 500-13 000 cells, on three such steps; the cells switch to the
-        triangle relaxation bound after 2 000 cells); a real-time loop should pass a
+        the control box) a step takes thousands of cells and seconds to a minute (measured
+        on four such steps: 1.9-49 s CPU, 6 500-22 500 cells; the triangle relaxation
+        bound switches on once the open cells stop decreasing after 8 000 cells); a
+        real-time loop should pass a
         limit (or ``node_limit``, the deterministic budget). A step stopped by it is
         ``FEASIBLE`` when a certified incumbent exists: that point is applied, ``cost``
         and ``upper_bound`` are its cost, ``lower_bound`` is the proven bound,
