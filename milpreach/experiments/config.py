@@ -309,9 +309,10 @@ def episode_seed(sweep_seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([sweep_seed, episode]).generate_state(1)[0])
 
 
-#: The exact MILP step at N = 5 took 15-46 s (Pendulum) and 170-480 s (DubinsCar) per
-#: step on the development machine, against about 0.4 s and 1 s at N = 3: the horizon
-#: study runs ``exact`` at N = 1 and 3 only.
+#: The exact step at N = 5 takes about 2 s (Pendulum) and 6 s (DubinsCar) per step in the
+#: benchmark (benchmarks/results.md), against 0.07 s and 0.35 s at N = 3: N = 5 would add
+#: about 18 CPU-minutes (5 episodes of each system) to a full protocol of 2 minutes, so the
+#: horizon study runs ``exact`` at N = 1 and 3 only.
 EXACT_HORIZONS = (1, 3)
 
 
