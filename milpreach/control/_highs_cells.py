@@ -55,6 +55,7 @@ import heapq
 import itertools
 import math
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -625,9 +626,9 @@ _FRONTIER_WINDOW = 2048
 
 _Weights = tuple[FloatArray, FloatArray, float, list[float], list[bool], bool, FloatArray]
 # Per-controller constants, computed once instead of at every step (each CellSearch is one
-# step): keyed by the weights' bytes and the horizon, and by the network's identity.
+# step): keyed by the weights' bytes and the horizon, and by the NNDM (weakly).
 _WEIGHTS: dict[tuple[bytes, bytes, bytes, tuple[int, ...], int], _Weights] = {}
-_NETS: dict[int, tuple[NNDM, _Net]] = {}
+_NETS: weakref.WeakKeyDictionary[NNDM, _Net] = weakref.WeakKeyDictionary()
 _CACHE_SIZE = 32
 
 
@@ -653,14 +654,11 @@ def _weights_of(Q: FloatArray, Qf: FloatArray, R: FloatArray, N: int, nx: int) -
 
 
 def _net_of(dyn: NNDM) -> _Net:
-    """The :class:`_Net` of ``dyn`` (kept while ``dyn`` is alive: the cache holds it)."""
-    hit = _NETS.get(id(dyn))
-    if hit is None or hit[0] is not dyn:
-        if len(_NETS) >= _CACHE_SIZE:
-            _NETS.clear()
-        hit = (dyn, _Net(dyn))
-        _NETS[id(dyn)] = hit
-    return hit[1]
+    """The :class:`_Net` of ``dyn``, kept for as long as ``dyn`` lives (its arrays are read-only)."""
+    found = _NETS.get(dyn)
+    if found is None:
+        found = _NETS[dyn] = _Net(dyn)
+    return found
 
 
 class CellSearch:
