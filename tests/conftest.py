@@ -23,6 +23,12 @@ def random_network(
     return ReLUNetwork(weights, biases)
 
 
+def seeded_nndm(seed: int, nx: int, nu: int, hidden: Sequence[int], scale: float, dt: float = 0.1) -> NNDM:
+    """An NNDM whose network is :func:`random_network` of widths ``[nx + nu, *hidden, nx]`` from ``seed``."""
+    net = random_network(np.random.default_rng(seed), [nx + nu, *hidden, nx], scale=scale)
+    return NNDM(net, nx, dt)
+
+
 def random_box(rng: np.random.Generator, n: int, radius: float = 1.0) -> Box:
     """A box with a Gaussian center and half-widths uniform in ``[0.05, radius]``."""
     return Box.linf(rng.normal(size=n), rng.uniform(0.05, radius, size=n))

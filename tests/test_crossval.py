@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import seeded_nndm
 
 from milpreach.control import crossval
 from milpreach.control.crossval import CheckRecord, CrossValidation, adversary, cross_validate
@@ -16,7 +17,6 @@ from milpreach.control.mpc import FORMULATIONS, StepContext
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepResult, StepStatus
 from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
 from milpreach.sets import Box
 from milpreach.systems import dubins_car, pendulum
@@ -25,11 +25,7 @@ DT = 0.1
 
 
 def random_nndm(seed: int, nx: int = 2, nu: int = 1, hidden: tuple[int, ...] = (8, 8), scale: float = 1.5) -> NNDM:
-    rng = np.random.default_rng(seed)
-    widths = [nx + nu, *hidden, nx]
-    Ws = [scale * rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(len(widths) - 1)]
-    bs = [0.3 * rng.normal(size=widths[i + 1]) for i in range(len(widths) - 1)]
-    return NNDM(ReLUNetwork(Ws, bs), nx, DT)
+    return seeded_nndm(seed, nx, nu, hidden, scale, DT)
 
 
 def small_problem(seed: int = 0, horizon: int = 1, eps: float = 0.2) -> RobustTracking:

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from conftest import seeded_nndm
 
 from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
 from milpreach.control._highs_qp import SmallQP, _farkas_2d, _farkas_2d_batch, _solve_2d, sparse_qp_lower_bound
-from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
 from milpreach.solvers.status import SolveStatus
 
@@ -18,11 +18,7 @@ DT = 0.1
 
 
 def random_nndm(seed: int, nx: int = 2, nu: int = 2, hidden: tuple[int, ...] = (8, 8), scale: float = 2.0) -> NNDM:
-    rng = np.random.default_rng(seed)
-    widths = [nx + nu, *hidden, nx]
-    Ws = [scale * rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(len(widths) - 1)]
-    bs = [0.3 * rng.normal(size=widths[i + 1]) for i in range(len(widths) - 1)]
-    return NNDM(ReLUNetwork(Ws, bs), nx, DT)
+    return seeded_nndm(seed, nx, nu, hidden, scale, DT)
 
 
 def box_rows(bound: float, step: int, nx: int = 2) -> StateRows:

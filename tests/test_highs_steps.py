@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from conftest import seeded_nndm
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -57,11 +58,7 @@ DOUBLE_INTEGRATOR = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def random_nndm(seed: int, nx: int = 2, nu: int = 1, hidden: tuple[int, ...] = (8, 8), scale: float = 1.0) -> NNDM:
-    rng = np.random.default_rng(seed)
-    widths = [nx + nu, *hidden, nx]
-    Ws = [scale * rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(len(widths) - 1)]
-    bs = [0.3 * rng.normal(size=widths[i + 1]) for i in range(len(widths) - 1)]
-    return NNDM(ReLUNetwork(Ws, bs), nx, DT)
+    return seeded_nndm(seed, nx, nu, hidden, scale, DT)
 
 
 def lqr_least_squares(

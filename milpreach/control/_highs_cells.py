@@ -58,7 +58,7 @@ import time
 import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -624,7 +624,18 @@ _SPLIT_TARGET = 4
 _FRONTIER_WINDOW = 2048
 
 
-_Weights = tuple[FloatArray, FloatArray, float, list[float], list[bool], bool, FloatArray]
+class _Weights(NamedTuple):
+    """The cost weights of a step problem in the shapes the search uses."""
+
+    W_stack: FloatArray  # Q, ..., Q, Qf stacked, (N, n_x, n_x)
+    Rb: FloatArray  # R's block diagonal, (N n_u, N n_u)
+    lam_R: float  # least eigenvalue of Rb
+    lam_Q: list[float]  # least eigenvalue of each stage weight
+    diag_Q: list[bool]
+    diag_R: bool
+    q_flat: FloatArray  # the stage weights' diagonals, concatenated, (N n_x,)
+
+
 # Per-controller constants, computed once instead of at every step (each CellSearch is one
 # step): keyed by the weights' bytes and the horizon, and by the NNDM (weakly).
 _WEIGHTS: dict[tuple[bytes, bytes, bytes, tuple[int, ...], int], _Weights] = {}
@@ -638,14 +649,14 @@ def _weights_of(Q: FloatArray, Qf: FloatArray, R: FloatArray, N: int, nx: int) -
     if key not in _WEIGHTS:
         weights = [Qf if i == N else Q for i in range(1, N + 1)]
         Rb = np.asarray(np.kron(np.eye(N), R), dtype=np.float64)
-        value: _Weights = (
-            readonly(np.stack(weights)) if weights else np.zeros((0, nx, nx)),
-            readonly(Rb),
-            float(np.linalg.eigvalsh(Rb).min()) if Rb.size else 0.0,
-            [float(np.linalg.eigvalsh(W).min()) for W in weights],
-            [bool(np.allclose(W, np.diag(np.diag(W)))) for W in weights],
-            bool(np.allclose(Rb, np.diag(np.diag(Rb)))),
-            readonly(np.concatenate([np.diag(W) for W in weights])) if weights else np.zeros(0),
+        value = _Weights(
+            W_stack=readonly(np.stack(weights)) if weights else np.zeros((0, nx, nx)),
+            Rb=readonly(Rb),
+            lam_R=float(np.linalg.eigvalsh(Rb).min()) if Rb.size else 0.0,
+            lam_Q=[float(np.linalg.eigvalsh(W).min()) for W in weights],
+            diag_Q=[bool(np.allclose(W, np.diag(np.diag(W)))) for W in weights],
+            diag_R=bool(np.allclose(Rb, np.diag(np.diag(Rb)))),
+            q_flat=readonly(np.concatenate([np.diag(W) for W in weights])) if weights else np.zeros(0),
         )
         if len(_WEIGHTS) >= _CACHE_SIZE:
             _WEIGHTS.clear()
@@ -685,8 +696,9 @@ class CellSearch:
         self.weights = problem.stage_weights()
         e0 = problem.x - problem.refs[0]
         self.c0 = float(e0 @ problem.Q @ e0)
-        consts = _weights_of(problem.Q, problem.Qf, problem.R, N, self.net.nx)
-        self._W_stack, self.Rb, self.lam_R, self.lam_Q, self.diag_Q, self.diag_R, self._q_flat = consts
+        k = _weights_of(problem.Q, problem.Qf, problem.R, N, self.net.nx)
+        self._W_stack, self.Rb, self.lam_R, self._q_flat = k.W_stack, k.Rb, k.lam_R, k.q_flat
+        self.lam_Q, self.diag_Q, self.diag_R = k.lam_Q, k.diag_Q, k.diag_R
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
         # u_i drives the neurons of steps i..N-1 (N - i of them): the widest coordinate is
         # taken relative to the root box and weighted by sqrt(N - i) (see _bisect)
@@ -769,24 +781,8 @@ class CellSearch:
         )
         return [flat[k * S : (k + 1) * S] for k in range(B)]
 
-    def _box_lb(self, cell_lo: FloatArray, cell_hi: FloatArray, nominal: _CopyBounds) -> float:
-        """Cost bound from the nominal state boxes alone (cheap, for every new cell)."""
-        lb = self.c0
-        refs = self.p.refs
-        for i in range(self.N):
-            r = refs[i + 1]
-            dist = np.maximum(0.0, np.maximum(nominal.slo[i] - r, r - nominal.shi[i]))
-            W = self.weights[i]
-            lb += float(dist**2 @ np.diag(W)) if self.diag_Q[i] else self.lam_Q[i] * float(dist @ dist)
-        du = np.maximum(0.0, np.maximum(cell_lo.reshape(-1), -cell_hi.reshape(-1)))
-        if self.diag_R:
-            lb += float(du**2 @ np.diag(self.Rb))
-        else:
-            lb += self.lam_R * float(du @ du)
-        return lb
-
     def _box_lbs(self, lo: FloatArray, hi: FloatArray, noms: Sequence[_CopyBounds]) -> FloatArray:
-        """:meth:`_box_lb` of a batch of cells ``(B, N, n_u)``, vectorized: shape ``(B,)``."""
+        """Cost bounds ``(B,)`` of cells ``(B, N, n_u)`` from the nominal state boxes alone (cheap: every new cell)."""
         B = lo.shape[0]
         slo = _gather(noms, "slo")  # (B, N, n_x)
         shi = _gather(noms, "shi")
@@ -935,20 +931,12 @@ class CellSearch:
 
     def _infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray, copies: Sequence[_CopyBounds]) -> bool:
         """True when some row is violated on the whole cell (sound: boxes are outer bounds)."""
-        tol = self.p.feas_tol
-        for c, cb in enumerate(copies):
-            rows = self.p.nominal_rows if c == 0 else self.p.scenario_rows
-            for r in rows:
-                Hp, Hn = np.maximum(r.H, 0.0), np.minimum(r.H, 0.0)
-                low = Hp @ cb.slo[r.step - 1] + Hn @ cb.shi[r.step - 1]
-                if np.any(low > r.h + tol):
-                    return True
-        return self._controls_infeasible(cell_lo, cell_hi)
+        return bool(self._infeasible_batch(cell_lo[None], cell_hi[None], [copies])[0])
 
     def _infeasible_batch(self, lo: FloatArray, hi: FloatArray, bounds: Sequence[Sequence[_CopyBounds]]) -> Any:
-        """:meth:`_infeasible` of a batch of cells ``(B, N, n_u)``, vectorized: a bool array ``(B,)``."""
+        """Per cell of a batch ``(B, N, n_u)``, whether some row is violated on all of it: a bool array ``(B,)``."""
         B = lo.shape[0]
-        out = np.zeros(B, dtype=bool)
+        out = self._controls_infeasible(lo, hi)
         tol = self.p.feas_tol
         for c in range(len(bounds[0]) if B else 0):
             copies = [b[c] for b in bounds]
@@ -959,22 +947,17 @@ class CellSearch:
             for r in rows:
                 low = slo[:, r.step - 1] @ np.maximum(r.H, 0.0).T + shi[:, r.step - 1] @ np.minimum(r.H, 0.0).T
                 out |= np.any(low > r.h + tol, axis=1)
-        G, g = self.p.G, self.p.g
-        if G is not None and g is not None and G.shape[0]:
-            lo2, hi2 = lo.reshape(B, -1), hi.reshape(B, -1)
-            low = lo2 @ np.maximum(G, 0.0).T + hi2 @ np.minimum(G, 0.0).T
-            out |= np.any(low > g + tol, axis=1)
         return out
 
-    def _controls_infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray) -> bool:
-        """True when some row of ``G u <= g`` is violated on the whole cell."""
+    def _controls_infeasible(self, lo: FloatArray, hi: FloatArray) -> Any:
+        """Per cell of a batch ``(B, N, n_u)``, whether some row of ``G u <= g`` is violated on all of it: ``(B,)``."""
+        B = lo.shape[0]
         G, g = self.p.G, self.p.g
-        if G is not None and g is not None and G.shape[0]:
-            lo, hi = cell_lo.reshape(-1), cell_hi.reshape(-1)
-            low = np.maximum(G, 0.0) @ lo + np.minimum(G, 0.0) @ hi
-            if np.any(low > g + self.p.feas_tol):
-                return True
-        return False
+        if G is None or g is None or not G.shape[0]:
+            return np.zeros(B, dtype=bool)
+        lo2, hi2 = lo.reshape(B, -1), hi.reshape(B, -1)
+        low = lo2 @ np.maximum(G, 0.0).T + hi2 @ np.minimum(G, 0.0).T
+        return np.any(low > g + self.p.feas_tol, axis=1)
 
     def _live_rows(self, copies: Sequence[_CopyBounds]) -> list[list[StateRows]]:
         """Per copy, the rows that some point of the cell may violate (the others hold on all of it).
@@ -1375,7 +1358,7 @@ class CellSearch:
         root_lo, root_hi = np.array(self.p.lower), np.array(self.p.upper)
         levels = self._levels(1, 0)
         kids = self._bisect(root_lo.reshape(1, -1), root_hi.reshape(1, -1), levels)
-        if self._controls_infeasible(root_lo, root_hi):
+        if self._controls_infeasible(root_lo[None], root_hi[None])[0]:
             # nothing to search (the root's CROWN still counts its unstable neurons)
             kids = None
         # one CROWN call for the root and its children pays at N = 1 (short searches); at
@@ -1609,7 +1592,7 @@ class CellSearch:
     ) -> list[tuple[int, _Cell]]:
         """Bound a batch of cells ``(B, N, n_u)`` whose bounds are at least ``lbs`` ``(B,)``: the unpruned ones.
 
-        Each cell's bound is the best of ``lbs``, the state-box bound (:meth:`_box_lb`)
+        Each cell's bound is the best of ``lbs``, the state-box bound (:meth:`_box_lbs`)
         and, with coordinate rows, the separable one (:meth:`_separable_lb`); cells
         proven infeasible or whose bound cannot beat the incumbent are left out.
         ``bounds`` are the cells' CROWN bounds when already computed (:meth:`_bounds`).
