@@ -106,17 +106,14 @@ nav:
       - 5. Reproduce the paper: tutorials/05_reproduce_the_paper.md
   - API reference:
       - reference/index.md
-      - milpreach.network: reference/network.md
-      - milpreach.nndm: reference/nndm.md
-      - milpreach.sets: reference/sets.md
+      - milpreach.core: reference/core.md
       - milpreach.bounds: reference/bounds.md
-      - milpreach.graph: reference/graph.md
-      - milpreach.encoders: reference/encoders.md
+      - milpreach.milp: reference/milp.md
       - milpreach.solvers: reference/solvers.md
-      - milpreach.verify: reference/verify.md
+      - milpreach.encoders: reference/encoders.md
+      - milpreach.analysis: reference/analysis.md
       - milpreach.control: reference/control.md
       - milpreach.systems: reference/systems.md
       - milpreach.experiments: reference/experiments.md
-      - milpreach.errors: reference/errors.md
       - milpreach.cli: reference/cli.md
   - Benchmarks: benchmarks.md

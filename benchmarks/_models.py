@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 __all__ = ["Case", "cached_exact", "cases", "random_network", "remember_exact", "shipped"]
 

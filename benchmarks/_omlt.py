@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 __all__ = ["OmltHull", "omlt_available", "omlt_hull"]
 

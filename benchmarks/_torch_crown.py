@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from milpreach.network import ReLUNetwork
+from milpreach.core.network import ReLUNetwork
 
 __all__ = ["THREADS", "TorchCROWN"]
 

@@ -18,9 +18,9 @@ from benchmarks._report import TIMING_COLUMNS, Section, Table, Target, timing_ce
 from benchmarks._timing import Timing, interleaved, profile_top
 from milpreach.bounds import crown, ibp
 from milpreach.bounds.reach import reach
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 __all__ = ["auto_lirpa_status", "max_gap", "run"]
 

@@ -61,7 +61,7 @@ def ours_exact(case: Case, horizon: int, label: str, time_limit: float) -> Reach
 
 
 def _has_milp_method() -> bool:
-    from milpreach.encoders.exact import reach_exact
+    from milpreach.analysis.exact import reach_exact
 
     return "milp_method" in inspect.signature(reach_exact).parameters
 
@@ -168,8 +168,8 @@ def _row(
 
 def run(cfg: Config) -> Section:
     """Exact hulls at horizons ``cfg.horizons``: milpreach (each bound method) vs OMLT."""
-    if importlib.util.find_spec("milpreach.encoders.exact") is None:
-        raise Skipped("milpreach.encoders.exact (reach(method='exact')) is not written yet")
+    if importlib.util.find_spec("milpreach.analysis.exact") is None:
+        raise Skipped("milpreach.analysis.exact (reach(method='exact')) is not written yet")
     ok, why = omlt_available()
     systems, notes = cases()
     notes = list(notes)

@@ -17,8 +17,8 @@ from benchmarks._report import Section, Table
 from benchmarks._timing import Timing, interleaved
 from milpreach.bounds import crown
 from milpreach.bounds.reach import REACH_METHODS, reach
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 __all__ = ["run"]
 

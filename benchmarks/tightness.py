@@ -53,8 +53,8 @@ def _available() -> list[str]:
 
 def run(cfg: Config) -> Section:
     """Volume ratios relaxed / exact for k = 1..max(cfg.horizons)."""
-    if importlib.util.find_spec("milpreach.encoders.exact") is None:
-        raise Skipped("milpreach.encoders.exact (reach(method='exact')) is not written yet")
+    if importlib.util.find_spec("milpreach.analysis.exact") is None:
+        raise Skipped("milpreach.analysis.exact (reach(method='exact')) is not written yet")
     methods = _available()
     N = max(cfg.horizons)
     shipped, notes = cases()

@@ -1,7 +1,7 @@
 """Griffe extension: turn the reST markup of milpreach's numpydoc docstrings into Markdown.
 
 The docstrings follow numpydoc, which writes math and cross-references as reST roles
-(``:math:`x```, ``:class:`~milpreach.sets.Box```, ``.. math::`` blocks). mkdocstrings
+(``:math:`x```, ``:class:`~milpreach.core.sets.Box```, ``.. math::`` blocks). mkdocstrings
 renders docstrings as Markdown, so without this the site would show the raw roles. Math
 becomes pymdownx.arithmatex input, and a cross-reference becomes an autorefs link when its
 target is a public object of the package (otherwise inline code), so a reference to a

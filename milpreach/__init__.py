@@ -4,7 +4,14 @@ Relaxed bounds (IBP, CROWN, the recursion of Cheng, Hu and Liu, unrolled CROWN),
 big-M MILP/MIQP encodings solved with HiGHS, and robust tracking MPC built on both.
 """
 
-from milpreach import errors, systems
+from milpreach import systems
+from milpreach.analysis.verify import (
+    InvariantCheck,
+    SoundnessReport,
+    check_exact_hull,
+    check_soundness,
+    recheck_solution,
+)
 from milpreach.bounds import LinearBounds, crown, ibp
 from milpreach.bounds.reach import ReachResult, reach
 from milpreach.control import (
@@ -17,15 +24,14 @@ from milpreach.control import (
     cross_validate,
     simulate,
 )
+from milpreach.core import errors
+from milpreach.core.graph import HorizonGraph, build_graph
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box, HPolytope, Zonotope, pontryagin_difference
+from milpreach.core.version import __version__
 from milpreach.encoders import Encoding, EncodingMap, MILPModel, encode
-from milpreach.graph import HorizonGraph, build_graph
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference
 from milpreach.solvers import MILPResult, SolveStatus
-from milpreach.verify import InvariantCheck, SoundnessReport, check_exact_hull, check_soundness, recheck_solution
-
-__version__ = "0.1.0"
 
 __all__ = [
     "MPC",

@@ -27,8 +27,8 @@ def _floats(text: str) -> list[float]:
 
 def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any | None]:
     """An NNDM from a shipped system name or a .npz/.onnx file, and the System if shipped."""
-    from milpreach.network import ReLUNetwork
-    from milpreach.nndm import NNDM
+    from milpreach.core.network import ReLUNetwork
+    from milpreach.core.nndm import NNDM
 
     if spec in _SYSTEM_NAMES:
         from milpreach import systems
@@ -51,7 +51,7 @@ def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any |
 
 def _problem_from_args(args: argparse.Namespace) -> tuple[Any, Any, np.ndarray, float]:
     """(dyn, x0 box, nominal controls (k, n_u), eps) from the verify/compare options."""
-    from milpreach.sets import Box
+    from milpreach.core.sets import Box
 
     dyn, system = _load_model(args.model, args.state_dim, args.dt)
     nx, nu = dyn.state_dim, dyn.control_dim
@@ -72,7 +72,7 @@ def _problem_from_args(args: argparse.Namespace) -> tuple[Any, Any, np.ndarray, 
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from milpreach.verify import check_soundness
+    from milpreach.analysis.verify import check_soundness
 
     dyn, x0, us, eps = _problem_from_args(args)
     report = check_soundness(dyn, x0, us, eps, samples=args.samples, seed=args.seed, methods=tuple(args.methods))

@@ -1,50 +1,7 @@
-"""Exceptions raised by milpreach.
+"""Old path of :mod:`milpreach.core.errors`, kept as an alias for one release; import the new path."""
 
-Each one subclasses the builtin it refines, so ``except ValueError`` still catches a
-:class:`ShapeError` and ``except RuntimeError`` a :class:`SolverError`.
-"""
+import sys
 
-from __future__ import annotations
+import milpreach.core.errors
 
-__all__ = [
-    "BigMError",
-    "InfeasibleError",
-    "MilpreachError",
-    "MissingDependencyError",
-    "ShapeError",
-    "SolverError",
-    "UnsupportedLayerError",
-    "ValidationError",
-]
-
-
-class MilpreachError(Exception):
-    """Base class of every exception raised on purpose by milpreach."""
-
-
-class ValidationError(MilpreachError, ValueError):
-    """An argument has the right type and shape but a value that is not allowed."""
-
-
-class ShapeError(MilpreachError, ValueError):
-    """An array has the wrong number of dimensions or the wrong shape."""
-
-
-class UnsupportedLayerError(MilpreachError, NotImplementedError):
-    """A layer or ONNX operator that :class:`~milpreach.ReLUNetwork` cannot represent."""
-
-
-class BigMError(MilpreachError, ValueError):
-    """A big-M constant would be infinite, NaN or above the configured limit."""
-
-
-class SolverError(MilpreachError, RuntimeError):
-    """A solver failed, or returned a status that does not support the requested answer."""
-
-
-class InfeasibleError(SolverError):
-    """The problem handed to a solver has no feasible point."""
-
-
-class MissingDependencyError(MilpreachError, ImportError):
-    """An optional dependency is not installed; the message names the extra to install."""
+sys.modules[__name__] = milpreach.core.errors

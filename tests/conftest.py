@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 
 # ---------------------------------------------------------------------- random factories

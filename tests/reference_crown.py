@@ -160,7 +160,10 @@ def ref_crown(weights, biases, lo, hi, pre_override: list[tuple[Vector, Vector]]
         lines.append([relu_lines(low, up) for low, up in zip(l_j, u_j)])
     A_l, b_l, A_u, b_u = backsubstitute(Ws, bs, len(Ws) - 1, lines)
     return CrownResult(
-        A_l, b_l, A_u, b_u,
+        A_l,
+        b_l,
+        A_u,
+        b_u,
         concretize_rows(A_l, b_l, lo, hi, upper=False),
         concretize_rows(A_u, b_u, lo, hi, upper=True),
         pre,
@@ -181,7 +184,10 @@ def ref_step(weights, biases, nx: int, dt: float, lo, hi) -> CrownResult:
     b_u = [dt * v for v in f.upper_b]
     lo, hi = [float(v) for v in lo], [float(v) for v in hi]
     return CrownResult(
-        A_l, b_l, A_u, b_u,
+        A_l,
+        b_l,
+        A_u,
+        b_u,
         concretize_rows(A_l, b_l, lo, hi, upper=False),
         concretize_rows(A_u, b_u, lo, hi, upper=True),
         f.pre,

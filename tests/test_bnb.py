@@ -10,11 +10,11 @@ import pytest
 from test_solvers import BANK, market_split
 
 from milpreach.bounds.reach import control_boxes
+from milpreach.core.errors import ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 from milpreach.encoders import encode
-from milpreach.errors import ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
 from milpreach.solvers import HighsSolver, SolveStatus
 from milpreach.solvers.bnb import branch_and_bound
 from milpreach.solvers.highs import AUTO_BNB_NODES

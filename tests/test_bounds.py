@@ -13,9 +13,9 @@ from reference_crown import ref_crown, ref_ibp
 
 from milpreach.bounds import LinearBounds, crown, ibp
 from milpreach.bounds.crown import crown_preactivations, relu_relaxation
-from milpreach.errors import ShapeError
-from milpreach.network import ReLUNetwork
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.sets import Box
 
 TOL = 1e-9
 

@@ -12,15 +12,15 @@ from hypothesis import strategies as st
 
 from milpreach.bounds.crown import relu_relaxation
 from milpreach.bounds.reach import reach
-from milpreach.control.casadi_crown import (
+from milpreach.control.ipopt.casadi_crown import (
     network_sx,
     nominal_rollout_sx,
     reach_function,
     relu_relaxation_sx,
 )
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
 
 
 def random_nndm(rng: np.random.Generator, nx: int, nu: int, hidden: list[int], dt: float = 0.1) -> NNDM:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from milpreach.cli import build_parser, main
-from milpreach.network import ReLUNetwork
+from milpreach.core.network import ReLUNetwork
 
 
 def test_verify_shipped_pendulum_is_sound(capsys):

@@ -12,13 +12,13 @@ from conftest import seeded_nndm
 
 from milpreach.control import crossval
 from milpreach.control.crossval import CheckRecord, CrossValidation, adversary, cross_validate
-from milpreach.control.highs_steps import ExactHighs, NaiveHighs
+from milpreach.control.highs.steps import ExactHighs, NaiveHighs
 from milpreach.control.mpc import FORMULATIONS, StepContext
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepResult, StepStatus
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 from milpreach.systems import dubins_car, pendulum
 
 DT = 0.1

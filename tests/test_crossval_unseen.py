@@ -18,9 +18,9 @@ from milpreach.control.mpc import MPC
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepStatus, Trajectory
 from milpreach.control.simulate import reference_window, simulate
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 DT = 0.1
 

@@ -144,7 +144,8 @@ def test_public_api_table_lists_every_name() -> None:
 
 def test_module_constants_table() -> None:
     """Every ``#:``-documented constant of a public module, with its value and comment."""
-    from milpreach.control import crossval, highs_steps
+    from milpreach.control import crossval
+    from milpreach.control.highs import steps as highs_steps
 
     hooks = _load(DOCS / "_hooks.py", "_docs_hooks")
     table = hooks.module_constants_table()
@@ -154,12 +155,12 @@ def test_module_constants_table() -> None:
     assert f"`{crossval.RESIMULATION_TOL!r}`" in row
     assert "Largest allowed <code>&#124;encoded - NNDM.rollout&#124;</code>" in row
     # Exported: linked to its reference entry.
-    methods = "milpreach.control.highs_steps.METHODS"
+    methods = "milpreach.control.highs.steps.METHODS"
     assert f"| [`{methods}`][{methods}] | `{highs_steps.METHODS!r}` |" in table
     # A registry shows its keys, not the reprs (with addresses) of its functions.
     assert "`keys 'highs', 'scipy'" in table and " at 0x" not in table
     # Type aliases are not constants; private modules and names are left out.
-    assert "bnb.Heuristic" not in table and "_highs_adversary" not in table and "._" not in table
+    assert "bnb.Heuristic" not in table and "._" not in table
 
 
 def test_table_cells_keep_pipes_out_of_the_layout() -> None:
@@ -177,8 +178,9 @@ def test_rst_roles_become_markdown() -> None:
     assert ":math:" not in doc and "$l < 0 < u$" in doc
     # A cross-reference to a public object becomes an autorefs link, a private one inline code.
     obj = pkg["bounds.crown.crown"]
-    converted = ext.RstToMarkdown()._convert(pkg, obj, "see :class:`~milpreach.sets.Box`, :func:`crown` and :mod:`_x`")
-    assert converted == "see [`Box`][milpreach.sets.Box], [`crown`][milpreach.bounds.crown.crown] and `_x`"
+    text = "see :class:`~milpreach.core.sets.Box`, :func:`crown` and :mod:`_x`"
+    converted = ext.RstToMarkdown()._convert(pkg, obj, text)
+    assert converted == "see [`Box`][milpreach.core.sets.Box], [`crown`][milpreach.bounds.crown.crown] and `_x`"
     block = ext.RstToMarkdown()._convert(pkg, obj, "Bounds:\n\n.. math::\n    a \\le b\n\nthen text.")
     assert block == "Bounds:\n\n$$\na \\le b\n$$\n\nthen text."
     param = ext.RstToMarkdown()._convert(pkg, obj, "x0 : array_like, shape ``(n_x,)``\n    The ``x0`` box.\n")
@@ -249,7 +251,9 @@ def _public_modules() -> list[str]:
     import milpreach
 
     names = [m.name for m in pkgutil.walk_packages(milpreach.__path__, "milpreach.")]
-    return [n for n in names if not any(part.startswith("_") for part in n.split("."))]
+    public = [n for n in names if not any(part.startswith("_") for part in n.split("."))]
+    # an old path kept as an alias of its new module is documented under the new name
+    return [n for n in public if importlib.import_module(n).__name__ == n]
 
 
 def test_every_public_module_is_in_the_reference() -> None:

@@ -15,12 +15,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog, milp
 
+from milpreach.core.errors import BigMError, ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 from milpreach.encoders import BOUND_METHODS, Encoding, EncodingMap, MILPModel, encode
 from milpreach.encoders.bigm import split_neurons
-from milpreach.errors import BigMError, ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
 from milpreach.solvers import SolveStatus, solve_milp
 
 

@@ -13,11 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_encoders import milp_extremes, pattern_extremes, tiny_case
 
+from milpreach.core.errors import BigMError, ShapeError, ValidationError
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 from milpreach.encoders import BOUND_METHODS, encode
 from milpreach.encoders.condensed import CondensedEncoding, condense
-from milpreach.errors import BigMError, ShapeError, ValidationError
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
 from milpreach.solvers import HighsSolver
 
 

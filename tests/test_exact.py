@@ -11,16 +11,16 @@ import pytest
 from conftest import random_network
 from test_encoders import pattern_extremes, tiny_case
 
-import milpreach.encoders.exact as exact_module
+import milpreach.analysis.exact as exact_module
+from milpreach.analysis.exact import reach_exact
+from milpreach.analysis.verify import check_exact_hull, recheck_solution
 from milpreach.bounds.reach import REACH_METHODS, ReachResult, control_boxes, reach, reach_boxes
+from milpreach.core.errors import SolverError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 from milpreach.encoders import encode
-from milpreach.encoders.exact import reach_exact
-from milpreach.errors import SolverError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
 from milpreach.solvers import SolveStatus, solve_milp
-from milpreach.verify import check_exact_hull, recheck_solution
 
 
 def three_layer_case(seed: int, horizon: int, nx: int = 2, nu: int = 1) -> tuple[NNDM, Box, np.ndarray, float]:

@@ -18,7 +18,10 @@ import numpy as np
 import pytest
 
 from milpreach.bounds.reach import reach
-from milpreach.errors import ShapeError, ValidationError
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 from milpreach.experiments.config import (
     EXACT,
     NAIVE,
@@ -61,9 +64,6 @@ from milpreach.experiments.runner import (
     run_episode,
     run_jobs,
 )
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
 from milpreach.systems.base import dubins_near_constraint_tasks, dubins_tasks, pendulum_initial_states
 
 PAPER_CSV = Path("/work/shared/paper_tables.csv")
@@ -79,12 +79,24 @@ def fake_episode(job: Job) -> EpisodeResult:
     area = scale * job.eps**2 * (1.0 + np.arange(T))
     states = np.vstack([job.x0, rng.normal(size=(T, nx))])
     return EpisodeResult(
-        job=job, states=states, controls=rng.normal(size=(T, 1)), references=np.zeros((T, nx)),
-        stage_cost=cost, stage_error=np.sqrt(cost), violations=int(job.formulation == "naive"),
-        infeasible_steps=0, fallback_steps=0, set_time=np.full(T, 0.001 * scale), solve_time=np.full(T, 0.01 * scale),
+        job=job,
+        states=states,
+        controls=rng.normal(size=(T, 1)),
+        references=np.zeros((T, nx)),
+        stage_cost=cost,
+        stage_error=np.sqrt(cost),
+        violations=int(job.formulation == "naive"),
+        infeasible_steps=0,
+        fallback_steps=0,
+        set_time=np.full(T, 0.001 * scale),
+        solve_time=np.full(T, 0.01 * scale),
         set_area=area if job.formulation != "naive" else np.full(T, np.nan),
-        set_lower=np.zeros((T, nx)), set_upper=np.ones((T, nx)), status=("local",) * T, fallback_reason=(None,) * T,
-        error=None, wall_time=0.0,
+        set_lower=np.zeros((T, nx)),
+        set_upper=np.ones((T, nx)),
+        status=("local",) * T,
+        fallback_reason=(None,) * T,
+        error=None,
+        wall_time=0.0,
     )
 
 
@@ -99,10 +111,29 @@ TASKS = [((0.1 * i, 0.0), None) for i in range(5)]
 
 def synthetic_row(**kw) -> Row:
     base = dict(
-        sweep="table1-pendulum", env="pendulum", eps=0.1, method="reach", solver="ipopt", horizon=1, plant="nndm",
-        episodes=2, failed_episodes=0, steps=10, cost=0.1, cost_std=0.0, error=0.2, error_std=0.0, violations=0,
-        violating_episodes=0, infeasible_steps=0, fallback_steps=0, set_time=0.001, set_time_std=0.0,
-        solve_time=0.01, solve_time_std=0.0, set_area=0.01,
+        sweep="table1-pendulum",
+        env="pendulum",
+        eps=0.1,
+        method="reach",
+        solver="ipopt",
+        horizon=1,
+        plant="nndm",
+        episodes=2,
+        failed_episodes=0,
+        steps=10,
+        cost=0.1,
+        cost_std=0.0,
+        error=0.2,
+        error_std=0.0,
+        violations=0,
+        violating_episodes=0,
+        infeasible_steps=0,
+        fallback_steps=0,
+        set_time=0.001,
+        set_time_std=0.0,
+        solve_time=0.01,
+        solve_time_std=0.0,
+        set_area=0.01,
     )
     base.update(kw)
     return Row(**base)
@@ -127,7 +158,11 @@ def test_edge_sweep_is_table3_with_targets_on_the_boundary():
     t3, edge = cfg.sweep("table3"), cfg.sweep("table3-edge")
     assert edge.tasks == "near-constraint-edge"
     assert (edge.episodes, edge.steps, edge.eps, edge.methods, edge.seed) == (
-        t3.episodes, t3.steps, t3.eps, t3.methods, t3.seed
+        t3.episodes,
+        t3.steps,
+        t3.eps,
+        t3.methods,
+        t3.seed,
     )
     # paired with table3: the same starts, target p_x and perturbation seeds
     (s3, g3), (se, ge) = (
@@ -183,9 +218,7 @@ def test_planner_heading_readings():
 
 
 def test_episodes_use_the_sweeps_heading_reading():
-    sweep = SweepConfig(
-        "t", "dubins", episodes=1, steps=2, eps=(0.01,), methods=(NAIVE,), heading="arctan", seed=0
-    )
+    sweep = SweepConfig("t", "dubins", episodes=1, steps=2, eps=(0.01,), methods=(NAIVE,), heading="arctan", seed=0)
     (job,) = make_jobs(sweep, [((0.2, 0.0, 0.0), (-0.6, 0.4, 0.0))])
     assert job.heading == "arctan"
     result = run_episode(job)
@@ -252,7 +285,11 @@ def test_method_horizons_replace_the_sweep_horizons():
     sweep = tiny_sweep(methods=(REACH, EXACT), horizons=(1, 3, 5), method_horizons=(("exact/highs", (1, 3)),))
     jobs = make_jobs(sweep, TASKS)
     assert sorted({(j.formulation, j.horizon) for j in jobs}) == [
-        ("exact", 1), ("exact", 3), ("reach", 1), ("reach", 3), ("reach", 5),
+        ("exact", 1),
+        ("exact", 3),
+        ("reach", 1),
+        ("reach", 3),
+        ("reach", 5),
     ]
     assert full_config().sweep("horizon-dubins").horizons_for(EXACT) == (1, 3)
     with pytest.raises(ValidationError, match=re.escape("`method_horizons['exact/highs'][0]` must be an integer >= 1")):
@@ -340,8 +377,11 @@ def test_aggregate_margin_median_and_iteration_limits():
     jobs = make_jobs(tiny_sweep(episodes=2), TASKS)
     results = [
         replace(
-            fake_episode(j), boundary_margin=0.3 - 0.1 * i, iteration_limit_steps=i % 2,
-            solve_time=np.array([0.01, 0.02, 1.0]), solver_iterations=np.array([3.0, 4.0, np.nan]),
+            fake_episode(j),
+            boundary_margin=0.3 - 0.1 * i,
+            iteration_limit_steps=i % 2,
+            solve_time=np.array([0.01, 0.02, 1.0]),
+            solver_iterations=np.array([3.0, 4.0, np.nan]),
         )
         for i, j in enumerate(jobs)
     ]
@@ -541,8 +581,9 @@ def test_feedback_bounds_the_set_on_the_shipped_car():
     from milpreach import systems
 
     cfg = FeedbackConfig()
-    fb, no = feedback_experiment(systems.dubins_car().dyn, cfg.x0, cfg.nominal_control, cfg.steps, cfg.eps,
-                                 cfg.lqr_q, cfg.lqr_r)
+    fb, no = feedback_experiment(
+        systems.dubins_car().dyn, cfg.x0, cfg.nominal_control, cfg.steps, cfg.eps, cfg.lqr_q, cfg.lqr_r
+    )
     claims = {c.name: c for c in check_qualitative([], (fb, no))}
     assert no.areas()[-1] > fb.areas()[-1]
     assert set(claims) == {
@@ -569,16 +610,34 @@ def tiny_config() -> ReproductionConfig:
         (
             SweepConfig("table1-pendulum", "pendulum", episodes=1, steps=2, eps=(0.1,), methods=(TUBE, REACH), seed=1),
             SweepConfig(
-                "table3", "dubins", episodes=1, steps=2, eps=(0.1,), methods=(NAIVE, REACH),
-                tasks="near-constraint", seed=3,
+                "table3",
+                "dubins",
+                episodes=1,
+                steps=2,
+                eps=(0.1,),
+                methods=(NAIVE, REACH),
+                tasks="near-constraint",
+                seed=3,
             ),
             SweepConfig(
-                "table3-edge", "dubins", episodes=1, steps=2, eps=(0.1,), methods=(NAIVE,),
-                tasks="near-constraint-edge", seed=3,
+                "table3-edge",
+                "dubins",
+                episodes=1,
+                steps=2,
+                eps=(0.1,),
+                methods=(NAIVE,),
+                tasks="near-constraint-edge",
+                seed=3,
             ),
             SweepConfig(
-                "mismatch-dubins", "dubins", episodes=1, steps=2, eps=(0.1,), methods=(REACH,),
-                plants=("nndm", "true"), seed=2,
+                "mismatch-dubins",
+                "dubins",
+                episodes=1,
+                steps=2,
+                eps=(0.1,),
+                methods=(REACH,),
+                plants=("nndm", "true"),
+                seed=2,
             ),
         ),
         feedback=FeedbackConfig(steps=6),

@@ -9,10 +9,10 @@ import pytest
 import scipy.sparse as sp
 from conftest import seeded_nndm
 
-from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
-from milpreach.control._highs_qp import SmallQP, _farkas_2d, _farkas_2d_batch, _solve_2d, sparse_qp_lower_bound
-from milpreach.nndm import NNDM
-from milpreach.solvers.status import SolveStatus
+from milpreach.control.highs.cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
+from milpreach.core.nndm import NNDM
+from milpreach.milp.status import SolveStatus
+from milpreach.solvers.qp import SmallQP, _farkas_2d, _farkas_2d_batch, _solve_2d, sparse_qp_lower_bound
 
 DT = 0.1
 

@@ -13,21 +13,21 @@ from conftest import seeded_nndm
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from milpreach.control._highs_adversary import adversary
-from milpreach.control._highs_cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
-from milpreach.control._highs_qp import SmallQP, certified_lower_bound
-from milpreach.control.highs_steps import ExactHighs, NaiveHighs, formulation_violation
+from milpreach.control.highs.adversary import adversary
+from milpreach.control.highs.cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
+from milpreach.control.highs.steps import ExactHighs, NaiveHighs, formulation_violation
 from milpreach.control.mpc import MPC, available_formulations
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.results import StepStatus
 from milpreach.control.simulate import simulate, violation_tolerance
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box, HPolytope
 from milpreach.encoders import encode
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box, HPolytope
+from milpreach.milp.status import SolveStatus
 from milpreach.solvers.highs import solve_miqp_oa
-from milpreach.solvers.status import SolveStatus
+from milpreach.solvers.qp import SmallQP, certified_lower_bound
 from milpreach.systems import dubins_car, pendulum
 
 DT = 0.1

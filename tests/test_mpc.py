@@ -32,11 +32,11 @@ from milpreach.control.problem import (
     state_constraint_blocks,
 )
 from milpreach.control.results import StepResult, StepStatus, set_area
-from milpreach.control.tube import linearize, tube_sets_at, tube_sets_from_linearization
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box, HPolytope, Zonotope
+from milpreach.control.tube.sets import linearize, tube_sets_at, tube_sets_from_linearization
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box, HPolytope, Zonotope
 
 DT = 0.1
 
@@ -151,8 +151,15 @@ def test_problem_defaults_and_helpers() -> None:
 def test_problem_accepts_per_control_eps_and_matrix_R() -> None:
     rng = np.random.default_rng(0)
     dyn = random_nndm(rng, 3, 2, [4])
-    prob = RobustTracking(dyn, Q=np.eye(3), R=0.01 * np.eye(2), X=Box.linf(np.zeros(3), 1.0),
-                          U=Box.linf(np.zeros(2), 5.0), eps=[0.1, 0.2], Qf=2 * np.eye(3))
+    prob = RobustTracking(
+        dyn,
+        Q=np.eye(3),
+        R=0.01 * np.eye(2),
+        X=Box.linf(np.zeros(3), 1.0),
+        U=Box.linf(np.zeros(2), 5.0),
+        eps=[0.1, 0.2],
+        Qf=2 * np.eye(3),
+    )
     np.testing.assert_array_equal(prob.eps, [0.1, 0.2])
     np.testing.assert_array_equal(prob.Qf, 2 * np.eye(3))
 
@@ -170,17 +177,29 @@ BAD_PROBLEMS = [
     ({"X": None}, ValidationError, "`X` is required: pass the state constraint set as a Box or an HPolytope."),
     ({"X": [[-1, 1]]}, TypeError, "`X` must be a Box or an HPolytope; got list."),
     ({"X": Box([-1], [1])}, ShapeError, "`X` has dimension 1; expected 2 to match the NNDM's 2 states."),
-    ({"X": Box([[-1, -1], [-2, -2]], [[1, 1], [2, 2]])}, ShapeError,
-     "`X` must be a single Box; got a batch of 2 boxes."),
-    ({"X": Box([0, -1], [1, 1])}, ValidationError,
-     "`X` must contain the origin in its interior; coordinate 0 spans [0.0, 1.0]."),
-    ({"X": HPolytope([[1, 0], [-1, 0], [0, 1]], [1, 0, 1])}, ValidationError,
-     "`X` must contain the origin in its interior; row 1 of `H x <= h` has h[1] = 0.0 <= 0."),
+    (
+        {"X": Box([[-1, -1], [-2, -2]], [[1, 1], [2, 2]])},
+        ShapeError,
+        "`X` must be a single Box; got a batch of 2 boxes.",
+    ),
+    (
+        {"X": Box([0, -1], [1, 1])},
+        ValidationError,
+        "`X` must contain the origin in its interior; coordinate 0 spans [0.0, 1.0].",
+    ),
+    (
+        {"X": HPolytope([[1, 0], [-1, 0], [0, 1]], [1, 0, 1])},
+        ValidationError,
+        "`X` must contain the origin in its interior; row 1 of `H x <= h` has h[1] = 0.0 <= 0.",
+    ),
     ({"U": None}, ValidationError, "`U` is required: pass the control constraint set as a Box."),
     ({"U": HPolytope([[1.0]], [1.0])}, TypeError, "`U` must be a Box; got HPolytope."),
     ({"U": Box([-1, -1], [1, 1])}, ShapeError, "`U` has dimension 2; expected 1 to match the NNDM's 1 controls."),
-    ({"U": Box([-1], [0])}, ValidationError,
-     "`U` must contain the origin in its interior; coordinate 0 spans [-1.0, 0.0]."),
+    (
+        {"U": Box([-1], [0])},
+        ValidationError,
+        "`U` must contain the origin in its interior; coordinate 0 spans [-1.0, 0.0].",
+    ),
     ({"eps": -0.1}, ValidationError, "`eps` must be a finite number >= 0; got -0.1."),
     ({"eps": np.inf}, ValidationError, "`eps` must be a finite number >= 0; got inf."),
     ({"eps": [0.1, 0.2]}, ShapeError, "`eps` has shape (2,); expected a scalar or (1,), one radius per control."),
@@ -200,18 +219,22 @@ def test_problem_rejects_bad_input(change: dict[str, Any], error: type[Exception
 def test_scalar_R_needs_one_control() -> None:
     rng = np.random.default_rng(0)
     dyn = random_nndm(rng, 2, 2, [3])
-    with pytest.raises(ShapeError, match=re.escape(
-        "`R` is a scalar; expected a (2, 2) matrix for the 2 controls "
-        "(a scalar is accepted only when there is one control)."
-    )):
+    with pytest.raises(
+        ShapeError,
+        match=re.escape(
+            "`R` is a scalar; expected a (2, 2) matrix for the 2 controls "
+            "(a scalar is accepted only when there is one control)."
+        ),
+    ):
         RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box.linf(np.zeros(2), 1.0), U=Box.linf(np.zeros(2), 1.0))
 
 
 def test_step_inputs_are_validated() -> None:
     ctl = MPC(near_bound_problem(), "naive")
-    with pytest.raises(ShapeError, match=re.escape(
-        "`refs` has shape (2,); expected (2, 2): the reference states r_k..r_(k+N) for horizon N = 1."
-    )):
+    with pytest.raises(
+        ShapeError,
+        match=re.escape("`refs` has shape (2,); expected (2, 2): the reference states r_k..r_(k+N) for horizon N = 1."),
+    ):
         ctl.solve(X_NEAR, [0.5, 3.0])
     with pytest.raises(ValidationError, match=re.escape("`refs` must be finite; `refs[1, 0]` is nan.")):
         ctl.solve(X_NEAR, [[0.0, 0.0], [np.nan, 0.0]])
@@ -240,10 +263,13 @@ def test_unknown_pair_lists_the_allowed_pairs() -> None:
 
 def test_options_are_validated() -> None:
     prob = near_bound_problem()
-    with pytest.raises(TypeError, match=re.escape(
-        "the ('reach', 'ipopt') formulation got unexpected option(s) foo; its options are "
-        "check_tol, hessian, ipopt, max_iter, polish, warm_start."
-    )):
+    with pytest.raises(
+        TypeError,
+        match=re.escape(
+            "the ('reach', 'ipopt') formulation got unexpected option(s) foo; its options are "
+            "check_tol, hessian, ipopt, max_iter, polish, warm_start."
+        ),
+    ):
         MPC(prob, "reach", "ipopt", foo=1)
     msg = "`hessian` must be one of 'limited-memory', 'exact', 'objective'; got 'bfgs'."
     with pytest.raises(ValidationError, match=re.escape(msg)):
@@ -269,8 +295,18 @@ def test_register_adds_a_pair_and_refuses_conflicts() -> None:
         def solve(self, x: np.ndarray, refs: np.ndarray, context: StepContext) -> StepResult:
             u = np.zeros((self.prob.horizon, self.prob.control_dim))
             xs = self.prob.dyn.rollout(x, u)
-            return StepResult(u[0], u, xs, self.prob.objective(xs, u, refs), StepStatus.FEASIBLE, (), 0.0, 0.0,
-                              self.formulation, self.solver)
+            return StepResult(
+                u[0],
+                u,
+                xs,
+                self.prob.objective(xs, u, refs),
+                StepStatus.FEASIBLE,
+                (),
+                0.0,
+                0.0,
+                self.formulation,
+                self.solver,
+            )
 
     try:
         register("hold-test", "none")(HoldStep)
@@ -305,8 +341,16 @@ def test_unconstrained_step_is_the_least_squares_answer(formulation: str, horizo
     M = np.array([[0.0, 1.0, 0.0], [-0.5, -0.2, 1.0]])
     c = np.array([0.1, -0.2])
     dyn = NNDM(affine_relu_pairs(M, c), 2, DT)
-    prob = RobustTracking(dyn, Q=np.diag([1.0, 0.5]), R=0.05, Qf=np.diag([2.0, 1.0]), X=Box.linf(np.zeros(2), 1e3),
-                          U=Box([-1e3], [1e3]), eps=0.01, horizon=horizon)
+    prob = RobustTracking(
+        dyn,
+        Q=np.diag([1.0, 0.5]),
+        R=0.05,
+        Qf=np.diag([2.0, 1.0]),
+        X=Box.linf(np.zeros(2), 1e3),
+        U=Box([-1e3], [1e3]),
+        eps=0.01,
+        horizon=horizon,
+    )
     x = rng.normal(size=2)
     refs = rng.normal(size=(horizon + 1, 2))
     step = MPC(prob, formulation).solve(x, refs)
@@ -350,8 +394,9 @@ def test_reach_solution_is_rechecked_by_numpy_on_a_nonlinear_model() -> None:
     rng = np.random.default_rng(4)
     dyn = random_nndm(rng, 2, 1, [16, 16])
     X = Box([-1.0, -1.0], [1.0, 1.0])
-    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=X, U=Box([-3], [3]), eps=0.2, horizon=3,
-                          Xf=Box([-0.9, -0.9], [0.9, 0.9]))
+    prob = RobustTracking(
+        dyn, Q=np.eye(2), R=0.01, X=X, U=Box([-3], [3]), eps=0.2, horizon=3, Xf=Box([-0.9, -0.9], [0.9, 0.9])
+    )
     x = np.array([0.3, -0.2])
     refs = np.tile([1.5, 1.5], (4, 1))  # outside X: the constraints bind
     step = MPC(prob, "reach").solve(x, refs)
@@ -378,8 +423,9 @@ def test_every_hessian_gives_the_same_answer(hessian: str) -> None:
     np.testing.assert_allclose(step.u, [0.5], atol=1e-6)
     rng = np.random.default_rng(4)
     dyn = random_nndm(rng, 2, 1, [16, 16])
-    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1.0, -1.0], [1.0, 1.0]), U=Box([-3], [3]), eps=0.2,
-                          horizon=2)
+    prob = RobustTracking(
+        dyn, Q=np.eye(2), R=0.01, X=Box([-1.0, -1.0], [1.0, 1.0]), U=Box([-3], [3]), eps=0.2, horizon=2
+    )
     refs = np.tile([0.4, -0.3], (3, 1))
     steps = [MPC(prob, "reach", hessian=h).solve([0.3, -0.2], refs) for h in (hessian, "limited-memory")]
     assert all(st.status is StepStatus.LOCAL for st in steps)
@@ -389,8 +435,9 @@ def test_every_hessian_gives_the_same_answer(hessian: str) -> None:
 # ====================================================================== kinks: the polish
 def kink_problem() -> RobustTracking:
     """x+ = x + dt |u - 1|: from x = 1 toward r = 0 the best control is u = 1, at the ReLU kink."""
-    net = ReLUNetwork([np.array([[0.0, 1.0], [0.0, -1.0]]), np.array([[1.0, 1.0]])],
-                      [np.array([-1.0, 1.0]), np.zeros(1)])
+    net = ReLUNetwork(
+        [np.array([[0.0, 1.0], [0.0, -1.0]]), np.array([[1.0, 1.0]])], [np.array([-1.0, 1.0]), np.zeros(1)]
+    )
     return RobustTracking(NNDM(net, 1, DT), Q=np.eye(1), R=0.01, X=Box([-10], [10]), U=Box([-5], [5]), eps=0.01)
 
 
@@ -430,8 +477,9 @@ def test_polish_piecewise_walks_to_the_kink_and_stops() -> None:
 def test_polish_on_a_network_without_hidden_layers() -> None:
     # one region, no faces: the polish is the QP itself, and finishes a 1-iteration IPOPT step
     net = ReLUNetwork([DOUBLE_INTEGRATOR], [np.zeros(2)])
-    prob = RobustTracking(NNDM(net, 2, DT), Q=np.eye(2), R=0.01, X=Box([-1, -2], [1, 2]), U=Box([-5], [5]),
-                          eps=0.1, horizon=2)
+    prob = RobustTracking(
+        NNDM(net, 2, DT), Q=np.eye(2), R=0.01, X=Box([-1, -2], [1, 2]), U=Box([-5], [5]), eps=0.1, horizon=2
+    )
     refs = np.array([[0.0, 0.0], [0.5, 3.0], [0.5, 3.0]])
     assert affine_piece(prob, X_NEAR, np.zeros((2, 1))).A.shape == (0, 2)
     for formulation in ("naive", "tube", "reach-linear"):  # their constraints are affine on a region
@@ -451,8 +499,9 @@ def test_polish_on_a_network_without_hidden_layers() -> None:
 def test_affine_piece_is_the_rollout_on_its_region(seed: int) -> None:
     rng = np.random.default_rng(seed)
     dyn = random_nndm(rng, 2, 2, [8, 8])
-    prob = RobustTracking(dyn, Q=np.eye(2), R=0.1 * np.eye(2), X=Box([-5, -5], [5, 5]), U=Box([-3, -3], [3, 3]),
-                          eps=0.1, horizon=3)
+    prob = RobustTracking(
+        dyn, Q=np.eye(2), R=0.1 * np.eye(2), X=Box([-5, -5], [5, 5]), U=Box([-3, -3], [3, 3]), eps=0.1, horizon=3
+    )
     x, u = rng.normal(size=2), rng.normal(size=(3, 2))
     piece = affine_piece(prob, x, u)
     assert piece.A.shape == (3 * 16, 6) and piece.active.shape == (48,)
@@ -482,8 +531,16 @@ def test_affine_piece_is_the_rollout_on_its_region(seed: int) -> None:
 def test_reach_linear_constraints_are_sound_and_consistent() -> None:
     rng = np.random.default_rng(8)
     dyn = random_nndm(rng, 2, 1, [8, 8])
-    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1.5, -1.5], [1.5, 1.5]), U=Box([-2], [2]), eps=0.3,
-                          horizon=3, Xf=HPolytope([[1.0, 1.0]], [2.0]))
+    prob = RobustTracking(
+        dyn,
+        Q=np.eye(2),
+        R=0.01,
+        X=Box([-1.5, -1.5], [1.5, 1.5]),
+        U=Box([-2], [2]),
+        eps=0.3,
+        horizon=3,
+        Xf=HPolytope([[1.0, 1.0]], [2.0]),
+    )
     x = np.array([0.2, 0.1])
     lin = reach_linear_bounds(prob, x)
     G, g = reach_linear_constraints(prob, x)
@@ -528,7 +585,7 @@ def test_tube_pieces_on_the_linear_model() -> None:
     image = Z.linear_map(Acl).minkowski_sum(Zonotope.from_box(prob.W).linear_map(B))
     assert np.all(image.support(D) <= Z.support(D) + 1e-9)
     # the tightened sets are the Pontryagin differences, by support functions
-    (P, _), = state_constraint_blocks(prob)
+    ((P, _),) = state_constraint_blocks(prob)
     np.testing.assert_allclose(tube.state_shrink[0], Z.support(P.H))
     KZ = Z.linear_map(tube.K).interval_hull()
     assert tube.controls is not None
@@ -581,8 +638,9 @@ def test_tube_set_cache_gives_the_same_steps() -> None:
 def test_tube_set_cache_tells_linearizations_apart() -> None:
     # a nonlinear model: the cache must hit exactly when (A, B) repeats bytewise
     rng = np.random.default_rng(2)
-    prob = RobustTracking(random_nndm(rng, 2, 1, [8]), Q=np.eye(2), R=0.1, X=Box([-3, -3], [3, 3]),
-                          U=Box([-2], [2]), eps=0.05)
+    prob = RobustTracking(
+        random_nndm(rng, 2, 1, [8]), Q=np.eye(2), R=0.1, X=Box([-3, -3], [3, 3]), U=Box([-2], [2]), eps=0.05
+    )
     ctl = MPC(prob, "tube")
     x, seen, hits = np.array([0.2, -0.1]), set(), []
     refs = np.array([[0.0, 0.0], [0.5, 0.5]])
@@ -761,8 +819,16 @@ def test_reach_nlp_on_an_sx_graph_takes_the_same_steps() -> None:
 
     rng = np.random.default_rng(4)
     dyn = random_nndm(rng, 2, 1, [16, 16])
-    prob = RobustTracking(dyn, Q=np.eye(2), R=0.01, X=Box([-1.0, -1.0], [1.0, 1.0]), U=Box([-3], [3]), eps=0.2,
-                          horizon=3, Xf=Box([-0.9, -0.9], [0.9, 0.9]))
+    prob = RobustTracking(
+        dyn,
+        Q=np.eye(2),
+        R=0.01,
+        X=Box([-1.0, -1.0], [1.0, 1.0]),
+        U=Box([-3], [3]),
+        eps=0.2,
+        horizon=3,
+        Xf=Box([-0.9, -0.9], [0.9, 0.9]),
+    )
     refs = np.tile([1.5, 1.5], (4, 1))  # outside X: the constraints bind
     solvers = [mpc_module.ReachIpopt(prob), ReachSX(prob)]
     assert [s._nlp.get_function("nlp_g").class_name() for s in solvers] == ["MXFunction", "SXFunction"]
@@ -864,4 +930,3 @@ def test_polish_qp_survives_a_highs_qp_that_cycles():
     assert np.all(A @ u <= b + 1e-8) and np.all(lam >= 0.0)
     # complementary slackness: multipliers only on the rows that are active
     assert np.all(lam[A @ u < b - 1e-6] <= 1e-8)
-

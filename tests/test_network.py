@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from milpreach.errors import ShapeError, UnsupportedLayerError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, UnsupportedLayerError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 nn = torch.nn
 

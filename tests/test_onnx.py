@@ -15,9 +15,9 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
-from milpreach._onnx import load_onnx_ops  # noqa: E402
-from milpreach.errors import MissingDependencyError, ShapeError, UnsupportedLayerError, ValidationError  # noqa: E402
-from milpreach.network import ReLUNetwork  # noqa: E402
+from milpreach.core.errors import MissingDependencyError, ShapeError, UnsupportedLayerError, ValidationError  # noqa: E402
+from milpreach.core.network import ReLUNetwork  # noqa: E402
+from milpreach.core.onnx_reader import load_onnx_ops  # noqa: E402
 
 RNG = np.random.default_rng(0)
 
@@ -226,16 +226,26 @@ def test_torch_sequential_export(tmp_path: Path) -> None:
     torch = pytest.importorskip("torch")
     torch.manual_seed(0)
     seq = torch.nn.Sequential(
-        torch.nn.Flatten(), torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 8), torch.nn.ReLU(),
-        torch.nn.Identity(), torch.nn.Linear(8, 2),
+        torch.nn.Flatten(),
+        torch.nn.Linear(3, 8),
+        torch.nn.ReLU(),
+        torch.nn.Linear(8, 8),
+        torch.nn.ReLU(),
+        torch.nn.Identity(),
+        torch.nn.Linear(8, 2),
     )
     path = tmp_path / "torch.onnx"
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter is deprecated
             torch.onnx.export(
-                seq, (torch.zeros(1, 3),), str(path), dynamo=False,
-                input_names=["x"], output_names=["y"], dynamic_axes={"x": {0: "batch"}, "y": {0: "batch"}},
+                seq,
+                (torch.zeros(1, 3),),
+                str(path),
+                dynamo=False,
+                input_names=["x"],
+                output_names=["y"],
+                dynamic_axes={"x": {0: "batch"}, "y": {0: "batch"}},
             )
     except (ImportError, ModuleNotFoundError) as exc:
         pytest.skip(f"the TorchScript ONNX exporter (dynamo=False) is unavailable in this torch: {exc}")

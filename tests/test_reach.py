@@ -21,10 +21,10 @@ from reference_crown import (
 from milpreach.bounds.linear import LinearBounds
 from milpreach.bounds.reach import ReachResult, control_boxes, reach, reach_boxes, recursion_bounds
 from milpreach.bounds.unrolled import graph_crown, graph_crown_preactivations, reach_unrolled
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.graph import build_graph
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.graph import build_graph
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 TOL = 1e-9
 RELAXED = ("ibp", "per-step", "recursion", "unrolled")
@@ -478,7 +478,8 @@ def test_graph_crown_bad_inputs(small_dyn):
     x0 = Box([0.0, 0.0], [0.1, 0.1])
     ctrl = [Box([0.0], [1.0])] * 2
     inputs = graph.input_boxes(x0, ctrl)
-    with pytest.raises(TypeError, match=re.escape("`graph` must be a HorizonGraph (see milpreach.graph.build_graph)")):
+    msg = "`graph` must be a HorizonGraph (see milpreach.core.graph.build_graph)"
+    with pytest.raises(TypeError, match=re.escape(msg)):
         graph_crown(small_dyn, inputs, ("x", 1))
     with pytest.raises(TypeError, match=re.escape("`input_boxes` must be a mapping from input node to Box")):
         graph_crown(graph, [x0], ("x", 1))

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.sets import Box, HPolytope, Zonotope, pontryagin_difference, shrunk_box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.sets import Box, HPolytope, Zonotope, pontryagin_difference, shrunk_box
 
 
 def random_directions(n: int, k: int, seed: int = 0) -> np.ndarray:

@@ -11,10 +11,10 @@ from milpreach.control.mpc import MPC
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepStatus, Trajectory
 from milpreach.control.simulate import reference_window, simulate, violation_tolerance
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
 
 DT = 0.1
 
@@ -53,8 +53,15 @@ def nonlinear_model(seed: int = 0) -> NNDM:
 
 
 def nonlinear_task(horizon: int = 1) -> RobustTracking:
-    return RobustTracking(nonlinear_model(), Q=np.eye(2), R=0.01 * np.eye(2), X=Box.linf(np.zeros(2), 1.0),
-                          U=Box.linf(np.zeros(2), 2.0), eps=0.3, horizon=horizon)
+    return RobustTracking(
+        nonlinear_model(),
+        Q=np.eye(2),
+        R=0.01 * np.eye(2),
+        X=Box.linf(np.zeros(2), 1.0),
+        U=Box.linf(np.zeros(2), 2.0),
+        eps=0.3,
+        horizon=horizon,
+    )
 
 
 # ====================================================================== robustness
@@ -154,11 +161,13 @@ def test_a_plant_callable_replaces_the_nndm() -> None:
 def test_reference_array_is_windowed_and_padded() -> None:
     refs = np.array([[0.1], [0.2], [0.3]])
     np.testing.assert_array_equal(reference_window(refs, 1, 2), [[0.2], [0.3], [0.3]])
-    prob = RobustTracking(integrator(), Q=[[1.0]], R=0.01, X=Box([-1.0], [1.0]), U=Box([-2.0], [2.0]), eps=0.1,
-                          horizon=2)
+    prob = RobustTracking(
+        integrator(), Q=[[1.0]], R=0.01, X=Box([-1.0], [1.0]), U=Box([-2.0], [2.0]), eps=0.1, horizon=2
+    )
     traj = simulate(MPC(prob, "naive"), [0.0], refs, steps=4, seed=0)
-    np.testing.assert_array_equal(traj.references[:, :, 0], [[0.1, 0.2, 0.3], [0.2, 0.3, 0.3], [0.3, 0.3, 0.3],
-                                                             [0.3, 0.3, 0.3]])
+    np.testing.assert_array_equal(
+        traj.references[:, :, 0], [[0.1, 0.2, 0.3], [0.2, 0.3, 0.3], [0.3, 0.3, 0.3], [0.3, 0.3, 0.3]]
+    )
 
 
 def test_reference_callable_sees_the_current_state() -> None:
@@ -197,16 +206,22 @@ def test_simulate_rejects_bad_input() -> None:
         simulate(ctl, [0.0, 1.0], REF_OUTSIDE)
     with pytest.raises(ValidationError, match=re.escape("`steps` must be an integer >= 1; got 0.")):
         simulate(ctl, [0.0], REF_OUTSIDE, steps=0)
-    with pytest.raises(ShapeError, match=re.escape(
-        "`refs` has shape (3, 2); expected (T, 1) with T >= 1 (row k is r_k), a single (1,) reference, "
-        "or a callable (k, x_k) -> (N + 1, 1) array."
-    )):
+    with pytest.raises(
+        ShapeError,
+        match=re.escape(
+            "`refs` has shape (3, 2); expected (T, 1) with T >= 1 (row k is r_k), a single (1,) reference, "
+            "or a callable (k, x_k) -> (N + 1, 1) array."
+        ),
+    ):
         simulate(ctl, [0.0], np.zeros((3, 2)))
     with pytest.raises(ShapeError, match=re.escape("`refs` has shape (0, 1)")):
         simulate(ctl, [0.0], np.zeros((0, 1)))
-    with pytest.raises(ShapeError, match=re.escape(
-        "`refs(0, x)` has shape (1,); expected (2, 1): the reference states r_k..r_(k+N) for horizon N = 1."
-    )):
+    with pytest.raises(
+        ShapeError,
+        match=re.escape(
+            "`refs(0, x)` has shape (1,); expected (2, 1): the reference states r_k..r_(k+N) for horizon N = 1."
+        ),
+    ):
         simulate(ctl, [0.0], lambda k, x: x, steps=2)
     with pytest.raises(TypeError, match=re.escape("`plant` must be a callable (x, u) -> x_next; got int.")):
         simulate(ctl, [0.0], REF_OUTSIDE, plant=3)  # type: ignore[arg-type]

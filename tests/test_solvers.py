@@ -15,14 +15,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from milpreach.encoders.model import MILPModel
-from milpreach.errors import InfeasibleError, MissingDependencyError, SolverError, ValidationError
+from milpreach.analysis.verify import check_miqp
+from milpreach.core.errors import InfeasibleError, MissingDependencyError, SolverError, ValidationError
+from milpreach.milp.model import MILPModel
+from milpreach.milp.status import from_cvxpy, from_highs, from_scip, from_scipy
 from milpreach.solvers import HighsSolver, SolveStatus, solve_milp, solve_miqp, solve_miqp_oa, solve_qp
 from milpreach.solvers._optional import has_pyscipopt
 from milpreach.solvers.backends import BACKENDS, solve, solve_cvxpy, solve_scip, solve_scipy
 from milpreach.solvers.highs import factor_quadratic
-from milpreach.solvers.status import from_cvxpy, from_highs, from_scip, from_scipy
-from milpreach.verify import check_miqp
 
 INF = math.inf
 HAS_SCIP = has_pyscipopt()

@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.sets import Box
 from milpreach.systems import (
     SYSTEMS,
     DubinsPlanner,

@@ -8,10 +8,9 @@ import re
 import numpy as np
 import pytest
 
-import milpreach.control.tube as tube_module
+import milpreach.control.tube.sets as tube_module
 from milpreach.control.problem import RobustTracking
-from milpreach.control.tube import linearize, tube_sets_at, tube_sets_from_linearization
-from milpreach.control.tube_sets import (
+from milpreach.control.tube.mrpi import (
     _alpha,
     _dlqr_checked,
     _facets,
@@ -19,10 +18,11 @@ from milpreach.control.tube_sets import (
     dlqr,
     mrpi_approximation,
 )
-from milpreach.errors import ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box, Zonotope
+from milpreach.control.tube.sets import linearize, tube_sets_at, tube_sets_from_linearization
+from milpreach.core.errors import ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box, Zonotope
 
 DT = 0.1
 
@@ -188,7 +188,7 @@ def algorithm1_by_loop(A: np.ndarray, G: np.ndarray, epsilon: float) -> tuple[in
 
 @pytest.mark.parametrize("seed", range(4))
 def test_shared_powers_and_the_unit_box_give_the_loop_s(seed: int) -> None:
-    from milpreach.control.tube_sets import _algorithm1, _PowerChunks
+    from milpreach.control.tube.mrpi import _algorithm1, _PowerChunks
 
     rng = np.random.default_rng(seed)
     n = 2 + seed % 2
@@ -245,7 +245,7 @@ def test_checked_dlqr_fails_as_dlqr_does() -> None:
 # ====================================================================== chunks of powers
 @pytest.mark.parametrize("first", [1, 5, 16, 40])
 def test_power_chunks_hold_consecutive_powers_side_by_side(first: int) -> None:
-    from milpreach.control.tube_sets import _PowerChunks
+    from milpreach.control.tube.mrpi import _PowerChunks
 
     rng = np.random.default_rng(first)
     A = 0.3 * rng.normal(size=(3, 3))
@@ -266,7 +266,7 @@ def test_power_chunks_hold_consecutive_powers_side_by_side(first: int) -> None:
 
 
 def test_first_chunk_follows_the_decay_of_the_spectral_radius() -> None:
-    from milpreach.control.tube_sets import _FIRST_DECAY, _MAX_CHUNK, _first_chunk
+    from milpreach.control.tube.mrpi import _FIRST_DECAY, _MAX_CHUNK, _first_chunk
 
     assert _first_chunk(0.1, 3, 5000) == 16  # fast decay: the minimum
     assert _first_chunk(0.5, 3, 5000) == 28  # 14 / (1 - 0.5)
@@ -279,7 +279,7 @@ def test_first_chunk_follows_the_decay_of_the_spectral_radius() -> None:
 # ====================================================================== U ⊖ K Z ⊖ W
 @pytest.mark.parametrize("seed", [0, 3])
 def test_tube_sets_are_the_public_set_operations(seed: int) -> None:
-    from milpreach.sets import pontryagin_difference
+    from milpreach.core.sets import pontryagin_difference
 
     prob = small_problem(seed)
     rng = np.random.default_rng(seed)
@@ -304,7 +304,7 @@ def test_tube_sets_are_the_public_set_operations(seed: int) -> None:
 # ====================================================================== LAPACK without numpy.linalg's wrappers
 @pytest.mark.parametrize("seed", range(6))
 def test_small_lapack_calls_are_numpys(seed: int) -> None:
-    from milpreach.control.tube_sets import _complement, _solve, _spectral_radius
+    from milpreach.control.tube.mrpi import _complement, _solve, _spectral_radius
 
     rng = np.random.default_rng(seed)
     n = 1 + seed % 4
@@ -324,8 +324,8 @@ def test_small_lapack_calls_are_numpys(seed: int) -> None:
 
 @pytest.mark.parametrize("seed", range(6))
 def test_controls_are_two_pontryagin_differences(seed: int) -> None:
-    from milpreach.control.tube import _controls, _problem_data
-    from milpreach.sets import pontryagin_difference
+    from milpreach.control.tube.sets import _controls, _problem_data
+    from milpreach.core.sets import pontryagin_difference
 
     prob = small_problem(seed)  # U = [-2, 2], W = [-0.05, 0.05]
     data = _problem_data(prob)

@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from milpreach.control.tube_sets import (
+from milpreach.control.tube.mrpi import (
     _openblas_libraries,
     blas_single_threaded,
     disturbance_sum,
@@ -17,8 +17,8 @@ from milpreach.control.tube_sets import (
     mrpi_approximation,
     mrpi_outer,
 )
-from milpreach.errors import ShapeError, SolverError, ValidationError
-from milpreach.sets import Box, HPolytope, Zonotope
+from milpreach.core.errors import ShapeError, SolverError, ValidationError
+from milpreach.core.sets import Box, HPolytope, Zonotope
 
 # The example of Raković, Kerrigan, Kouramas, Mayne (2005), eq. (15): a double integrator
 # with the gain K = -[1.17, 1.03] and w in the unit infinity ball.
@@ -313,7 +313,7 @@ def test_blas_single_threaded_restores_the_thread_counts() -> None:
 # ====================================================================== X ⊖ Z emptiness
 @pytest.mark.parametrize("seed", range(6))
 def test_tightened_emptiness_agrees_with_the_lp(seed: int) -> None:
-    from milpreach.control.tube import _tightened_empty
+    from milpreach.control.tube.sets import _tightened_empty
 
     rng = np.random.default_rng(seed)
     angles = np.arange(6) * np.pi / 3 + rng.uniform(-0.2, 0.2, size=6)

@@ -3,18 +3,17 @@
 from __future__ import annotations
 
 import re
-import sys
 from dataclasses import FrozenInstanceError, replace
 
 import numpy as np
 import pytest
 from conftest import random_reach_case
 
+from milpreach.analysis.verify import SoundnessReport, check_soundness
 from milpreach.bounds.linear import LinearBounds
 from milpreach.bounds.reach import REACH_METHODS, ReachResult, reach_boxes
-from milpreach.errors import MissingDependencyError, ShapeError, ValidationError
-from milpreach.sets import Box
-from milpreach.verify import SoundnessReport, check_soundness
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.sets import Box
 
 
 @pytest.fixture(scope="module")
@@ -143,18 +142,15 @@ def test_detects_unsound_linear_bounds(monkeypatch, case):
 
 
 # ---------------------------------------------------------------------- the exact method
-def test_exact_needs_its_module(monkeypatch, case):
-    monkeypatch.setitem(sys.modules, "milpreach.encoders.exact", None)  # import now fails
-    msg = (
-        "check_soundness(methods=[..., 'exact']) needs the exact MILP reach in milpreach.encoders.exact, "
-        "which this installation does not have; leave 'exact' out of `methods`."
-    )
-    with pytest.raises(MissingDependencyError, match=re.escape(msg)):
-        check_soundness(case.dyn, case.x0, case.us, case.eps, methods=("recursion", "exact"))
+def test_exact_is_registered_by_the_analysis_layer():
+    """bounds/ never imports upwards: `exact` is registered by milpreach.analysis.exact."""
+    import milpreach.analysis.exact as exact_module
+
+    assert REACH_METHODS["exact"] is exact_module.reach_exact
 
 
 def test_exact_when_available():
-    pytest.importorskip("milpreach.encoders.exact")
+    pytest.importorskip("milpreach.analysis.exact")
     c = random_reach_case(22, nx=2, nu=1, hidden=[4], horizon=2)
     rep = check_soundness(c.dyn, c.x0, c.us, c.eps, samples=2000, methods=("recursion", "exact"), rtol=1e-6)
     assert rep.ok, rep.table()

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from milpreach.errors import ShapeError
-from milpreach.network import ReLUNetwork
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.sets import Box
 
 
 def check_domain(net: Any, box: Any, name: str = "box") -> None:

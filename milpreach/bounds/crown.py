@@ -10,11 +10,11 @@ import weakref
 
 import numpy as np
 
-from milpreach._validation import FloatArray
 from milpreach.bounds._checks import check_domain
 from milpreach.bounds.linear import LinearBounds
-from milpreach.network import ReLUNetwork
-from milpreach.sets import Box
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray
 
 __all__ = ["Relaxation", "crown", "crown_preactivations", "relu_relaxation"]
 

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from milpreach._validation import FloatArray
 from milpreach.bounds._checks import check_domain
-from milpreach.network import ReLUNetwork
-from milpreach.sets import Box
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray
 
 __all__ = ["ibp", "ibp_preactivations"]
 

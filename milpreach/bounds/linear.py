@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, readonly
-from milpreach.sets import Box
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, readonly
 
 __all__ = ["LinearBounds", "concretize"]
 

@@ -1,6 +1,6 @@
 """One-shot CROWN over the NNDM unrolled as a horizon graph (``reach(method="unrolled")``).
 
-Backward linear bound propagation on the DAG of :class:`~milpreach.graph.HorizonGraph`, from
+Backward linear bound propagation on the DAG of :class:`~milpreach.core.graph.HorizonGraph`, from
 any node to the graph inputs; its pre-activation bounds double as the MILP's big-M constants.
 """
 
@@ -12,14 +12,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from milpreach._validation import FloatArray, readonly
 from milpreach.bounds.crown import Relaxation, crown_preactivations, relu_relaxation
 from milpreach.bounds.linear import LinearBounds
-from milpreach.bounds.reach import ReachResult
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.graph import HorizonGraph, Node, build_graph
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.bounds.recursion import ReachResult, _reach_per_step, _reach_recursion
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.graph import HorizonGraph, Node, build_graph
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, readonly
 
 __all__ = ["GraphBounds", "graph_crown", "graph_crown_preactivations", "reach_unrolled"]
 
@@ -70,7 +70,7 @@ def _prepare(graph: Any, input_boxes: Any) -> tuple[_Centers, int, bool]:
     """Validate the input boxes; return their (center, radius), batch size and single flag."""
     if not isinstance(graph, HorizonGraph):
         raise TypeError(
-            f"`graph` must be a HorizonGraph (see milpreach.graph.build_graph); got {type(graph).__name__}."
+            f"`graph` must be a HorizonGraph (see milpreach.core.graph.build_graph); got {type(graph).__name__}."
         )
     if not isinstance(input_boxes, Mapping):
         raise TypeError(
@@ -172,9 +172,7 @@ def _backward(
             pos = np.maximum(L, 0.0)
             # the upper line's intercept enters where that line is used: the negative part of
             # the lower bound's coefficient, the positive part of the upper bound's
-            bias = bias + np.stack(
-                [np.einsum("bmd,bd->bm", L[0] - pos[0], tu), np.einsum("bmd,bd->bm", pos[1], tu)]
-            )
+            bias = bias + np.stack([np.einsum("bmd,bd->bm", L[0] - pos[0], tu), np.einsum("bmd,bd->bm", pos[1], tu)])
             # pos * s_pos + neg * s_neg == L * s_neg + pos * (s_pos - s_neg), in place
             new = L * s_neg
             pos *= s_pos - s_neg
@@ -343,6 +341,9 @@ GUARD_METHODS = ("recursion", "per-step")
 _NOISE = 1e-12
 
 
+_STEPWISE = {"per-step": _reach_per_step, "recursion": _reach_recursion}
+
+
 def _stepwise_relaxations(
     dyn: NNDM, x0: Box, controls: list[Box], method: str, batch: int
 ) -> tuple[dict[Node, tuple[FloatArray, FloatArray]], dict[Node, Relaxation]]:
@@ -351,9 +352,7 @@ def _stepwise_relaxations(
     ``recursion`` and ``per-step`` both bound step ``j``'s network by CROWN over
     ``R_j x U_j``; they differ in the boxes ``R_j``.
     """
-    from milpreach.bounds.reach import reach_boxes  # reach.py imports this module lazily
-
-    res = reach_boxes(dyn, x0, controls, method=method)
+    res = _STEPWISE[method](dyn, x0, controls)
     pre: dict[Node, tuple[FloatArray, FloatArray]] = {}
     relax: dict[Node, Relaxation] = {}
     states = (x0, *res.boxes[:-1])

@@ -5,8 +5,8 @@ from milpreach.control.mpc import MPC, StepContext, StepSolver, available_formul
 from milpreach.control.problem import RobustTracking, as_hpolytope, reach_linear_constraints
 from milpreach.control.results import StepResult, StepStatus, Trajectory, set_area
 from milpreach.control.simulate import simulate
-from milpreach.control.tube import TubeSets, linearize, tube_sets_at
-from milpreach.control.tube_sets import MRPIApproximation, dlqr, mrpi_approximation, mrpi_outer
+from milpreach.control.tube.mrpi import MRPIApproximation, dlqr, mrpi_approximation, mrpi_outer
+from milpreach.control.tube.sets import TubeSets, linearize, tube_sets_at
 
 __all__ = [
     "MPC",

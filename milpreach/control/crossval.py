@@ -16,14 +16,14 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, check_positive_float, readonly
-from milpreach.control._highs_adversary import AdversaryReport, AdversaryRow, adversary
-from milpreach.control.highs_steps import IPOPT_PARTNER, formulation_violation
+from milpreach.control.highs.adversary import AdversaryReport, AdversaryRow, adversary
+from milpreach.control.highs.steps import IPOPT_PARTNER, formulation_violation
 from milpreach.control.mpc import MPC, StepContext, available_formulations, bounds_violation
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.results import StepResult, StepStatus
 from milpreach.control.simulate import violation_tolerance
-from milpreach.errors import ValidationError
+from milpreach.core.errors import ValidationError
+from milpreach.core.validation import FloatArray, check_positive_float, readonly
 
 __all__ = [
     "AdversaryReport",
@@ -153,7 +153,7 @@ def cross_validate(
     Each pair gets a fresh :class:`~milpreach.control.mpc.MPC` (so the tube linearizes at
     ``u = 0`` for both solvers) and solves at ``(x, refs)``. The IPOPT pairs run first, and
     each HiGHS pair is warm-started with its IPOPT partner's solution
-    (:data:`~milpreach.control.highs_steps.IPOPT_PARTNER`: ``reach`` for ``exact``): the
+    (:data:`~milpreach.control.highs.steps.IPOPT_PARTNER`: ``reach`` for ``exact``): the
     search takes it as its first incumbent when it is feasible (``exact``: certified by
     the adversary), so the HiGHS cost never exceeds the IPOPT cost then, not even by the
     search's gap tolerance; its lower bound and optimality claim are unaffected. Checks:
@@ -161,7 +161,7 @@ def cross_validate(
     2. **same formulation, two solvers** — the HiGHS lower bound is at most the IPOPT cost
        (a sound bound below a feasible point), and a closed HiGHS optimum is at most it:
        :math:`J_{highs} \le J_{ipopt} + \text{tol}`; each solution, re-evaluated in numpy
-       in the formulation's constraints (:func:`~milpreach.control.highs_steps.formulation_violation`),
+       in the formulation's constraints (:func:`~milpreach.control.highs.steps.formulation_violation`),
        is feasible for both (``feas_tol``). A HiGHS proof of infeasibility contradicts an
        IPOPT point feasible at the HiGHS search's own tolerance
        (:func:`~milpreach.control.simulate.violation_tolerance`), not one that IPOPT's looser

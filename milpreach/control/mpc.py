@@ -18,7 +18,6 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, check_positive_float, check_positive_int
 from milpreach.bounds.reach import reach_boxes
 from milpreach.control.problem import (
     RobustTracking,
@@ -28,8 +27,9 @@ from milpreach.control.problem import (
     state_constraint_blocks,
 )
 from milpreach.control.results import StepResult, StepStatus
-from milpreach.errors import ValidationError
-from milpreach.sets import Box
+from milpreach.core.errors import ValidationError
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, check_positive_float, check_positive_int
 
 __all__ = [
     "FORMULATIONS",
@@ -61,7 +61,7 @@ FORMULATIONS: dict[tuple[str, str], type[StepSolver]] = {}
 
 # Modules that register more pairs when imported; a missing one (not written yet, or an
 # optional backend) is skipped, any other import error is raised.
-_PLUGIN_MODULES = ("milpreach.control.tube", "milpreach.control.highs_steps")
+_PLUGIN_MODULES = ("milpreach.control.tube.sets", "milpreach.control.highs.steps")
 _loaded_plugins: set[str] = set()
 
 
@@ -509,7 +509,7 @@ class IpoptStep(StepSolver):
         q = Sym.sym("q", self._n_extra())
         us = [u[i * nu : (i + 1) * nu] for i in range(N)]
         refs = [r[i * nx : (i + 1) * nx] for i in range(N + 1)]
-        from milpreach.control.casadi_crown import nominal_rollout_sx
+        from milpreach.control.ipopt.casadi_crown import nominal_rollout_sx
 
         xs = nominal_rollout_sx(prob.dyn, x, us)
         Q, R, Qf = (ca.DM(np.array(M)) for M in (prob.Q, prob.R, prob.Qf))
@@ -892,8 +892,8 @@ def _solve_qp_clarabel(
     H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
 ) -> tuple[FloatArray, FloatArray] | None:
     """The polish QP by Clarabel: ``(u, row multipliers >= 0)`` or None."""
-    from milpreach.control._highs_qp import clarabel_dense_qp
-    from milpreach.errors import MissingDependencyError
+    from milpreach.core.errors import MissingDependencyError
+    from milpreach.solvers.qp import clarabel_dense_qp
 
     try:
         _, x, lam = clarabel_dense_qp(H, g, lo, hi, A, b)
@@ -1104,7 +1104,7 @@ class ReachIpopt(IpoptStep):
         \quad \hat u_i \in U \ominus W
 
     with ``R_i`` the recursion boxes (Theorem 1 + Corollary 1) over ``[û ± eps]`` built as
-    CasADi expressions (:mod:`milpreach.control.casadi_crown`); ``X_f`` adds its rows at
+    CasADi expressions (:mod:`milpreach.control.ipopt.casadi_crown`); ``X_f`` adds its rows at
     ``i = N``. After each solve the boxes are recomputed with numpy ``reach`` at the
     solution: ``info["casadi_numpy_gap"]`` (expected <= 1e-9) and ``info["violation"]``
     (the worst ``H_+ \overline R + H_- \underline R - h``) are recorded, and a solution
@@ -1120,7 +1120,7 @@ class ReachIpopt(IpoptStep):
     def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
         import casadi as ca
 
-        from milpreach.control.casadi_crown import reach_function
+        from milpreach.control.ipopt.casadi_crown import reach_function
 
         prob = self.prob
         self._reach_fn = reach_function(prob.dyn, prob.horizon, prob.eps, symbolic="MX")

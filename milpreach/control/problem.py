@@ -13,11 +13,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_float_array, as_vector, check_finite, check_positive_int, readonly
 from milpreach.bounds.reach import reach_boxes
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.nndm import NNDM
-from milpreach.sets import Box, HPolytope, pontryagin_difference
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box, HPolytope, pontryagin_difference
+from milpreach.core.validation import FloatArray, as_float_array, as_vector, check_finite, check_positive_int, readonly
 
 __all__ = [
     "ReachLinear",

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from milpreach._validation import FloatArray, readonly
-from milpreach.sets import Box, Zonotope
+from milpreach.core.sets import Box, Zonotope
+from milpreach.core.validation import FloatArray, readonly
 
 if sys.version_info >= (3, 11):
     from enum import StrEnum

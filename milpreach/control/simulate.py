@@ -12,12 +12,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_float_array, as_vector, check_finite, check_positive_int
 from milpreach.control.mpc import MPC
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepResult, Trajectory
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, as_float_array, as_vector, check_finite, check_positive_int
 
 __all__ = ["reference_window", "simulate", "violation_tolerance"]
 

@@ -16,7 +16,7 @@ from milpreach.encoders.encoding import (
     EncodingStats,
     encode,
 )
-from milpreach.encoders.model import MILPModel
+from milpreach.milp.model import MILPModel
 
 __all__ = [
     "BOUND_METHODS",

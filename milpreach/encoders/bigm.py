@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from milpreach._validation import FloatArray
-from milpreach.errors import BigMError
+from milpreach.core.errors import BigMError
+from milpreach.core.validation import FloatArray
 
 __all__ = ["DEFAULT_BIG_M_LIMIT", "NeuronSplit", "bigm_rows", "split_neurons"]
 

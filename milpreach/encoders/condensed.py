@@ -21,7 +21,11 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from milpreach._validation import FloatArray, check_positive_float, readonly
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.graph import Node
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, check_positive_float, readonly
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT, split_neurons
 from milpreach.encoders.encoding import (
     EncodingStats,
@@ -31,11 +35,7 @@ from milpreach.encoders.encoding import (
     _unrolled_graph,
     encode,
 )
-from milpreach.encoders.model import MILPModel
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.graph import Node
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.milp.model import MILPModel
 
 __all__ = ["CondensedEncoding", "condense"]
 

@@ -1,6 +1,6 @@
 r"""The exact encoding of an NNDM unrolled over a horizon, lowered from the graph IR.
 
-:func:`encode` walks :class:`~milpreach.graph.HorizonGraph` in topological order: affine
+:func:`encode` walks :class:`~milpreach.core.graph.HorizonGraph` in topological order: affine
 nodes become equality rows, ReLU nodes the big-M formulation, with pre-activation bounds
 from a chosen bound method; the result is a :class:`MILPModel` and an
 :class:`EncodingMap` back to (step, layer, neuron, role).
@@ -20,14 +20,14 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from milpreach._validation import FloatArray, as_float_array, check_positive_float, check_positive_int, readonly
 from milpreach.bounds.crown import crown_preactivations
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.graph import HorizonGraph, Node, build_graph
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, as_float_array, check_positive_float, check_positive_int, readonly
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT, bigm_rows, split_neurons
-from milpreach.encoders.model import MILPModel
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.graph import HorizonGraph, Node, build_graph
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.milp.model import MILPModel
 
 if TYPE_CHECKING:  # pragma: no cover
     from milpreach.solvers.highs import HighsSolver
@@ -48,7 +48,7 @@ _GRAPHS: weakref.WeakKeyDictionary[NNDM, dict[int, HorizonGraph]] = weakref.Weak
 
 
 def _unrolled_graph(dyn: NNDM, horizon: int) -> HorizonGraph:
-    """:func:`~milpreach.graph.build_graph` of ``(dyn, horizon)``, built once (read-only use)."""
+    """:func:`~milpreach.core.graph.build_graph` of ``(dyn, horizon)``, built once (read-only use)."""
     per_dyn = _GRAPHS.setdefault(dyn, {})
     graph = per_dyn.get(horizon)
     if graph is None:
@@ -714,7 +714,7 @@ def encode(
 ) -> Encoding:
     r"""Encode ``dyn`` unrolled over ``horizon`` steps as a big-M MILP.
 
-    The NNDM is lowered by :func:`~milpreach.graph.build_graph` and the encoder walks
+    The NNDM is lowered by :func:`~milpreach.core.graph.build_graph` and the encoder walks
     ``HorizonGraph.order``: inputs become columns, affine nodes equality rows, ReLU
     nodes the big-M formulation below (stable neurons get no binary):
 

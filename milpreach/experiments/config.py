@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from milpreach._validation import check_nonneg_float, check_positive_float, check_positive_int
-from milpreach.errors import ValidationError
+from milpreach.core.errors import ValidationError
+from milpreach.core.validation import check_nonneg_float, check_positive_float, check_positive_int
 
 __all__ = [
     "ENVS",
@@ -189,9 +189,7 @@ class SweepConfig:
             (str(label), check_positive_int(f"method_episodes[{label!r}]", n)) for label, n in self.method_episodes
         )
         object.__setattr__(self, "method_episodes", caps)
-        per_method = tuple(
-            (str(label), _ints(f"method_horizons[{label!r}]", hs)) for label, hs in self.method_horizons
-        )
+        per_method = tuple((str(label), _ints(f"method_horizons[{label!r}]", hs)) for label, hs in self.method_horizons)
         object.__setattr__(self, "method_horizons", per_method)
 
     def episodes_for(self, method: Method) -> int:
@@ -323,40 +321,88 @@ def full_config() -> ReproductionConfig:
         name="full",
         sweeps=(
             SweepConfig(
-                "table1-pendulum", "pendulum", episodes=50, steps=50, eps=(1.0, 0.1, 0.01),
-                methods=(TUBE, REACH, EXACT), seed=1,
+                "table1-pendulum",
+                "pendulum",
+                episodes=50,
+                steps=50,
+                eps=(1.0, 0.1, 0.01),
+                methods=(TUBE, REACH, EXACT),
+                seed=1,
             ),
             SweepConfig(
-                "table1-dubins", "dubins", episodes=20, steps=20, eps=(0.1, 0.01, 0.001),
-                methods=(TUBE, REACH, EXACT), seed=2,
+                "table1-dubins",
+                "dubins",
+                episodes=20,
+                steps=20,
+                eps=(0.1, 0.01, 0.001),
+                methods=(TUBE, REACH, EXACT),
+                seed=2,
             ),
             SweepConfig(
-                "table3", "dubins", episodes=20, steps=20, eps=(1.0, 0.1, 0.01),
-                methods=(NAIVE, REACH, EXACT), tasks="near-constraint", seed=3,
+                "table3",
+                "dubins",
+                episodes=20,
+                steps=20,
+                eps=(1.0, 0.1, 0.01),
+                methods=(NAIVE, REACH, EXACT),
+                tasks="near-constraint",
+                seed=3,
             ),
             # Ours, beside Table 3: the same starts, target p_x and perturbations (seed 3),
             # every target moved onto the boundary p_y = 1.
             SweepConfig(
-                "table3-edge", "dubins", episodes=20, steps=20, eps=(1.0, 0.1, 0.01),
-                methods=(NAIVE, REACH, EXACT), tasks="near-constraint-edge", seed=3,
+                "table3-edge",
+                "dubins",
+                episodes=20,
+                steps=20,
+                eps=(1.0, 0.1, 0.01),
+                methods=(NAIVE, REACH, EXACT),
+                tasks="near-constraint-edge",
+                seed=3,
             ),
             SweepConfig(
-                "horizon-pendulum", "pendulum", episodes=10, steps=50, eps=(0.1,),
-                methods=(REACH, EXACT), horizons=(1, 3, 5), seed=4, method_episodes=(("exact/highs", 5),),
+                "horizon-pendulum",
+                "pendulum",
+                episodes=10,
+                steps=50,
+                eps=(0.1,),
+                methods=(REACH, EXACT),
+                horizons=(1, 3, 5),
+                seed=4,
+                method_episodes=(("exact/highs", 5),),
                 method_horizons=exact_horizons,
             ),
             SweepConfig(
-                "horizon-dubins", "dubins", episodes=10, steps=20, eps=(0.1,),
-                methods=(REACH, EXACT), horizons=(1, 3, 5), seed=5, method_episodes=(("exact/highs", 5),),
+                "horizon-dubins",
+                "dubins",
+                episodes=10,
+                steps=20,
+                eps=(0.1,),
+                methods=(REACH, EXACT),
+                horizons=(1, 3, 5),
+                seed=5,
+                method_episodes=(("exact/highs", 5),),
                 method_horizons=exact_horizons,
             ),
             SweepConfig(
-                "mismatch-pendulum", "pendulum", episodes=20, steps=50, eps=(0.1,),
-                methods=(TUBE, REACH, EXACT), plants=("nndm", "true"), seed=1,
+                "mismatch-pendulum",
+                "pendulum",
+                episodes=20,
+                steps=50,
+                eps=(0.1,),
+                methods=(TUBE, REACH, EXACT),
+                plants=("nndm", "true"),
+                seed=1,
             ),
             SweepConfig(
-                "mismatch-dubins", "dubins", episodes=20, steps=20, eps=(0.1,),
-                methods=(TUBE, REACH, EXACT), plants=("nndm", "true"), seed=2,
+                "mismatch-dubins",
+                "dubins",
+                episodes=20,
+                steps=20,
+                eps=(0.1,),
+                methods=(TUBE, REACH, EXACT),
+                plants=("nndm", "true"),
+                seed=2,
             ),
         ),
     )

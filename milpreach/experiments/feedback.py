@@ -14,13 +14,13 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_float_array, as_matrix, as_vector, check_nonneg_float, readonly
 from milpreach.bounds.linear import LinearBounds
 from milpreach.bounds.reach import recursion_bounds, step_bounds
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, as_float_array, as_matrix, as_vector, check_nonneg_float, readonly
 
 __all__ = [
     "FeedbackReach",
@@ -159,24 +159,24 @@ _LMI_RATES = (0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
 def common_lyapunov_gain(systems: list[tuple[FloatArray, FloatArray]]) -> FloatArray | None:
     r"""A gain ``G`` that makes every :math:`A_i + B_i G` Schur stable with one Lyapunov function.
 
-    Solves the LMI (with :math:`P = S^{-1}`, :math:`Y = G S`)
+        Solves the LMI (with :math:`P = S^{-1}`, :math:`Y = G S`)
 
-    .. math::
-        egin{bmatrix} \lambda^2 S & (A_i S + B_i Y)^	op \ A_i S + B_i Y & S \end{bmatrix} \succeq 0,
-        \qquad S \succeq I,
+        .. math::
+            egin{bmatrix} \lambda^2 S & (A_i S + B_i Y)^	op \ A_i S + B_i Y & S \end{bmatrix} \succeq 0,
+            \qquad S \succeq I,
 
-    for the fastest rate :math:`\lambda` in ``_LMI_RATES`` that is feasible (CLARABEL via
-    cvxpy); then :math:`
-ho(A_i + B_i G) \le \lambda < 1` for every ``i``.
+        for the fastest rate :math:`\lambda` in ``_LMI_RATES`` that is feasible (CLARABEL via
+        cvxpy); then :math:`
+    ho(A_i + B_i G) \le \lambda < 1` for every ``i``.
 
-    Parameters
-    ----------
-    systems : list of (A, B)
-        Shapes ``(n_x, n_x)`` and ``(n_x, n_u)``.
+        Parameters
+        ----------
+        systems : list of (A, B)
+            Shapes ``(n_x, n_x)`` and ``(n_x, n_u)``.
 
-    Returns
-    -------
-    ndarray of shape ``(n_u, n_x)``, or None when no rate is feasible.
+        Returns
+        -------
+        ndarray of shape ``(n_u, n_x)``, or None when no rate is feasible.
     """
     import cvxpy as cp
 

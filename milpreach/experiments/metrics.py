@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from milpreach._validation import FloatArray, readonly
+from milpreach.core.validation import FloatArray, readonly
 from milpreach.experiments.runner import EpisodeResult
 
 __all__ = ["AreaCurve", "Row", "aggregate", "area_curves", "group"]
@@ -136,16 +136,29 @@ def aggregate(results: Iterable[EpisodeResult]) -> tuple[Row, ...]:
         margins = margins[np.isfinite(margins)]
         rows.append(
             Row(
-                sweep=sweep, env=env, eps=eps, method=method, solver=solver, horizon=horizon, plant=plant,
-                episodes=len(eps_results), failed_episodes=len(eps_results) - len(good),
+                sweep=sweep,
+                env=env,
+                eps=eps,
+                method=method,
+                solver=solver,
+                horizon=horizon,
+                plant=plant,
+                episodes=len(eps_results),
+                failed_episodes=len(eps_results) - len(good),
                 steps=int(sum(r.stage_cost.size for r in good)),
-                cost=cost[0], cost_std=cost[1], error=error[0], error_std=error[1],
+                cost=cost[0],
+                cost_std=cost[1],
+                error=error[0],
+                error_std=error[1],
                 violations=int(sum(r.violations for r in eps_results)),
                 violating_episodes=int(sum(r.violations > 0 for r in eps_results)),
                 infeasible_steps=int(sum(r.infeasible_steps for r in eps_results)),
                 fallback_steps=int(sum(r.fallback_steps for r in eps_results)),
-                set_time=set_time[0], set_time_std=set_time[1],
-                solve_time=solve_time[0], solve_time_std=solve_time[1], set_area=area[0],
+                set_time=set_time[0],
+                set_time_std=set_time[1],
+                solve_time=solve_time[0],
+                solve_time_std=solve_time[1],
+                set_area=area[0],
                 solve_time_median=float(np.median(solve_all)) if solve_all.size else float("nan"),
                 iterations=iterations[0],
                 iteration_limit_steps=int(sum(r.iteration_limit_steps for r in good)),

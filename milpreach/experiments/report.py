@@ -35,8 +35,17 @@ __all__ = [
 
 #: Columns every table CSV starts with.
 BASE_COLUMNS = (
-    "env", "eps", "method", "solver", "horizon", "cost", "error", "violations", "infeasible_steps",
-    "set_time", "solve_time",
+    "env",
+    "eps",
+    "method",
+    "solver",
+    "horizon",
+    "cost",
+    "error",
+    "violations",
+    "infeasible_steps",
+    "set_time",
+    "solve_time",
 )
 
 PaperKey = tuple[int, str, float, str, str]
@@ -88,18 +97,35 @@ def table_rows(table: str, rows: Sequence[Row], paper: Mapping[PaperKey, float])
     number = {"table1": 1, "table2": 2, "table3": 3}.get(table)
     for r in rows:
         rec: dict[str, Any] = {
-            "env": r.env, "eps": r.eps, "method": r.method, "solver": r.solver, "horizon": r.horizon,
-            "cost": r.cost, "error": r.error, "violations": r.violations, "infeasible_steps": r.infeasible_steps,
-            "set_time": r.set_time, "solve_time": r.solve_time,
+            "env": r.env,
+            "eps": r.eps,
+            "method": r.method,
+            "solver": r.solver,
+            "horizon": r.horizon,
+            "cost": r.cost,
+            "error": r.error,
+            "violations": r.violations,
+            "infeasible_steps": r.infeasible_steps,
+            "set_time": r.set_time,
+            "solve_time": r.solve_time,
         }
         rec.update(
             {
-                "plant": r.plant, "episodes": r.episodes, "failed_episodes": r.failed_episodes,
-                "fallback_steps": r.fallback_steps, "violating_episodes": r.violating_episodes,
-                "cost_std": r.cost_std, "error_std": r.error_std, "set_time_std": r.set_time_std,
-                "solve_time_std": r.solve_time_std, "set_area": r.set_area, "sweep": r.sweep,
-                "solve_time_median": r.solve_time_median, "iterations": r.iterations,
-                "iteration_limit_steps": r.iteration_limit_steps, "boundary_margin": r.boundary_margin,
+                "plant": r.plant,
+                "episodes": r.episodes,
+                "failed_episodes": r.failed_episodes,
+                "fallback_steps": r.fallback_steps,
+                "violating_episodes": r.violating_episodes,
+                "cost_std": r.cost_std,
+                "error_std": r.error_std,
+                "set_time_std": r.set_time_std,
+                "solve_time_std": r.solve_time_std,
+                "set_area": r.set_area,
+                "sweep": r.sweep,
+                "solve_time_median": r.solve_time_median,
+                "iterations": r.iterations,
+                "iteration_limit_steps": r.iteration_limit_steps,
+                "boundary_margin": r.boundary_margin,
             }
         )
         if number in (1, 3):
@@ -126,39 +152,78 @@ def _fmt(value: Any, digits: int = 3) -> str:
 
 _MD_COLUMNS: dict[str, tuple[tuple[str, str, int], ...]] = {
     "table1": (
-        ("env", "env", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
-        ("episodes", "episodes", 0), ("cost", "cost", 3), ("paper_cost", "paper cost", 2), ("error", "error", 3),
-        ("paper_error", "paper error", 2), ("violations", "violations", 0),
-        ("infeasible_steps", "infeasible steps", 0), ("fallback_steps", "fallback steps", 0),
+        ("env", "env", 0),
+        ("eps", "eps", 3),
+        ("method", "method", 0),
+        ("solver", "solver", 0),
+        ("episodes", "episodes", 0),
+        ("cost", "cost", 3),
+        ("paper_cost", "paper cost", 2),
+        ("error", "error", 3),
+        ("paper_error", "paper error", 2),
+        ("violations", "violations", 0),
+        ("infeasible_steps", "infeasible steps", 0),
+        ("fallback_steps", "fallback steps", 0),
         ("set_area", "mean set area", 4),
     ),
     "table2": (
-        ("env", "env", 0), ("method", "method", 0), ("solver", "solver", 0),
-        ("set_time", "set time mean (s)", 4), ("set_time_std", "set time std", 4),
-        ("paper_set_time_mean", "paper set mean", 3), ("paper_set_time_std", "paper set std", 3),
-        ("solve_time", "solve time mean (s)", 4), ("solve_time_std", "solve time std", 4),
-        ("paper_solve_time_mean", "paper solve mean", 3), ("paper_solve_time_std", "paper solve std", 3),
-        ("solve_time_median", "solve time median (s)", 4), ("iterations", "solver iterations per step", 2),
-        ("iteration_limit_steps", "steps at IPOPT's iteration limit", 0), ("step_time", "set + solve mean (s)", 4),
+        ("env", "env", 0),
+        ("method", "method", 0),
+        ("solver", "solver", 0),
+        ("set_time", "set time mean (s)", 4),
+        ("set_time_std", "set time std", 4),
+        ("paper_set_time_mean", "paper set mean", 3),
+        ("paper_set_time_std", "paper set std", 3),
+        ("solve_time", "solve time mean (s)", 4),
+        ("solve_time_std", "solve time std", 4),
+        ("paper_solve_time_mean", "paper solve mean", 3),
+        ("paper_solve_time_std", "paper solve std", 3),
+        ("solve_time_median", "solve time median (s)", 4),
+        ("iterations", "solver iterations per step", 2),
+        ("iteration_limit_steps", "steps at IPOPT's iteration limit", 0),
+        ("step_time", "set + solve mean (s)", 4),
     ),
     "table3": (
-        ("sweep", "tasks", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
+        ("sweep", "tasks", 0),
+        ("eps", "eps", 3),
+        ("method", "method", 0),
+        ("solver", "solver", 0),
         ("episodes", "episodes", 0),
-        ("cost", "cost", 3), ("paper_cost", "paper cost", 3), ("error", "error", 3),
-        ("paper_error", "paper error", 2), ("violations", "violations", 0),
-        ("violating_episodes", "episodes with violations", 0), ("infeasible_steps", "infeasible steps", 0),
-        ("fallback_steps", "fallback steps", 0), ("boundary_margin", "closest approach to the boundary of X", 4),
+        ("cost", "cost", 3),
+        ("paper_cost", "paper cost", 3),
+        ("error", "error", 3),
+        ("paper_error", "paper error", 2),
+        ("violations", "violations", 0),
+        ("violating_episodes", "episodes with violations", 0),
+        ("infeasible_steps", "infeasible steps", 0),
+        ("fallback_steps", "fallback steps", 0),
+        ("boundary_margin", "closest approach to the boundary of X", 4),
     ),
     "horizon": (
-        ("env", "env", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
-        ("horizon", "N", 0), ("episodes", "episodes", 0), ("cost", "cost", 3), ("error", "error", 3),
-        ("violations", "violations", 0), ("infeasible_steps", "infeasible steps", 0),
-        ("fallback_steps", "fallback steps", 0), ("solve_time", "solve time (s)", 4),
+        ("env", "env", 0),
+        ("eps", "eps", 3),
+        ("method", "method", 0),
+        ("solver", "solver", 0),
+        ("horizon", "N", 0),
+        ("episodes", "episodes", 0),
+        ("cost", "cost", 3),
+        ("error", "error", 3),
+        ("violations", "violations", 0),
+        ("infeasible_steps", "infeasible steps", 0),
+        ("fallback_steps", "fallback steps", 0),
+        ("solve_time", "solve time (s)", 4),
     ),
     "mismatch": (
-        ("env", "env", 0), ("eps", "eps", 3), ("method", "method", 0), ("solver", "solver", 0),
-        ("plant", "plant", 0), ("episodes", "episodes", 0), ("cost", "cost", 3), ("error", "error", 3),
-        ("violations", "violations", 0), ("infeasible_steps", "infeasible steps", 0),
+        ("env", "env", 0),
+        ("eps", "eps", 3),
+        ("method", "method", 0),
+        ("solver", "solver", 0),
+        ("plant", "plant", 0),
+        ("episodes", "episodes", 0),
+        ("cost", "cost", 3),
+        ("error", "error", 3),
+        ("violations", "violations", 0),
+        ("infeasible_steps", "infeasible steps", 0),
         ("fallback_steps", "fallback steps", 0),
     ),
 }
@@ -267,8 +332,12 @@ class Check:
 def _find(rows: Sequence[Row], sweep_prefix: str, env: str | None, eps: float, method: str) -> Row | None:
     for r in rows:
         if (
-            r.sweep.startswith(sweep_prefix) and (env is None or r.env == env) and r.eps == eps
-            and r.method == method and r.horizon == 1 and r.plant == "nndm"
+            r.sweep.startswith(sweep_prefix)
+            and (env is None or r.env == env)
+            and r.eps == eps
+            and r.method == method
+            and r.horizon == 1
+            and r.plant == "nndm"
         ):
             return r
     return None
@@ -335,17 +404,23 @@ def _table3_checks(rows: Sequence[Row], sweep: str) -> list[Check]:
         if _valid(reach):
             assert reach is not None
             checks.append(
-                Check(f"{tag}: reach has no violation", reach.violations == 0,
-                      f"{reach.violations} violations in {reach.episodes} episodes")
+                Check(
+                    f"{tag}: reach has no violation",
+                    reach.violations == 0,
+                    f"{reach.violations} violations in {reach.episodes} episodes",
+                )
             )
         else:
             checks.append(Check(f"{tag}: reach has no violation", False, "missing result"))
         if _valid(naive):
             assert naive is not None
             checks.append(
-                Check(f"{tag}: naive violates the constraint", naive.violations > 0,
-                      f"{naive.violations} violations in {naive.episodes} episodes; closest approach to the "
-                      f"boundary of X {naive.boundary_margin:.3g}")
+                Check(
+                    f"{tag}: naive violates the constraint",
+                    naive.violations > 0,
+                    f"{naive.violations} violations in {naive.episodes} episodes; closest approach to the "
+                    f"boundary of X {naive.boundary_margin:.3g}",
+                )
             )
         else:
             checks.append(Check(f"{tag}: naive violates the constraint", False, "missing result"))
@@ -353,9 +428,7 @@ def _table3_checks(rows: Sequence[Row], sweep: str) -> list[Check]:
     return checks
 
 
-def check_qualitative(
-    results: Any, feedback: tuple[FeedbackReach, FeedbackReach] | None = None
-) -> tuple[Check, ...]:
+def check_qualitative(results: Any, feedback: tuple[FeedbackReach, FeedbackReach] | None = None) -> tuple[Check, ...]:
     r"""Evaluate the paper's qualitative claims on our results, each passed or failed with its numbers.
 
     Claims: reach cost and error <= tube in every Table 1 cell; reach set area below the
@@ -392,9 +465,7 @@ def check_qualitative(
         tag = f"table1/{env}/eps={eps:g}"
         checks.append(_compare(f"{tag}: reach cost <= tube cost", reach, tube, "cost", "reach", "tube"))
         checks.append(_compare(f"{tag}: reach error <= tube error", reach, tube, "error", "reach", "tube"))
-        checks.append(
-            _compare(f"{tag}: reach set area <= tube set area", reach, tube, "set_area", "reach", "tube")
-        )
+        checks.append(_compare(f"{tag}: reach set area <= tube set area", reach, tube, "set_area", "reach", "tube"))
     timing = sorted({(r.env, r.eps) for r in t1 if math.isclose(r.eps, 0.1)})
     for env, eps in timing:
         tube, reach = _find(rows, "table1", env, eps, "tube"), _find(rows, "table1", env, eps, "reach")
@@ -624,8 +695,13 @@ def figure_pendulum(
 
 
 def figure_dubins(
-    path: Path, results: Sequence[EpisodeResult], sweep: str, eps: float, episodes: Sequence[int] = (0, 1, 2),
-    title: str = "DubinsCar", ylim: tuple[float, float] = (-1.1, 1.1),
+    path: Path,
+    results: Sequence[EpisodeResult],
+    sweep: str,
+    eps: float,
+    episodes: Sequence[int] = (0, 1, 2),
+    title: str = "DubinsCar",
+    ylim: tuple[float, float] = (-1.1, 1.1),
 ) -> Path | None:
     """Car paths in the plane, one panel per method, colored by time (the paper's Figs. 7-8).
 
@@ -705,8 +781,14 @@ def figure_feedback(path: Path, feedback: tuple[FeedbackReach, FeedbackReach], d
     t = dt * np.arange(1, with_fb.steps + 1)
     for reach, color, label in ((without, "tab:red", "without feedback"), (with_fb, "tab:blue", "with feedback G_k")):
         for d, ax in enumerate(axes[0][:2]):
-            ax.fill_between(t, reach.lower[:, d] - reach.nominal_states[1:, d],
-                            reach.upper[:, d] - reach.nominal_states[1:, d], color=color, alpha=0.3, label=label)
+            ax.fill_between(
+                t,
+                reach.lower[:, d] - reach.nominal_states[1:, d],
+                reach.upper[:, d] - reach.nominal_states[1:, d],
+                color=color,
+                alpha=0.3,
+                label=label,
+            )
         axes[0][2].plot(t, reach.areas(), color=color, label=label)
     for d, ax in enumerate(axes[0][:2]):
         ax.set_xlabel("time (s)")
@@ -733,8 +815,14 @@ def figure_horizon(path: Path, rows: Sequence[Row]) -> Path | None:
             sel = sorted((r for r in hz if r.env == env and r.method == m), key=lambda r: r.horizon)
             N = [r.horizon for r in sel]
             for ax, attr in zip(axes[i], ("cost", "error", "solve_time"), strict=True):
-                ax.plot(N, [getattr(r, attr) for r in sel], marker="o", ls=_STYLES.get(m, "-"), color=_COLORS.get(m),
-                        label=m)
+                ax.plot(
+                    N,
+                    [getattr(r, attr) for r in sel],
+                    marker="o",
+                    ls=_STYLES.get(m, "-"),
+                    color=_COLORS.get(m),
+                    label=m,
+                )
                 ax.set_xlabel("horizon N")
                 ax.set_ylabel(attr.replace("_", " ") + (" (s)" if attr == "solve_time" else ""))
                 ax.set_title(env)
@@ -759,12 +847,20 @@ def write_figures(
         figure_pendulum(out_dir / "trajectories_pendulum.png", results, "table1-pendulum", trajectory_eps),
         figure_dubins(out_dir / "trajectories_dubins.png", results, "table1-dubins", trajectory_eps),
         figure_dubins(
-            out_dir / "trajectories_near_constraint.png", results, "table3", trajectory_eps,
-            title="DubinsCar near the constraint p_y <= 1", ylim=(0.7, 1.05),
+            out_dir / "trajectories_near_constraint.png",
+            results,
+            "table3",
+            trajectory_eps,
+            title="DubinsCar near the constraint p_y <= 1",
+            ylim=(0.7, 1.05),
         ),
         figure_dubins(
-            out_dir / "trajectories_near_constraint_edge.png", results, "table3-edge", trajectory_eps,
-            title="DubinsCar, targets on the constraint p_y = 1", ylim=(0.7, 1.05),
+            out_dir / "trajectories_near_constraint_edge.png",
+            results,
+            "table3-edge",
+            trajectory_eps,
+            title="DubinsCar, targets on the constraint p_y = 1",
+            ylim=(0.7, 1.05),
         ),
         figure_sets(out_dir / "sets_along_trajectory.png", results, set_panels),
         figure_horizon(out_dir / "horizon.png", rows),

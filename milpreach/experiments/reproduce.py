@@ -13,7 +13,7 @@ from os import PathLike
 from pathlib import Path
 from typing import Any
 
-from milpreach.errors import ValidationError
+from milpreach.core.errors import ValidationError
 from milpreach.experiments.config import EXACT, ReproductionConfig, full_config, quick_config
 from milpreach.experiments.feedback import FeedbackReach, feedback_experiment
 from milpreach.experiments.metrics import Row, aggregate
@@ -203,6 +203,14 @@ def run_all(
     }
     files.append(write_runs_json(out / "runs.json", payload))
     return ReproductionResult(
-        config=config, episodes=tuple(episodes), rows=rows, feedback=feedback, checks=checks, files=tuple(files),
-        out_dir=out, wall_time=time.perf_counter() - start, exact=exact_reason, machine=machine,
+        config=config,
+        episodes=tuple(episodes),
+        rows=rows,
+        feedback=feedback,
+        checks=checks,
+        files=tuple(files),
+        out_dir=out,
+        wall_time=time.perf_counter() - start,
+        exact=exact_reason,
+        machine=machine,
     )

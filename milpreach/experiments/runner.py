@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from milpreach._validation import FloatArray, readonly
-from milpreach.errors import ValidationError
+from milpreach.core.errors import ValidationError
+from milpreach.core.validation import FloatArray, readonly
 from milpreach.experiments.config import Method, SweepConfig, episode_seed
 
 __all__ = [
@@ -228,9 +228,18 @@ def make_jobs(sweep: SweepConfig, tasks: Sequence[Task] | None = None) -> list[J
                         x0, target = tasks[i]
                         jobs.append(
                             Job(
-                                sweep=sweep.name, env=sweep.env, eps=eps, formulation=method.formulation,
-                                solver=method.solver, horizon=horizon, episode=i, seed=episode_seed(sweep.seed, i),
-                                steps=sweep.steps, x0=x0, target=target, plant=plant,
+                                sweep=sweep.name,
+                                env=sweep.env,
+                                eps=eps,
+                                formulation=method.formulation,
+                                solver=method.solver,
+                                horizon=horizon,
+                                episode=i,
+                                seed=episode_seed(sweep.seed, i),
+                                steps=sweep.steps,
+                                x0=x0,
+                                target=target,
+                                plant=plant,
                                 heading=sweep.heading,
                             )
                         )
@@ -244,7 +253,7 @@ def _set_hull(step: Any, nx: int) -> tuple[FloatArray, FloatArray]:
     ``reach``-type sets are absolute boxes; the tube set ``Z_k`` bounds the error around the
     nominal state, so it is placed at ``x̂_1``.
     """
-    from milpreach.sets import Box, Zonotope
+    from milpreach.core.sets import Box, Zonotope
 
     first = step.sets[0] if step.sets else None
     if isinstance(first, Box):
@@ -298,11 +307,24 @@ def run_episode(job: Job) -> EpisodeResult:
     except Exception as exc:
         empty = np.zeros((0,))
         return EpisodeResult(
-            job=job, states=readonly(np.array([job.x0])), controls=readonly(np.zeros((0, nu))),
-            references=readonly(np.zeros((0, nx))), stage_cost=readonly(empty), stage_error=readonly(empty),
-            violations=0, infeasible_steps=0, fallback_steps=0, set_time=readonly(empty), solve_time=readonly(empty),
-            set_area=readonly(empty), set_lower=readonly(np.zeros((0, nx))), set_upper=readonly(np.zeros((0, nx))),
-            status=(), fallback_reason=(), error=_last_line(exc), wall_time=time.perf_counter() - start,
+            job=job,
+            states=readonly(np.array([job.x0])),
+            controls=readonly(np.zeros((0, nu))),
+            references=readonly(np.zeros((0, nx))),
+            stage_cost=readonly(empty),
+            stage_error=readonly(empty),
+            violations=0,
+            infeasible_steps=0,
+            fallback_steps=0,
+            set_time=readonly(empty),
+            solve_time=readonly(empty),
+            set_area=readonly(empty),
+            set_lower=readonly(np.zeros((0, nx))),
+            set_upper=readonly(np.zeros((0, nx))),
+            status=(),
+            fallback_reason=(),
+            error=_last_line(exc),
+            wall_time=time.perf_counter() - start,
             cpu_time=time.thread_time() - cpu,
         )
     margin = boundary_margin(system.X, np.asarray(traj.states)[1:])
@@ -314,7 +336,7 @@ def boundary_margin(X: Any, states: FloatArray) -> float:
 
     Positive: every state strictly inside; zero: one on the boundary; negative: one outside.
     """
-    from milpreach.sets import Box
+    from milpreach.core.sets import Box
 
     S = np.asarray(states, dtype=np.float64)
     if not isinstance(X, Box) or S.size == 0:

@@ -2,9 +2,9 @@
 scipy.optimize.milp, cvxpy and optional SCIP, all returning one :class:`MILPResult`.
 """
 
+from milpreach.milp.result import MILPResult
+from milpreach.milp.status import SolveStatus
 from milpreach.solvers.highs import HighsSolver, solve_milp, solve_miqp, solve_miqp_oa, solve_qp
-from milpreach.solvers.result import MILPResult
-from milpreach.solvers.status import SolveStatus
 
 __all__ = [
     "HighsSolver",

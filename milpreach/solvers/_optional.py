@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from milpreach.errors import MissingDependencyError
+from milpreach.core.errors import MissingDependencyError
 
 __all__ = ["has_pyscipopt", "require_pyscipopt"]
 

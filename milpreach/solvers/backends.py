@@ -1,4 +1,4 @@
-"""The same :class:`~milpreach.encoders.model.MILPModel` solved by scipy, cvxpy or SCIP.
+"""The same :class:`~milpreach.milp.model.MILPModel` solved by scipy, cvxpy or SCIP.
 
 HiGHS through highspy (:mod:`milpreach.solvers.highs`) is the default; these backends
 exist to cross-check it and to let users bring their own solver.
@@ -13,13 +13,13 @@ from typing import Any
 
 import numpy as np
 
-from milpreach._validation import check_nonneg_float, check_positive_float, check_positive_int
-from milpreach.encoders.emit import scipy_milp_arguments
-from milpreach.encoders.model import MILPModel
-from milpreach.errors import ValidationError
+from milpreach.core.errors import ValidationError
+from milpreach.core.validation import check_nonneg_float, check_positive_float, check_positive_int
+from milpreach.milp.emit import scipy_milp_arguments
+from milpreach.milp.model import MILPModel
+from milpreach.milp.result import MILPResult, relative_gap
+from milpreach.milp.status import SolveStatus, from_cvxpy, from_scip, from_scipy
 from milpreach.solvers._optional import require_pyscipopt
-from milpreach.solvers.result import MILPResult, relative_gap
-from milpreach.solvers.status import SolveStatus, from_cvxpy, from_scip, from_scipy
 
 __all__ = ["BACKENDS", "solve", "solve_cvxpy", "solve_scip", "solve_scipy"]
 

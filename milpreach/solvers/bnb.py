@@ -17,10 +17,10 @@ import highspy
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
+from milpreach.core.validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
+from milpreach.milp.result import MILPResult, Sense, relative_gap
+from milpreach.milp.status import SolveStatus
 from milpreach.solvers.highs import HighsSolver
-from milpreach.solvers.result import MILPResult, Sense, relative_gap
-from milpreach.solvers.status import SolveStatus
 
 __all__ = ["Branching", "Heuristic", "branch_and_bound"]
 

@@ -1,4 +1,4 @@
-r"""HiGHS: MILP and LP solves of a :class:`~milpreach.encoders.model.MILPModel`, and MIQP by outer approximation.
+r"""HiGHS: MILP and LP solves of a :class:`~milpreach.milp.model.MILPModel`, and MIQP by outer approximation.
 
 A :class:`HighsSolver` builds the HiGHS model once and re-solves it with new objectives
 and column bounds; :func:`solve_miqp_oa` adds tangent cuts to one such model until the
@@ -20,11 +20,11 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from milpreach._validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
-from milpreach.encoders.model import MILPModel
-from milpreach.errors import ShapeError, SolverError, ValidationError
-from milpreach.solvers.result import MILPResult, Sense, relative_gap
-from milpreach.solvers.status import SolveStatus, from_highs
+from milpreach.core.errors import ShapeError, SolverError, ValidationError
+from milpreach.core.validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
+from milpreach.milp.model import MILPModel
+from milpreach.milp.result import MILPResult, Sense, relative_gap
+from milpreach.milp.status import SolveStatus, from_highs
 
 if TYPE_CHECKING:  # pragma: no cover
     from milpreach.solvers.bnb import Branching, Heuristic

@@ -19,10 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from milpreach._validation import FloatArray, check_positive_float, check_positive_int, readonly
-from milpreach.errors import ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.sets import Box
+from milpreach.core.errors import ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, check_positive_float, check_positive_int, readonly
+from milpreach.core.version import __version__
 from milpreach.systems.base import SystemSpec, encode_metadata, get_spec
 from milpreach.systems.dynamics import rk4_step
 
@@ -331,8 +332,6 @@ def train_system(
     per = readonly(np.asarray(relative_mse(Ph, Fh, axis=0), dtype=np.float64))
     oper = float(relative_mse(net.forward(Zo), Fo))
 
-    import milpreach
-
     metadata: dict[str, Any] = {
         "system": spec.name,
         "dt": spec.dt,
@@ -345,7 +344,7 @@ def train_system(
         "target": "(RK4(x, u, dt) - x) / dt of the RobotZoo.jl ODE",
         "torch_version": torch.__version__,
         "numpy_version": np.__version__,
-        "milpreach_version": getattr(milpreach, "__version__", "unknown"),
+        "milpreach_version": __version__,
         "python_version": platform.python_version(),
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "train_seconds": round(seconds, 2),

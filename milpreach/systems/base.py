@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_float_array, as_matrix, check_finite, check_positive_int, readonly
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, as_float_array, as_matrix, check_finite, check_positive_int, readonly
 from milpreach.systems.dynamics import ODE, dubins_ode, pendulum_ode, rk4_step
 from milpreach.systems.references import DubinsPlanner, PendulumReference, Planner, ReferenceTask
 

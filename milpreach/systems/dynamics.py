@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from milpreach._validation import FloatArray
+from milpreach.core.validation import FloatArray
 
 __all__ = [
     "ODE",

@@ -13,8 +13,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_vector, check_positive_float, check_positive_int, readonly
-from milpreach.errors import ValidationError
+from milpreach.core.errors import ValidationError
+from milpreach.core.validation import FloatArray, as_vector, check_positive_float, check_positive_int, readonly
 
 __all__ = [
     "DubinsPlanner",

@@ -30,8 +30,7 @@ import highspy
 import numpy as np
 import scipy.sparse as sp
 
-from milpreach._validation import FloatArray
-from milpreach.control._highs_cells import (
+from milpreach.control.highs.cells import (
     CellOptions,
     CellProblem,
     CellResult,
@@ -39,11 +38,12 @@ from milpreach.control._highs_cells import (
     _Net,
     _region_at,
 )
-from milpreach.control._highs_qp import SmallQP
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray
 from milpreach.encoders.encoding import Encoding, encode
-from milpreach.sets import Box
+from milpreach.milp.status import SolveStatus
 from milpreach.solvers.highs import HighsSolver
-from milpreach.solvers.status import SolveStatus
+from milpreach.solvers.qp import SmallQP
 
 __all__ = ["MilpSearch"]
 
@@ -68,7 +68,7 @@ def _factor(M: FloatArray) -> FloatArray:
 class MilpSearch:
     """The one-loop MILP master (module docstring) for one :class:`CellProblem`.
 
-    Same interface as :class:`~milpreach.control._highs_cells.CellSearch`: ``offer``,
+    Same interface as :class:`~milpreach.control.highs.cells.CellSearch`: ``offer``,
     ``run(certify, quick)`` -> :class:`CellResult`, ``gap_tol``, ``scenarios``.
     """
 

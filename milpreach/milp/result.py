@@ -12,9 +12,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from milpreach._validation import FloatArray
-from milpreach.errors import InfeasibleError, SolverError
-from milpreach.solvers.status import SolveStatus
+from milpreach.core.errors import InfeasibleError, SolverError
+from milpreach.core.validation import FloatArray
+from milpreach.milp.status import SolveStatus
 
 __all__ = ["MILPResult", "relative_gap"]
 

@@ -12,17 +12,14 @@ with ``A`` a ``scipy.sparse`` CSR array and ``P`` an optional symmetric PSD matr
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from milpreach._validation import FloatArray, as_float_array, readonly
-from milpreach.errors import ShapeError, ValidationError
-
-if TYPE_CHECKING:  # pragma: no cover
-    from milpreach.solvers.highs import HighsSolver
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.validation import FloatArray, as_float_array, readonly
 
 __all__ = ["MILPModel"]
 
@@ -301,15 +298,9 @@ class MILPModel:
         )
 
     # ------------------------------------------------------------------ emitters
-    def to_highs(self, **options: Any) -> HighsSolver:
-        """A :class:`~milpreach.solvers.highs.HighsSolver` holding this model, built once."""
-        from milpreach.solvers.highs import HighsSolver
-
-        return HighsSolver(self, **options)
-
     def to_scipy(self) -> dict[str, Any]:
         """Keyword arguments for ``scipy.optimize.milp`` (linear objectives only)."""
-        from milpreach.encoders.emit import scipy_milp_arguments
+        from milpreach.milp.emit import scipy_milp_arguments
 
         return scipy_milp_arguments(self)
 
@@ -318,6 +309,6 @@ class MILPModel:
 
         The objective is not included: add your own, e.g. ``cp.Minimize(model.c @ x)``.
         """
-        from milpreach.encoders.emit import cvxpy_constraints
+        from milpreach.milp.emit import cvxpy_constraints
 
         return cvxpy_constraints(self)

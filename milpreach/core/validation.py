@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from milpreach.errors import ShapeError, ValidationError
+from milpreach.core.errors import ShapeError, ValidationError
 
 FloatArray = NDArray[np.float64]
 
@@ -54,9 +54,7 @@ def check_finite(name: str, arr: FloatArray) -> FloatArray:
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         where = f"[{', '.join(map(str, idx))}]" if idx else ""
-        raise ValidationError(
-            f"`{name}` must be finite; `{name}{where}` is {arr[idx] if idx else arr.item()}."
-        )
+        raise ValidationError(f"`{name}` must be finite; `{name}{where}` is {arr[idx] if idx else arr.item()}.")
     return arr
 
 

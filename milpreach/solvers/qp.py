@@ -18,8 +18,8 @@ import highspy
 import numpy as np
 import scipy.sparse as sp
 
-from milpreach._validation import FloatArray
-from milpreach.errors import MissingDependencyError, ValidationError
+from milpreach.core.errors import MissingDependencyError, ValidationError
+from milpreach.core.validation import FloatArray
 from milpreach.solvers.highs import new_highs, solve_dense_qp
 
 __all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound", "sparse_qp_lower_bound"]
@@ -570,11 +570,7 @@ def _solve_2d_batch(
     lagr = value + (lam * (A0 * ux[:, None] + A1 * uy[:, None] - bc)).sum(axis=1)
     gx = 2.0 * Hux + g0 + (lam * A0).sum(axis=1)
     gy = 2.0 * Huy + g1 + (lam * A1).sum(axis=1)
-    lower = (
-        lagr
-        + np.minimum(gx * (lo[0] - ux), gx * (hi[0] - ux))
-        + np.minimum(gy * (lo[1] - uy), gy * (hi[1] - uy))
-    )
+    lower = lagr + np.minimum(gx * (lo[0] - ux), gx * (hi[0] - ux)) + np.minimum(gy * (lo[1] - uy), gy * (hi[1] - uy))
     return status, np.stack([ux, uy], axis=1), value, np.minimum(lower, value)
 
 

@@ -13,18 +13,18 @@ from typing import Any
 
 import numpy as np
 
-from milpreach._validation import FloatArray, check_nonneg_float, check_positive_float
-from milpreach.bounds.reach import ReachResult
+from milpreach.bounds.reach import ReachResult, register_reach_method
+from milpreach.core.errors import SolverError, ValidationError
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, check_nonneg_float, check_positive_float
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT
 from milpreach.encoders.condensed import CondensedEncoding, condense
 from milpreach.encoders.encoding import Encoding, encode
-from milpreach.errors import SolverError, ValidationError
-from milpreach.nndm import NNDM
-from milpreach.sets import Box
+from milpreach.milp.result import MILPResult
+from milpreach.milp.status import SolveStatus
 from milpreach.solvers.bnb import Branching
 from milpreach.solvers.highs import HighsSolver
-from milpreach.solvers.result import MILPResult
-from milpreach.solvers.status import SolveStatus
 
 __all__ = ["check_condensed_solution", "check_solution", "reach_exact"]
 
@@ -105,7 +105,7 @@ def check_condensed_solution(
     ``tol``, scaled by ``max(1, |y|)``), and its encoded states (the model's affine
     expressions of ``x_k``) must match ``NNDM.rollout`` of its inputs (``simulated``, when
     the caller has it already). Returns the largest scaled state difference; raises
-    :class:`~milpreach.errors.SolverError` otherwise.
+    :class:`~milpreach.core.errors.SolverError` otherwise.
     """
     upto = ce.horizon if upto is None else upto
     sim = ce.simulate(y) if simulated is None else np.asarray(simulated, dtype=np.float64)
@@ -297,7 +297,7 @@ def reach_exact(
     recheck : bool
         Re-simulate every solution's inputs with ``NNDM.rollout`` and require its encoded
         states to match (within ``recheck_tol``, scaled by ``max(1, |x|)``); a mismatch
-        raises :class:`~milpreach.errors.SolverError`. On the condensed encoding the
+        raises :class:`~milpreach.core.errors.SolverError`. On the condensed encoding the
         solution must also satisfy the model's rows.
     big_m_limit : float
         See :func:`encode`.
@@ -498,3 +498,6 @@ def reach_exact(
         "n_milps": 2 * nx * N,
     }
     return ReachResult("exact", boxes, None, sound=True, info=info)
+
+
+register_reach_method("exact", reach_exact)

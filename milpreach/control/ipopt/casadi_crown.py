@@ -22,10 +22,10 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_float_array, check_positive_int
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.network import ReLUNetwork
-from milpreach.nndm import NNDM
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.validation import FloatArray, as_float_array, check_positive_int
 
 __all__ = [
     "SXBounds",

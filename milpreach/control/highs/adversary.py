@@ -23,14 +23,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_float_array, check_finite, check_nonneg_float, readonly
 from milpreach.bounds.reach import reach
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.simulate import violation_tolerance
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, as_float_array, check_finite, check_nonneg_float, readonly
 from milpreach.encoders.encoding import encode
-from milpreach.errors import ShapeError, ValidationError
-from milpreach.sets import Box
-from milpreach.solvers.status import SolveStatus
+from milpreach.milp.status import SolveStatus
 
 __all__ = ["ADVERSARY_OPTIONS", "AdversaryReport", "AdversaryRow", "adversary", "check_controls"]
 

@@ -2,11 +2,11 @@ r"""The HiGHS formulations of robust tracking MPC: ``exact``, ``reach-linear``, 
 
 Each step problem is solved *globally*, with a lower and an upper bound on its optimum:
 the nominal dynamics enter exactly (the big-M disjunction of every ReLU, resolved by a
-branch and bound over control cells whose leaves are QPs, :mod:`milpreach.control._highs_cells`,
+branch and bound over control cells whose leaves are QPs, :mod:`milpreach.control.highs.cells`,
 or, with ``method="milp"``, by one big-M MILP master with outer approximation,
-:mod:`milpreach.control._highs_milp`), and ``exact`` adds the semi-infinite robust
+:mod:`milpreach.control.highs.milp_search`), and ``exact`` adds the semi-infinite robust
 constraint, enforced by scenarios and certified by the adversary MILP
-(:func:`milpreach.control._highs_adversary.adversary`).
+(:func:`milpreach.control.highs.adversary.adversary`).
 
 Registered pairs: ``("exact", "highs")``, ``("reach-linear", "highs")``,
 ``("naive", "highs")``, ``("tube", "highs")``.
@@ -23,10 +23,9 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
 from milpreach.bounds.reach import reach
-from milpreach.control._highs_adversary import AdversaryReport, _adversary, check_controls
-from milpreach.control._highs_cells import (
+from milpreach.control.highs.adversary import AdversaryReport, _adversary, check_controls
+from milpreach.control.highs.cells import (
     CellOptions,
     CellProblem,
     CellResult,
@@ -34,8 +33,7 @@ from milpreach.control._highs_cells import (
     Certification,
     StateRows,
 )
-from milpreach.control._highs_milp import MilpSearch
-from milpreach.control._highs_qp import QP_BACKENDS
+from milpreach.control.highs.milp_search import MilpSearch
 from milpreach.control.mpc import (
     FORMULATIONS,
     StepContext,
@@ -54,10 +52,12 @@ from milpreach.control.problem import (
 )
 from milpreach.control.results import StepResult, StepStatus
 from milpreach.control.simulate import violation_tolerance
-from milpreach.control.tube import TubeSets, tube_sets_at
-from milpreach.errors import SolverError, ValidationError
-from milpreach.sets import Box
-from milpreach.solvers.status import SolveStatus
+from milpreach.control.tube.sets import TubeSets, tube_sets_at
+from milpreach.core.errors import SolverError, ValidationError
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
+from milpreach.milp.status import SolveStatus
+from milpreach.solvers.qp import QP_BACKENDS
 
 __all__ = [
     "IPOPT_PARTNER",
@@ -197,7 +197,7 @@ class HighsStep(StepSolver):
 
     The nominal trajectory is the NNDM rollout from :math:`x_k` (exact: its ReLUs are
     the big-M disjunction); the cost is Problem 1's on it. The global optimum is found by
-    a branch and bound over cells of the control box (:mod:`milpreach.control._highs_cells`):
+    a branch and bound over cells of the control box (:mod:`milpreach.control.highs.cells`):
     CROWN-based QP bounds prune cells, and cells with few unstable neurons are solved
     exactly, one QP per activation pattern. The result carries ``lower_bound`` (proven)
     and ``upper_bound`` (the cost of the returned, re-checked controls).
@@ -237,9 +237,9 @@ class HighsStep(StepSolver):
         same formulation otherwise); or nothing.
     method : {"cells", "milp"}
         ``"cells"`` (default): the branch and bound over control cells
-        (:mod:`milpreach.control._highs_cells`). ``"milp"``: one big-M MILP master on HiGHS
+        (:mod:`milpreach.control.highs.cells`). ``"milp"``: one big-M MILP master on HiGHS
         with outer approximation of the cost and, for ``exact``, scenario copies, all in one
-        loop (:mod:`milpreach.control._highs_milp`) — the same global optimum, usually much
+        loop (:mod:`milpreach.control.highs.milp_search`) — the same global optimum, usually much
         slower (tens of seconds at ``N = 3`` on the shipped models, against a fraction of
         a second), kept as an independent exact solver.
     check_tol : float, optional
@@ -566,7 +566,7 @@ class TubeHighs(HighsStep):
         \hat x_{i+1} = \hat x_i + dt\, f(\hat x_i, \hat u_i),\ \hat x_0 = x_k,\quad
         \hat x_i \in X \ominus Z_k,\quad \hat u_i \in U \ominus K Z_k \ominus W
 
-    with :math:`K, Z_k` from :func:`~milpreach.control.tube.tube_sets_at` (linearized at
+    with :math:`K, Z_k` from :func:`~milpreach.control.tube.sets.tube_sets_at` (linearized at
     ``(x_k, u_{k-1})``); applied :math:`u = \hat u_0 + K(x_k - \hat x_0) = \hat u_0`.
     ``sets`` is ``(Z_k,)``.
 
@@ -650,7 +650,7 @@ class ExactHighs(HighsStep):
     It is solved by scenarios: the search minimizes the cost subject to
     :math:`x(\hat u, w^s) \in X` for a finite set of scenarios (the nominal one,
     :math:`w = 0`, among them), exactly (big-M disjunction, enumerated in cells); every
-    candidate incumbent goes to the adversary (:func:`~milpreach.control._highs_adversary.adversary`),
+    candidate incumbent goes to the adversary (:func:`~milpreach.control.highs.adversary.adversary`),
     which certifies it (every row's MILP dual bound within ``h + check_tol``) or returns
     the worst perturbations, which become scenarios — all in one loop, the cells and
     their bounds kept. The search's lower bound holds for every scenario set (fewer
@@ -659,7 +659,7 @@ class ExactHighs(HighsStep):
 
     Notes
     -----
-    ``info["adversary"]`` is the final :class:`~milpreach.control._highs_adversary.AdversaryReport`;
+    ``info["adversary"]`` is the final :class:`~milpreach.control.highs.adversary.AdversaryReport`;
     ``sets`` are the recursion boxes at the solution tightened by the adversary's bounds
     on coordinate rows (sound outer boxes of the perturbed states).
     """

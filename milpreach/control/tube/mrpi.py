@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import FloatArray, as_matrix, check_positive_float, check_positive_int, readonly
-from milpreach.errors import ShapeError, SolverError, ValidationError
-from milpreach.sets import Box, Zonotope
+from milpreach.core.errors import ShapeError, SolverError, ValidationError
+from milpreach.core.sets import Box, Zonotope
+from milpreach.core.validation import FloatArray, as_matrix, check_positive_float, check_positive_int, readonly
 
 __all__ = [
     "MRPIApproximation",

@@ -19,7 +19,7 @@ module splits the box into cells:
   (:math:`\underline A u + \underline a \le y \le \overline A u + \overline a`): in closed
   form by coordinate when the weights are diagonal and the rows bound coordinates
   (:meth:`CellSearch._separable_lb`), else as a convex QP; every bound is certified by
-  weak duality or convexity (:func:`~milpreach.control._highs_qp.certified_lower_bound`),
+  weak duality or convexity (:func:`~milpreach.solvers.qp.certified_lower_bound`),
   so no solver tolerance can make it unsound;
 - a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
   neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
@@ -63,11 +63,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
-from milpreach._validation import FloatArray, readonly
 from milpreach.bounds.crown import crown_preactivations
-from milpreach.control._highs_qp import SmallQP, sparse_qp_lower_bound
-from milpreach.nndm import NNDM
-from milpreach.solvers.status import SolveStatus
+from milpreach.core.nndm import NNDM
+from milpreach.core.validation import FloatArray, readonly
+from milpreach.milp.status import SolveStatus
+from milpreach.solvers.qp import SmallQP, sparse_qp_lower_bound
 
 __all__ = ["CellOptions", "CellProblem", "CellResult", "CellSearch", "Certification", "StateRows"]
 

@@ -1,4 +1,4 @@
-"""Emitters that hand a :class:`~milpreach.encoders.model.MILPModel` to scipy and cvxpy.
+"""Emitters that hand a :class:`~milpreach.milp.model.MILPModel` to scipy and cvxpy.
 
 The HiGHS emitter lives in :mod:`milpreach.solvers.highs` (it owns a live solver).
 """
@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from milpreach.encoders.model import MILPModel
-from milpreach.errors import ValidationError
+from milpreach.core.errors import ValidationError
+from milpreach.milp.model import MILPModel
 
 __all__ = ["cvxpy_constraints", "scipy_milp_arguments"]
 

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from milpreach._validation import FloatArray
-from milpreach.errors import MissingDependencyError, ShapeError, UnsupportedLayerError, ValidationError
+from milpreach.core.errors import MissingDependencyError, ShapeError, UnsupportedLayerError, ValidationError
+from milpreach.core.validation import FloatArray
 
 __all__ = ["SUPPORTED_OPS", "load_onnx_ops"]
 
@@ -206,7 +206,7 @@ class _GraphReader:
         _, consts = self._split(index, node)
         if len(consts) != 1:
             raise UnsupportedLayerError(f"{self._label(index, node)}: MatMul needs one constant matrix operand.")
-        (pos, M), = consts.items()
+        ((pos, M),) = consts.items()
         if M.ndim != 2:
             raise ShapeError(f"{self._label(index, node)}: the weight has shape {M.shape}; expected a matrix.")
         if self.rank is not None and self.rank > 2:

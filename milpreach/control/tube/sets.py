@@ -16,14 +16,6 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach._validation import (
-    FloatArray,
-    as_matrix,
-    as_vector,
-    check_positive_float,
-    check_positive_int,
-    readonly,
-)
 from milpreach.control.mpc import (
     AffinePiece,
     Check,
@@ -36,9 +28,17 @@ from milpreach.control.mpc import (
     state_violation,
 )
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
-from milpreach.control.tube_sets import _check_symmetric, _dlqr_checked, _mrpi_checked, blas_single_threaded
-from milpreach.errors import ShapeError, SolverError, ValidationError
-from milpreach.sets import Box, HPolytope, Zonotope, shrunk_box
+from milpreach.control.tube.mrpi import _check_symmetric, _dlqr_checked, _mrpi_checked, blas_single_threaded
+from milpreach.core.errors import ShapeError, SolverError, ValidationError
+from milpreach.core.sets import Box, HPolytope, Zonotope, shrunk_box
+from milpreach.core.validation import (
+    FloatArray,
+    as_matrix,
+    as_vector,
+    check_positive_float,
+    check_positive_int,
+    readonly,
+)
 
 __all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at", "tube_sets_from_linearization"]
 
@@ -120,7 +120,7 @@ class _ProblemData:
     """What the tube sets of one problem share across steps: computed once, then only read.
 
     ``w_upper``, ``w_lower`` are the supports :math:`h_W(e_i)`, :math:`h_W(-e_i)` of the
-    disturbance box as :func:`~milpreach.sets.pontryagin_difference` computes them
+    disturbance box as :func:`~milpreach.core.sets.pontryagin_difference` computes them
     (``W.center + W.radius`` and ``-W.center + W.radius``). ``sets`` maps a
     linearization (the bytes of ``A``, ``B`` and the mRPI options) to its
     :class:`TubeSets`, or to the type and message of the error it raised.
@@ -167,7 +167,7 @@ def _problem_data(prob: RobustTracking) -> _ProblemData:
 def _controls(U: Box, up: FloatArray, down: FloatArray, data: _ProblemData) -> Box | None:
     """``U ⊖ S ⊖ W`` from the supports of ``S`` (``up``: :math:`h_S(e_i)`, ``down``: :math:`h_S(-e_i)`).
 
-    Two :func:`~milpreach.sets.shrunk_box` in a row; when no bound crosses in either (the usual case) the
+    Two :func:`~milpreach.core.sets.shrunk_box` in a row; when no bound crosses in either (the usual case) the
     same numbers are formed once, without the intermediate box.
     """
     hi = U.upper - up
@@ -195,7 +195,7 @@ def tube_sets_at(
     1. :math:`A, B` from :func:`linearize`;
     2. :math:`K` = ``dlqr(A, B, Q, R)`` (``u = K x`` convention);
     3. :math:`Z_k` = outer mRPI set of :math:`A + BK` with disturbance :math:`B W`
-       (Raković et al. 2005, :func:`milpreach.control.tube_sets.mrpi_approximation`),
+       (Raković et al. 2005, :func:`milpreach.control.tube.mrpi.mrpi_approximation`),
        a zonotope;
     4. :math:`X \ominus Z_k` by support functions (one :math:`h_{Z}(H_j)` per row of
        ``X``), :math:`U \ominus K Z_k \ominus W` as a box.

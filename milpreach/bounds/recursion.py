@@ -1,0 +1,265 @@
+"""Step-wise reachability of an NNDM: IBP, per-step CROWN and the paper's Theorem 1 recursion.
+
+The shared result type :class:`ReachResult` and the input checks of every reach method live
+here too; :mod:`milpreach.bounds.reach` registers the methods by name.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from milpreach.bounds.crown import crown_preactivations
+from milpreach.bounds.ibp import ibp_preactivations
+from milpreach.bounds.linear import LinearBounds
+from milpreach.core.errors import ShapeError, ValidationError
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+from milpreach.core.validation import FloatArray, as_float_array, check_finite, readonly
+
+__all__ = [
+    "ReachResult",
+    "control_boxes",
+    "recursion_bounds",
+    "stack_boxes",
+    "step_bounds",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class ReachResult:
+    """Bounds on the states ``x_1..x_k`` of a perturbed NNDM trajectory.
+
+    Attributes
+    ----------
+    method : str
+        The reach method that produced the result.
+    boxes : tuple of Box
+        ``R_1..R_k``: every reachable ``x_i`` lies in ``boxes[i - 1]``.
+    bounds : tuple of LinearBounds or None
+        Relaxed methods: linear bounds of ``x_i`` in ``(x_0, u_0, ..., u_{i-1})`` over the
+        domain ``x0 × U_0 × ... × U_{i-1}`` (for ``ibp`` and ``per-step`` these are the
+        constant bounds of the box); None for ``exact``.
+    sound : bool
+        True when every box is a proven outer bound. Relaxed methods always are; ``exact``
+        is sound when every MILP closed or its dual bound was used.
+    step_bounds : tuple of LinearBounds or None
+        One-step bounds of ``x_{i+1}`` in ``(x_i, u_i)`` (``per-step``, ``recursion``).
+    info : dict
+        Method-specific facts (MILP statuses, gaps, node counts, ...).
+    """
+
+    method: str
+    boxes: tuple[Box, ...]
+    bounds: tuple[LinearBounds, ...] | None
+    sound: bool = True
+    step_bounds: tuple[LinearBounds, ...] | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def horizon(self) -> int:
+        """Number of steps ``k``."""
+        return len(self.boxes)
+
+    def volumes(self) -> FloatArray:
+        """Volume (area in 2-D) of each box, shape ``(k,)`` (``(k, batch)`` for a batch)."""
+        return np.array([b.volume() for b in self.boxes])
+
+
+# ---------------------------------------------------------------------- validation
+def _check_dyn(dyn: Any) -> None:
+    if not isinstance(dyn, NNDM):
+        raise TypeError(f"`dyn` must be an NNDM; got {type(dyn).__name__}.")
+
+
+def _x0_box(dyn: NNDM, x0: Any) -> Box:
+    _check_dyn(dyn)
+    box = x0 if isinstance(x0, Box) else Box.point(as_float_array("x0", x0))
+    if box.dim != dyn.state_dim:
+        raise ShapeError(f"`x0` has dimension {box.dim}; expected {dyn.state_dim} (the NNDM's state_dim).")
+    return box
+
+
+def control_boxes(dyn: NNDM, us: ArrayLike, eps: ArrayLike) -> list[Box]:
+    """The boxes ``[u_i - eps_i, u_i + eps_i]`` for nominal controls ``us``, validated.
+
+    Parameters
+    ----------
+    us : array_like, shape ``(k, n_u)`` (``(k,)`` when ``n_u == 1``)
+    eps : float or array_like, shape ``(n_u,)`` or ``(k, n_u)``; every entry finite and >= 0.
+    """
+    _check_dyn(dyn)
+    U = as_float_array("us", us)
+    nu = dyn.control_dim
+    if U.ndim == 1 and nu == 1:
+        U = U[:, None]
+    if U.ndim != 2 or U.shape[1] != nu:
+        raise ShapeError(f"`us` has shape {U.shape}; expected (k, {nu}), one row of {nu} controls per step.")
+    if U.shape[0] == 0:
+        raise ValidationError("`us` is empty; expected at least one step of controls.")
+    check_finite("us", U)
+    E = as_float_array("eps", eps)
+    if not np.all(np.isfinite(E)) or np.any(E < 0):
+        shown = E.item() if E.ndim == 0 else E.tolist()
+        raise ValidationError(f"`eps` must be a finite number >= 0; got {shown}.")
+    try:
+        E = np.broadcast_to(E, U.shape)
+    except ValueError:
+        raise ShapeError(f"`eps` has shape {E.shape}; expected a scalar, ({nu},) or {U.shape}.") from None
+    return [Box._trusted(U[i] - E[i], U[i] + E[i]) for i in range(U.shape[0])]
+
+
+def _check_controls(dyn: NNDM, controls: Sequence[Box]) -> list[Box]:
+    boxes = list(controls)
+    if not boxes:
+        raise ValidationError("`controls` is empty; expected at least one control box.")
+    for i, b in enumerate(boxes):
+        if not isinstance(b, Box) or b.dim != dyn.control_dim:
+            raise ShapeError(f"`controls[{i}]` must be a Box of dimension {dyn.control_dim}; got {b!r}.")
+    return boxes
+
+
+# ---------------------------------------------------------------------- one step
+def _batched(box: Box) -> tuple[FloatArray, FloatArray]:
+    return np.atleast_2d(box.lower), np.atleast_2d(box.upper)
+
+
+def step_bounds(dyn: NNDM, state: Box, control: Box) -> LinearBounds:
+    r"""CROWN bounds of :math:`x^+ = x + dt\, f(x, u)` in :math:`(x, u)` over ``state × control``.
+
+    The skip connection enters exactly: :math:`A = [I\;0] + dt\,A_f`, :math:`b = dt\,b_f`
+    (the paper's eq. 5, the symbolic linear bound of one step). Batched boxes give
+    batched bounds.
+    """
+    dom = Box.product(state, control)
+    lo, hi = _batched(dom)
+    _, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(dyn.net, lo, hi)
+    nx, dt = dyn.state_dim, dyn.dt
+    eye = np.zeros((nx, dyn.net.n_in))
+    eye[:, :nx] = np.eye(nx)
+    A_lo, A_up = eye + dt * A_lo, eye + dt * A_up
+    b_lo, b_up = dt * b_lo, dt * b_up
+    if not dom.is_batch:
+        A_lo, b_lo, A_up, b_up = A_lo[0], b_lo[0], A_up[0], b_up[0]
+    return LinearBounds._trusted(A_lo, b_lo, A_up, b_up, dom)
+
+
+def _constant_bounds(box: Box, domain: Box) -> LinearBounds:
+    """The bounds ``lower <= g <= upper`` with zero slopes, over ``domain``."""
+    shape = (*box.lower.shape, domain.dim)
+    zero = np.zeros(shape)
+    return LinearBounds(zero, box.lower, zero, box.upper, domain)
+
+
+# ---------------------------------------------------------------------- methods
+def _reach_ibp(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
+    boxes: list[Box] = []
+    R = x0
+    for U in controls:
+        lo, hi = _batched(Box.product(R, U))
+        _, (f_lo, f_hi) = ibp_preactivations(dyn.net, lo, hi)
+        rl, rh = _batched(R)
+        nxt_lo, nxt_hi = rl + dyn.dt * f_lo, rh + dyn.dt * f_hi
+        if not R.is_batch:
+            nxt_lo, nxt_hi = nxt_lo[0], nxt_hi[0]
+        R = Box._trusted(nxt_lo, nxt_hi)
+        boxes.append(R)
+    doms = _domains(x0, controls)
+    return ReachResult("ibp", tuple(boxes), tuple(_constant_bounds(b, d) for b, d in zip(boxes, doms, strict=True)))
+
+
+def _domains(x0: Box, controls: list[Box]) -> list[Box]:
+    return [Box.product(x0, *controls[: i + 1]) for i in range(len(controls))]
+
+
+def _reach_per_step(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
+    boxes: list[Box] = []
+    steps: list[LinearBounds] = []
+    R = x0
+    for U in controls:
+        S = step_bounds(dyn, R, U)
+        R = S.box()
+        steps.append(S)
+        boxes.append(R)
+    doms = _domains(x0, controls)
+    bounds = tuple(_constant_bounds(b, d) for b, d in zip(boxes, doms, strict=True))
+    return ReachResult("per-step", tuple(boxes), bounds, step_bounds=tuple(steps))
+
+
+def _stacked(step: LinearBounds) -> FloatArray:
+    """``[[A_up, b_up], [A_lo, b_lo]]`` of a one-step bound, shape ``(batch, 2 n_x, n_x + n_u + 1)``."""
+    up = np.concatenate([step.upper_A, step.upper_b[..., None]], axis=-1)
+    lo = np.concatenate([step.lower_A, step.lower_b[..., None]], axis=-1)
+    S = np.concatenate([up, lo], axis=-2)
+    return S if S.ndim == 3 else S[None]
+
+
+def _substitute(stacked: Sequence[FloatArray], nx: int) -> FloatArray:
+    """Theorem 1 on stacked one-step bounds; returns ``[[W_up, b_up], [-W_lo, -b_lo]]``.
+
+    A lower bound is carried as an upper bound of its negation, so one rule serves both:
+    positive coefficients on ``x_j`` take the upper one-step bound, negative ones the lower.
+    The running matrix has columns ``[x_j | u_j .. u_{k-1} | 1]``.
+    """
+    last = stacked[-1]
+    M = np.concatenate([last[:, :nx], -last[:, nx:]], axis=1)
+    for S in reversed(stacked[:-1]):
+        Mx = M[:, :, :nx]
+        new = np.concatenate([np.maximum(Mx, 0.0), np.minimum(Mx, 0.0)], axis=2) @ S
+        M = np.concatenate([new[:, :, :-1], M[:, :, nx:-1], M[:, :, -1:] + new[:, :, -1:]], axis=2)
+    return M
+
+
+def recursion_bounds(steps: Sequence[LinearBounds], nx: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    r"""Theorem 1: substitute one-step bounds backwards into linear bounds of ``x_k``.
+
+    ``steps[j]`` bounds ``x_{j+1}`` in ``(x_j, u_j)``. Returns ``(W_lo, b_lo, W_up, b_up)``
+    bounding ``x_k`` (``k = len(steps)``) in ``(x_0, u_0, ..., u_{k-1})``, with a leading
+    batch axis:
+
+    .. math::
+        \underline W_{i+1} = (\underline W_i)_+ \underline S + (\underline W_i)_- \overline S,
+        \quad
+        \overline W_{i+1} = (\overline W_i)_+ \overline S + (\overline W_i)_- \underline S,
+
+    where :math:`S` is the one-step bound of the state being eliminated (the identity on
+    the control columns), and likewise for the biases.
+    """
+    return _split(_substitute([_stacked(s) for s in steps], nx), nx)
+
+
+def _split(M: FloatArray, nx: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    return -M[:, nx:, :-1], -M[:, nx:, -1], M[:, :nx, :-1], M[:, :nx, -1]
+
+
+def _reach_recursion(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
+    boxes: list[Box] = []
+    steps: list[LinearBounds] = []
+    stacked: list[FloatArray] = []
+    bounds: list[LinearBounds] = []
+    R = x0
+    nx = dyn.state_dim
+    single = not x0.is_batch and not any(U.is_batch for U in controls)
+    dom = x0
+    for U in controls:
+        S = step_bounds(dyn, R, U)
+        steps.append(S)
+        stacked.append(_stacked(S))
+        W_lo, b_lo, W_up, b_up = _split(_substitute(stacked, nx), nx)
+        dom = Box.product(dom, U)  # (x_0, u_0, .., u_k)
+        if single:
+            W_lo, b_lo, W_up, b_up = W_lo[0], b_lo[0], W_up[0], b_up[0]
+        lb = LinearBounds._trusted(W_lo, b_lo, W_up, b_up, dom)
+        R = lb.box()
+        bounds.append(lb)
+        boxes.append(R)
+    return ReachResult("recursion", tuple(boxes), tuple(bounds), step_bounds=tuple(steps))
+
+
+def stack_boxes(boxes: Sequence[Box]) -> tuple[FloatArray, FloatArray]:
+    """Lower and upper arrays of a list of boxes, shape ``(k, n)`` each."""
+    return readonly(np.stack([b.lower for b in boxes])), readonly(np.stack([b.upper for b in boxes]))

@@ -1,0 +1,1 @@
+"""Robust MPC steps solved by IPOPT through CasADi (the paper's method and its baselines)."""
