@@ -10,19 +10,19 @@ import pytest
 
 from milpreach.bounds.reach import reach
 from milpreach.control import mpc as mpc_module
+from milpreach.control import step as step_module
+from milpreach.control.ipopt import steps as ipopt_steps
 from milpreach.control.mpc import (
     FORMULATIONS,
     MPC,
     StepContext,
     StepSolver,
-    affine_piece,
     available_formulations,
     fallback_controls,
-    kink_probe,
-    polish_piecewise,
     register,
     shift_controls,
 )
+from milpreach.control.polish import affine_piece, kink_probe, polish_piecewise
 from milpreach.control.problem import (
     RobustTracking,
     as_hpolytope,
@@ -784,7 +784,7 @@ def test_rollout_helper_is_nndm_rollout_to_the_bit() -> None:
     dyn = random_nndm(rng, 3, 2, [7, 5])
     for N in (1, 4):
         x, u = rng.normal(size=3), rng.normal(size=(N, 2))
-        np.testing.assert_array_equal(mpc_module._rollout(dyn, x, u), dyn.rollout(x, u))
+        np.testing.assert_array_equal(step_module.nominal_rollout(dyn, x, u), dyn.rollout(x, u))
 
 
 def test_buffered_function_is_a_keyword_call() -> None:
@@ -795,7 +795,7 @@ def test_buffered_function_is_a_keyword_call() -> None:
     solver = ca.nlpsol("t", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes"})
     args = {"x0": [0.0, 0.0], "p": [2.0, 1.0], "lbx": [-5.0, -5.0], "ubx": [5.0, 5.0], "lbg": -np.inf, "ubg": 1.0}
     want = solver(**args)
-    call = mpc_module._BufferedFunction(solver, ("x", "f", "lam_g"))
+    call = ipopt_steps._BufferedFunction(solver, ("x", "f", "lam_g"))
     for name, value in args.items():
         call.inputs[name][:] = value
     call()
@@ -808,13 +808,13 @@ def test_buffered_function_is_a_keyword_call() -> None:
         call()
     empty = ca.Function("s", [v], [ca.SX(2, 1)])  # an output without structural nonzeros
     with pytest.raises(ValueError, match=re.escape("output 'o0' of s is sparse; a buffer reads dense outputs only.")):
-        mpc_module._BufferedFunction(empty, ("o0",))
+        ipopt_steps._BufferedFunction(empty, ("o0",))
 
 
 def test_reach_nlp_on_an_sx_graph_takes_the_same_steps() -> None:
     # reach's NLP is an MX graph (matrix operations, for speed); the scalar SX graph of the
     # same formulas must give the same closed loop
-    class ReachSX(mpc_module.ReachIpopt):
+    class ReachSX(ipopt_steps.ReachIpopt):
         symbolic = "SX"
 
     rng = np.random.default_rng(4)
@@ -830,7 +830,7 @@ def test_reach_nlp_on_an_sx_graph_takes_the_same_steps() -> None:
         Xf=Box([-0.9, -0.9], [0.9, 0.9]),
     )
     refs = np.tile([1.5, 1.5], (4, 1))  # outside X: the constraints bind
-    solvers = [mpc_module.ReachIpopt(prob), ReachSX(prob)]
+    solvers = [ipopt_steps.ReachIpopt(prob), ReachSX(prob)]
     assert [s._nlp.get_function("nlp_g").class_name() for s in solvers] == ["MXFunction", "SXFunction"]
     previous: list[Any] = [None, None]
     x = np.array([0.3, -0.2])
@@ -914,11 +914,11 @@ def test_polish_qp_survives_a_highs_qp_that_cycles():
 
     import cvxpy as cp
 
-    from milpreach.control.mpc import QP_ITERATION_LIMIT, _qp_highs, _solve_qp
+    from milpreach.control.polish import QP_ITERATION_LIMIT, _solve_qp, qp_highs
 
     data = np.load(Path(__file__).parent / "data" / "highs_qp_cycles.npz")
     H, g, lo, hi, A, b = (data[k] for k in ("H", "g", "lo", "hi", "A", "b"))
-    h = _qp_highs()
+    h = qp_highs()
     out = _solve_qp(h, H, g, lo, hi, A, b)
     assert h.getInfo().qp_iteration_count == QP_ITERATION_LIMIT  # HiGHS did cycle
     assert out is not None

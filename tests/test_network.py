@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import re
 
 import numpy as np
@@ -383,3 +384,55 @@ def test_box_basics():
     both = Box.product(box, Box([5.0], [6.0]))
     np.testing.assert_array_equal(both.lower, [-1.0, 0.0, 5.0])
     assert box.intersection(Box([2.0, 2.0], [3.0, 3.0])) is None
+
+
+# ---------------------------------------------------------------------- the affine region map
+def _tie_nndm() -> NNDM:
+    """x+ = x + 0.1 relu(x + u - 1): one neuron, at its kink when x + u = 1.
+
+    [x; u] -> (1, 1) -> relu -> (1) -> dx/dt
+    """
+    net = ReLUNetwork([np.array([[1.0, 1.0]]), np.array([[1.0]])], [np.array([-1.0]), np.zeros(1)])
+    return NNDM(net, state_dim=1, dt=0.1)
+
+
+def test_affine_region_ties_count_as_inactive():
+    dyn = _tie_nndm()
+    r = dyn.affine_region([0.5], [[0.5]])  # pre-activation exactly 0
+    assert r.active.tolist() == [False]
+    # inactive: x_1 = x_0, constant in u; the face row says z <= 0, i.e. u <= 0.5
+    np.testing.assert_array_equal(r.F[1], [[0.0]])
+    np.testing.assert_array_equal(r.f[1], [0.5])
+    np.testing.assert_allclose(r.A @ [0.5] - r.b, [0.0], atol=1e-15)
+    # the same point under the forced active pattern: both regions hold it, with the same state
+    on = dyn.affine_region([0.5], [[0.5]], active=[True])
+    np.testing.assert_allclose(on.F[1] @ [0.5] + on.f[1], r.F[1] @ [0.5] + r.f[1], atol=1e-15)
+
+
+@pytest.mark.parametrize("hidden", [(), (8,), (16, 8, 8)])
+def test_affine_region_matches_the_rollout(hidden):
+    rng = np.random.default_rng(len(hidden))
+    sizes = [5, *hidden, 3]  # 3 states, 2 controls
+    net = ReLUNetwork(
+        [rng.normal(size=(b, a)) / np.sqrt(a) for a, b in itertools.pairwise(sizes)],
+        [0.1 * rng.normal(size=b) for b in sizes[1:]],
+    )
+    dyn = NNDM(net, state_dim=3, dt=0.1)
+    N, nu = 3, dyn.control_dim
+    x = rng.normal(size=dyn.state_dim)
+    u = rng.normal(size=(N, nu))
+    w = 0.1 * rng.normal(size=(N, nu))
+    r = dyn.affine_region(x, u, shift=w)
+    xs = dyn.rollout(x, u + w)
+    for i in range(N + 1):
+        np.testing.assert_allclose(r.F[i] @ u.reshape(-1) + r.f[i], xs[i], atol=1e-12)
+    assert np.all(r.A @ u.reshape(-1) <= r.b + 1e-12)
+
+
+def test_affine_region_validates_its_input():
+    dyn = _tie_nndm()
+    with pytest.raises(ShapeError, match=re.escape("`shift` has shape (2, 1); expected (1, 1), the shape of `us`.")):
+        dyn.affine_region([0.0], [[0.0]], shift=[[0.0], [0.0]])
+    msg = "`active` has 2 entries; expected 1, one per hidden neuron and step."
+    with pytest.raises(ShapeError, match=re.escape(msg)):
+        dyn.affine_region([0.0], [[0.0]], active=[True, False])

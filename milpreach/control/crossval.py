@@ -18,7 +18,8 @@ from numpy.typing import ArrayLike
 
 from milpreach.control.highs.adversary import AdversaryReport, AdversaryRow, adversary
 from milpreach.control.highs.steps import IPOPT_PARTNER, formulation_violation
-from milpreach.control.mpc import MPC, StepContext, available_formulations, bounds_violation
+from milpreach.control.mpc import MPC, StepContext, available_formulations
+from milpreach.control.polish import bounds_violation
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.results import StepResult, StepStatus
 from milpreach.control.simulate import violation_tolerance

@@ -9,13 +9,39 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.validation import FloatArray, as_float_array, check_finite, check_positive_float
 
-__all__ = ["NNDM"]
+__all__ = ["NNDM", "AffineRegion"]
+
+
+@dataclass(frozen=True, eq=False)
+class AffineRegion:
+    r"""A rollout on one activation region, where it is affine in the stacked controls ``û``.
+
+    On the polyhedron ``{û : A û <= b}`` every hidden neuron of every step keeps the sign
+    of the pattern ``active``, and :math:`x_i = F_i \hat u + f_i` exactly.
+
+    Attributes
+    ----------
+    F : ndarray, shape ``(N + 1, n_x, N n_u)``
+    f : ndarray, shape ``(N + 1, n_x)``
+    A : ndarray, shape ``(m, N n_u)``
+    b : ndarray, shape ``(m,)``
+        One row per hidden neuron and step (step-major, then layer, then neuron): ``z <= 0``
+        for an inactive neuron, ``-z <= 0`` for an active one, ``z`` its pre-activation.
+    active : ndarray of bool, shape ``(m,)``
+        The pattern the region was built for.
+    """
+
+    F: FloatArray
+    f: FloatArray
+    A: FloatArray
+    b: FloatArray
+    active: NDArray[np.bool_]
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,6 +162,86 @@ class NNDM:
             X = self._step(X, U[:, i])
             traj[:, i + 1] = X
         return traj
+
+    def affine_region(
+        self, x0: ArrayLike, us: ArrayLike, shift: ArrayLike | None = None, active: ArrayLike | None = None
+    ) -> AffineRegion:
+        """The activation region of the rollout from ``x0`` under ``us + shift``, as an affine map of ``us``.
+
+        Parameters
+        ----------
+        x0 : array_like, shape ``(n_x,)``
+        us : array_like, shape ``(N, n_u)``
+            The controls the map is affine in.
+        shift : array_like, shape ``(N, n_u)``, optional
+            Added to ``us`` in the network's input (a perturbation ``w``); default zero.
+        active : array_like of bool, optional
+            Forces a pattern (one entry per hidden neuron and step, step-major). By default
+            it is the pattern at ``us``, where a pre-activation of exactly 0 counts as
+            inactive, as in :meth:`ReLUNetwork.jacobian`; the tie is harmless, since such a
+            point lies on the face shared by both regions.
+
+        Returns
+        -------
+        AffineRegion
+        """
+        X0 = self._arr("x0", x0, self.state_dim)
+        U = self._controls("us", us)
+        if X0.ndim != 1 or U.ndim != 2:
+            raise ShapeError(f"`x0` and `us` must be one state and one sequence; got shapes {X0.shape} and {U.shape}.")
+        S = None if shift is None else self._controls("shift", shift)
+        if S is not None and S.shape != U.shape:
+            raise ShapeError(f"`shift` has shape {S.shape}; expected {U.shape}, the shape of `us`.")
+        pattern = None
+        if active is not None:
+            pattern = np.asarray(active, dtype=bool).reshape(-1)
+            m = U.shape[0] * sum(w.shape[0] for w in self.net.weights[:-1])
+            if pattern.size != m:
+                raise ShapeError(f"`active` has {pattern.size} entries; expected {m}, one per hidden neuron and step.")
+        return self._affine_region(X0, U, S, pattern)
+
+    def _affine_region(
+        self, x: FloatArray, u: FloatArray, shift: FloatArray | None, active: NDArray[np.bool_] | None
+    ) -> AffineRegion:
+        """Trusted :meth:`affine_region`: ``x`` ``(n_x,)``, ``u`` and ``shift`` ``(N, n_u)``."""
+        net, dt = self.net, self.dt
+        N, nu = u.shape
+        nx, n = self.state_dim, u.size
+        F = np.zeros((N + 1, nx, n))
+        f = np.zeros((N + 1, nx))
+        f[0] = x
+        rows_A: list[FloatArray] = []
+        rows_b: list[FloatArray] = []
+        pattern: list[NDArray[np.bool_]] = []
+        start = 0
+        value = np.asarray(x, dtype=np.float64)
+        flat = u.reshape(-1)
+        eye = np.eye(nu)
+        for i in range(N):
+            Az = np.zeros((nx + nu, n))
+            Az[:nx] = F[i]
+            Az[nx:, i * nu : (i + 1) * nu] = eye
+            w = np.zeros(nu) if shift is None else shift[i]
+            az = np.concatenate([f[i], w])
+            z = np.concatenate([value, u[i] + w])
+            for j, (W, bias) in enumerate(zip(net.weights, net.biases, strict=True)):
+                Az, az, z = W @ Az, W @ az + bias, W @ z + bias
+                if j == net.n_layers - 1:
+                    break
+                width = W.shape[0]
+                on = (z > 0.0) if active is None else active[start : start + width]
+                start += width
+                sign = np.where(on, -1.0, 1.0)
+                rows_A.append(sign[:, None] * Az)
+                rows_b.append(-sign * az)
+                pattern.append(on)
+                Az, az, z = Az * on[:, None], az * on, z * on
+            F[i + 1] = F[i] + dt * Az
+            f[i + 1] = f[i] + dt * az
+            value = f[i + 1] + F[i + 1] @ flat
+        if not rows_A:  # an affine network: one region, no faces
+            return AffineRegion(F, f, np.zeros((0, n)), np.zeros(0), np.zeros(0, dtype=bool))
+        return AffineRegion(F, f, np.concatenate(rows_A), np.concatenate(rows_b), np.concatenate(pattern))
 
     def _controls(self, name: str, value: Any) -> FloatArray:
         arr = as_float_array(name, value)

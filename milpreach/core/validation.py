@@ -6,6 +6,7 @@ typed error whose message names the argument, the expectation and the value foun
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -118,8 +119,15 @@ def check_positive_int(name: str, value: Any) -> int:
     return int(value)
 
 
-def check_no_kwargs(func: str, kwargs: dict[str, Any]) -> None:
-    """Unknown keyword arguments are errors, not silently ignored."""
+def check_no_kwargs(func: str, kwargs: dict[str, Any], known: Sequence[str] | None = None) -> None:
+    """Unknown keyword arguments are errors, not silently ignored.
+
+    Without ``known`` the message reads like Python's own (``f() got unexpected keyword
+    argument(s): a, b.``); with it, ``func`` names an owner of options and the message
+    lists the options it takes.
+    """
     if kwargs:
         names = ", ".join(sorted(kwargs))
+        if known is not None:
+            raise TypeError(f"{func} got unexpected option(s) {names}; its options are {', '.join(known)}.")
         raise TypeError(f"{func}() got unexpected keyword argument(s): {names}.")

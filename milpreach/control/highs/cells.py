@@ -560,39 +560,14 @@ def _patterns(net: _Net, x: FloatArray, shift: FloatArray, bounds: _CopyBounds) 
     return _Patterns(np.stack(Ms, axis=1), np.stack(ms, axis=1), SA, Sb)
 
 
-def _region_at(net: _Net, x: FloatArray, shift: FloatArray, u: FloatArray) -> _Patterns:
+def _region_at(dyn: NNDM, x: FloatArray, shift: FloatArray, u: FloatArray) -> _Patterns:
     """The affine model of the linear region holding controls ``u``: one pattern, a sign row per neuron.
 
-    Every neuron keeps the sign it has at ``u + shift`` (a pre-activation of exactly 0
-    counts as active); on that polyhedron the trajectory is the affine map returned.
+    :meth:`NNDM.affine_region` of the rollout under ``u + shift`` (a pre-activation of
+    exactly 0 counts as inactive), in the shapes of :class:`_Patterns`.
     """
-    N, nu = shift.shape
-    nx, dt = net.nx, net.dt
-    d = N * nu
-    uv = np.asarray(u, dtype=np.float64).reshape(-1)
-    M = np.zeros((nx, d))
-    m = np.array(x, dtype=np.float64)
-    Ms, ms = [M], [m]
-    SA: list[FloatArray] = []
-    Sb: list[FloatArray] = []
-    for i in range(N):
-        A = np.concatenate([M, np.zeros((nu, d))])
-        A[nx:, i * nu : (i + 1) * nu] = np.eye(nu)
-        a = np.concatenate([m, shift[i]])
-        for layer in range(net.hidden):
-            A = net.W[layer] @ A
-            a = net.W[layer] @ a + net.b[layer]
-            on = A @ uv + a >= 0.0
-            sign = np.where(on, -1.0, 1.0)
-            SA.append(sign[:, None] * A)
-            Sb.append(np.where(on, a, -a))
-            A = A * on[:, None]
-            a = a * on
-        M = M + dt * (net.W[-1] @ A)
-        m = m + dt * (net.W[-1] @ a + net.b[-1])
-        Ms.append(M)
-        ms.append(m)
-    return _Patterns(np.stack(Ms)[None], np.stack(ms)[None], np.concatenate(SA)[None], np.concatenate(Sb)[None])
+    region = dyn._affine_region(x, np.asarray(u, dtype=np.float64).reshape(shift.shape), shift, None)
+    return _Patterns(region.F[None], region.f[None], region.A[None], region.b[None])
 
 
 # ====================================================================== the search

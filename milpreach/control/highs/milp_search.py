@@ -234,7 +234,7 @@ class MilpSearch:
     def _region_qp(self, u: FloatArray) -> tuple[FloatArray | None, float]:
         """The exact optimum over the linear region at ``u`` (every copy's pattern kept)."""
         p = self.p
-        chosen = [(_region_at(self.net, p.x, w, u), 0) for w in self.shifts]
+        chosen = [(_region_at(p.dyn, p.x, w, u), 0) for w in self.shifts]
         nom, k0 = chosen[0]
         d = self.d
         Hq = np.array(np.kron(np.eye(self.N), p.R), dtype=np.float64)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -34,15 +34,8 @@ from milpreach.control.highs.cells import (
     StateRows,
 )
 from milpreach.control.highs.milp_search import MilpSearch
-from milpreach.control.mpc import (
-    FORMULATIONS,
-    StepContext,
-    StepSolver,
-    bounds_violation,
-    fallback_controls,
-    register,
-    state_violation,
-)
+from milpreach.control.mpc import FORMULATIONS, StepContext, StepSolver, register
+from milpreach.control.polish import bounds_violation, state_violation
 from milpreach.control.problem import (
     RobustTracking,
     box_in_polytope_violation,
@@ -50,9 +43,11 @@ from milpreach.control.problem import (
     reach_linear_constraints,
     state_constraint_blocks,
 )
-from milpreach.control.results import StepResult, StepStatus
+from milpreach.control.results import StepStatus
 from milpreach.control.simulate import violation_tolerance
-from milpreach.control.tube.sets import TubeSets, tube_sets_at
+from milpreach.control.step import Candidate, Check, PreparedStep, TemplateStep, nominal_rollout
+from milpreach.control.tube.sets import tube_sets_at
+from milpreach.control.tube.step import TubeStep
 from milpreach.core.errors import SolverError, ValidationError
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
@@ -155,27 +150,14 @@ def formulation_violation(
 
 
 # ====================================================================== the common step
-@dataclass
-class _Prepared:
-    """Per-step data of a HiGHS formulation (built by ``_prepare``)."""
+@dataclass(kw_only=True)
+class HighsPrepared(PreparedStep):
+    """A prepared global step: the state rows the search imposes on the nominal and scenario trajectories."""
 
-    controls: Box | None
     nominal_rows: tuple[StateRows, ...] = ()
     scenario_rows: tuple[StateRows, ...] = ()
     G: FloatArray | None = None
     g: FloatArray | None = None
-    set_time: float = 0.0
-    infeasible: str | None = None
-    failed: str | None = None
-    data: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class _Check:
-    violation: float
-    sets: tuple[Any, ...]
-    info: dict[str, Any]
-    set_time: float = 0.0
 
 
 def _rows(prob: RobustTracking, shrink: tuple[FloatArray, ...] | None = None) -> tuple[StateRows, ...]:
@@ -192,7 +174,7 @@ def _status_of(res: CellResult) -> StepStatus:
     return StepStatus.OPTIMAL if res.status is SolveStatus.OPTIMAL else StepStatus.FEASIBLE
 
 
-class HighsStep(StepSolver):
+class HighsStep(TemplateStep):
     r"""Base of the HiGHS formulations: the step problem solved globally, with certified bounds.
 
     The nominal trajectory is the NNDM rollout from :math:`x_k` (exact: its ReLUs are
@@ -257,6 +239,7 @@ class HighsStep(StepSolver):
     ``FALLBACK``; both apply :func:`~milpreach.control.mpc.fallback_controls`.
     """
 
+    certifies_infeasibility = True
     options: ClassVar[tuple[str, ...]] = (
         "check_tol",
         "gap_abs",
@@ -284,11 +267,7 @@ class HighsStep(StepSolver):
         method: str = "cells",
         **unknown: Any,
     ) -> None:
-        if unknown:
-            raise TypeError(
-                f"the ({self.formulation!r}, {self.solver!r}) formulation got unexpected option(s) "
-                f"{', '.join(sorted(unknown))}; its options are {', '.join(self.options)}."
-            )
+        self._reject_unknown(unknown)
         super().__init__(prob)
         gap_abs = check_nonneg_float("gap_abs", gap_abs)
         gap_rel = check_nonneg_float("gap_rel", gap_rel)
@@ -318,14 +297,8 @@ class HighsStep(StepSolver):
         self._ipopt: StepSolver | None = None
 
     # ------------------------------------------------------------------ formulation hooks
-    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
-        raise NotImplementedError
-
-    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
-        raise NotImplementedError
-
     def _certifier(
-        self, x: FloatArray, prep: _Prepared
+        self, x: FloatArray, prep: HighsPrepared
     ) -> tuple[Callable[[FloatArray], Certification] | None, Callable[[FloatArray], bool] | None]:
         """The robustness check of candidates (``exact`` only) and a cheap sufficient test."""
         return None, None
@@ -335,9 +308,6 @@ class HighsStep(StepSolver):
 
     def _finish(self, res: CellResult) -> None:
         """Hook after each search (``exact`` keeps its scenarios)."""
-
-    def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: _Prepared) -> FloatArray:
-        return np.array(u[0])
 
     # ------------------------------------------------------------------ one step
     def reset(self) -> None:
@@ -353,17 +323,10 @@ class HighsStep(StepSolver):
         step = self._ipopt.solve(x, refs, context)
         return np.array(step.u_nominal) if step.ok else None
 
-    def solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
+    def _search(self, x: FloatArray, refs: FloatArray, context: StepContext, prep: PreparedStep) -> Candidate:
+        assert isinstance(prep, HighsPrepared) and prep.controls is not None
         prob = self.prob
         N = prob.horizon
-        prep = self._prepare(x, refs, context)
-        if prep.failed is not None:
-            return self._fallback(x, refs, context, prep, StepStatus.FALLBACK, {"reason": prep.failed}, 0.0)
-        if prep.controls is None or prep.infeasible is not None:
-            reason = prep.infeasible or "the control constraint set is empty"
-            return self._fallback(
-                x, refs, context, prep, StepStatus.INFEASIBLE, {"reason": reason}, 0.0, lower=math.inf
-            )
         box = prep.controls
         problem = CellProblem(
             dyn=prob.dyn,
@@ -424,80 +387,10 @@ class HighsStep(StepSolver):
         }
         status = _status_of(res)
         if res.u is None:
-            reason = "every control cell is infeasible" if status is StepStatus.INFEASIBLE else res.message
+            info["reason"] = "every control cell is infeasible" if status is StepStatus.INFEASIBLE else res.message
             lower = math.inf if status is StepStatus.INFEASIBLE else res.lower
-            return self._fallback(x, refs, context, prep, status, {**info, "reason": reason}, solve_time, lower=lower)
-        u = np.array(res.u)
-        check = self._check(x, u, prep)
-        info.update(check.info)
-        info["violation"] = check.violation
-        info["verified"] = bool(check.violation <= self.check_tol)
-        if not info["verified"]:
-            info["reason"] = (
-                f"the returned controls violate the constraints by {check.violation:.3g} "
-                f"(re-check tolerance {self.check_tol:.3g})"
-            )
-            info["rejected_u_nominal"] = u
-            return self._fallback(x, refs, context, prep, StepStatus.FALLBACK, info, solve_time, lower=res.lower)
-        xs = prob.dyn.rollout(x, u)
-        cost = prob.objective(xs, u, refs)
-        return StepResult(
-            u=self._applied(x, u, xs, prep),
-            u_nominal=u,
-            x_nominal=xs,
-            cost=cost,
-            status=status,
-            sets=check.sets,
-            set_time=prep.set_time + check.set_time,
-            solve_time=solve_time,
-            formulation=self.formulation,
-            solver=self.solver,
-            # the search's cost and this one sum in different orders: a bound a rounding error
-            # above the cost is clipped to it (still a lower bound: the optimum is <= cost)
-            lower_bound=float(min(res.lower, cost)),
-            upper_bound=float(cost),
-            info=info,
-        )
-
-    def _fallback(
-        self,
-        x: FloatArray,
-        refs: FloatArray,
-        context: StepContext,
-        prep: _Prepared,
-        status: StepStatus,
-        info: dict[str, Any],
-        solve_time: float,
-        lower: float | None = None,
-    ) -> StepResult:
-        """Apply :func:`fallback_controls` (clipped to the formulation's control set) and report it."""
-        prob = self.prob
-        name, u = fallback_controls(prob, context.previous, prep.controls)
-        try:
-            check = self._check(x, u, prep)
-            info = {**info, "fallback_violation": check.violation}
-            sets: tuple[Any, ...] = check.sets
-            set_time = check.set_time
-        except (ValidationError, SolverError) as exc:  # pragma: no cover - a check that cannot run
-            info = {**info, "fallback_violation": math.nan, "fallback_check_error": str(exc)}
-            sets, set_time = (), 0.0
-        xs = prob.dyn.rollout(x, u)
-        return StepResult(
-            u=self._applied(x, u, xs, prep),
-            u_nominal=u,
-            x_nominal=xs,
-            cost=prob.objective(xs, u, refs),
-            status=status,
-            sets=sets,
-            set_time=prep.set_time + set_time,
-            solve_time=solve_time,
-            formulation=self.formulation,
-            solver=self.solver,
-            fallback=name,
-            lower_bound=None if lower is None else float(lower),
-            upper_bound=None,
-            info=info,
-        )
+            return Candidate(None, status, info, solve_time, lower=lower)
+        return Candidate(np.array(res.u), status, info, solve_time, lower=res.lower, source="the search")
 
 
 def _resolve_qp(qp: str) -> str:
@@ -523,12 +416,12 @@ class NaiveHighs(HighsStep):
     — the same problem as ``("naive", "ipopt")``, to its global optimum.
     """
 
-    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
-        return _Prepared(self.prob.U, nominal_rows=_rows(self.prob))
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> HighsPrepared:
+        return HighsPrepared(controls=self.prob.U, nominal_rows=_rows(self.prob))
 
-    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
-        xs = self.prob.dyn.rollout(x, u)
-        return _Check(max(state_violation(self.prob, xs), bounds_violation(u, prep.controls)), (), {})
+    def _check(self, x: FloatArray, u: FloatArray, prep: HighsPrepared) -> Check:
+        xs = nominal_rollout(self.prob.dyn, x, u)
+        return Check(max(state_violation(self.prob, xs), bounds_violation(u, prep.controls)), (), {})
 
 
 @register("reach-linear", "highs")
@@ -541,24 +434,26 @@ class ReachLinearHighs(HighsStep):
     ``("reach-linear", "ipopt")``. ``sets`` are the affine boxes ``R_i(û)``.
     """
 
-    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> HighsPrepared:
         t0 = time.perf_counter()
         G, g = reach_linear_constraints(self.prob, x)
         lin = reach_linear_bounds(self.prob, x)
         set_time = time.perf_counter() - t0
-        return _Prepared(self.tight_controls, G=np.asarray(G), g=np.asarray(g), set_time=set_time, data={"lin": lin})
+        return HighsPrepared(
+            controls=self.tight_controls, G=np.asarray(G), g=np.asarray(g), set_time=set_time, data={"lin": lin}
+        )
 
-    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
+    def _check(self, x: FloatArray, u: FloatArray, prep: HighsPrepared) -> Check:
         G, g, lin = prep.G, prep.g, prep.data["lin"]
         assert G is not None and g is not None
         lo, hi = lin.boxes(u)
         worst = max(float(np.max(G @ u.reshape(-1) - g)), bounds_violation(u, prep.controls))
         boxes = tuple(Box._trusted(np.minimum(lo[i], hi[i]), np.maximum(lo[i], hi[i])) for i in range(lo.shape[0]))
-        return _Check(worst, boxes, {})
+        return Check(worst, boxes, {})
 
 
 @register("tube", "highs")
-class TubeHighs(HighsStep):
+class TubeHighs(TubeStep, HighsStep):
     r"""The tube baseline (Problem 2) solved globally.
 
     .. math::
@@ -572,13 +467,13 @@ class TubeHighs(HighsStep):
 
     Parameters
     ----------
-    mrpi_epsilon, mrpi_relative, mrpi_max_terms
-        As for ``("tube", "ipopt")``.
+    mrpi_epsilon, mrpi_relative, mrpi_max_terms, set_cache
+        See :class:`~milpreach.control.tube.step.TubeStep`.
     **options
         Those of :class:`HighsStep`.
     """
 
-    options: ClassVar[tuple[str, ...]] = (*HighsStep.options, "mrpi_epsilon", "mrpi_max_terms", "mrpi_relative")
+    options: ClassVar[tuple[str, ...]] = (*HighsStep.options, *TubeStep.tube_options)
 
     def __init__(
         self,
@@ -587,52 +482,24 @@ class TubeHighs(HighsStep):
         mrpi_epsilon: float = 1e-2,
         mrpi_relative: bool = True,
         mrpi_max_terms: int = 5000,
+        set_cache: int = 64,
         **options: Any,
     ) -> None:
-        self.mrpi_epsilon = check_positive_float("mrpi_epsilon", mrpi_epsilon)
-        if not isinstance(mrpi_relative, bool):
-            raise ValidationError(f"`mrpi_relative` must be True or False; got {mrpi_relative!r}.")
-        self.mrpi_relative = mrpi_relative
-        self.mrpi_max_terms = check_positive_int("mrpi_max_terms", mrpi_max_terms)
+        self._init_tube(mrpi_epsilon, mrpi_relative, mrpi_max_terms, set_cache)
         super().__init__(prob, **options)
 
-    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
-        t0 = time.perf_counter()
-        try:
-            tube = tube_sets_at(
-                self.prob,
-                x,
-                context.u_prev,
-                epsilon=self.mrpi_epsilon,
-                relative=self.mrpi_relative,
-                max_terms=self.mrpi_max_terms,
-            )
-        except (ValidationError, SolverError) as exc:
-            return _Prepared(None, set_time=time.perf_counter() - t0, failed=f"tube sets: {exc}")
-        infeasible = None
-        if tube.state_empty:
-            infeasible = "X ⊖ Z_k is empty"
-        elif tube.controls is None:
-            infeasible = "U ⊖ K Z_k ⊖ W is empty"
-        rows = _rows(self.prob, tube.state_shrink)
-        return _Prepared(
-            tube.controls, nominal_rows=rows, set_time=tube.set_time, infeasible=infeasible, data={"tube": tube}
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> HighsPrepared:
+        found, set_time, cached = self._tube_sets(x, context.u_prev)
+        if isinstance(found, str):
+            return HighsPrepared(controls=None, set_time=set_time, failed=found)
+        tube = found
+        return HighsPrepared(
+            controls=tube.controls,
+            nominal_rows=_rows(self.prob, tube.state_shrink),
+            set_time=set_time,
+            infeasible=self._tube_infeasible(tube),
+            data={"tube": tube, "sets_cached": cached},
         )
-
-    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
-        tube: TubeSets | None = prep.data.get("tube")
-        xs = self.prob.dyn.rollout(x, u)
-        if tube is None:
-            return _Check(state_violation(self.prob, xs), (), {})
-        worst = max(state_violation(self.prob, xs, list(tube.state_shrink)), bounds_violation(u, prep.controls))
-        return _Check(worst, (tube.Z,), {"K": tube.K, **tube.info})
-
-    def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: _Prepared) -> FloatArray:
-        tube: TubeSets | None = prep.data.get("tube")
-        if tube is None:
-            return np.array(u[0])
-        # u = û_0 + K (x_k - x̂_0); x̂_0 = x_k, written out so the feedback law is explicit
-        return np.asarray(u[0] + tube.K @ (x - xs[0]), dtype=np.float64)
 
 
 @register("exact", "highs")
@@ -679,10 +546,10 @@ class ExactHighs(HighsStep):
     def _finish(self, res: CellResult) -> None:
         self._scenarios = res.scenarios
 
-    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> _Prepared:
+    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> HighsPrepared:
         rows = _rows(self.prob)
         self._reports = {}
-        return _Prepared(self.tight_controls, nominal_rows=rows, scenario_rows=rows)
+        return HighsPrepared(controls=self.tight_controls, nominal_rows=rows, scenario_rows=rows)
 
     def _report(self, x: FloatArray, u: FloatArray) -> AdversaryReport:
         key = u.tobytes()
@@ -693,7 +560,7 @@ class ExactHighs(HighsStep):
         return rep
 
     def _certifier(
-        self, x: FloatArray, prep: _Prepared
+        self, x: FloatArray, prep: HighsPrepared
     ) -> tuple[Callable[[FloatArray], Certification] | None, Callable[[FloatArray], bool] | None]:
         prob, tol = self.prob, self.check_tol
 
@@ -709,7 +576,7 @@ class ExactHighs(HighsStep):
 
         return certify, quick
 
-    def _check(self, x: FloatArray, u: FloatArray, prep: _Prepared) -> _Check:
+    def _check(self, x: FloatArray, u: FloatArray, prep: HighsPrepared) -> Check:
         t0 = time.perf_counter()
         rep = self._report(x, np.asarray(u, dtype=np.float64))
         boxes = list(reach(self.prob.dyn, x, u, self.prob.eps, method="recursion").boxes)
@@ -728,4 +595,4 @@ class ExactHighs(HighsStep):
                 boxes[i - 1] = Box._trusted(np.minimum(lo, hi), np.maximum(lo, hi))
         worst = max(rep.bound_violation, bounds_violation(u, prep.controls))
         info = {"adversary": rep, "adversary_milps": rep.milps, "adversary_state_error": rep.state_error}
-        return _Check(worst, tuple(boxes), info, time.perf_counter() - t0)
+        return Check(worst, tuple(boxes), info, time.perf_counter() - t0)

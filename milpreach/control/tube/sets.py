@@ -11,22 +11,11 @@ import time
 import weakref
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from milpreach.control.mpc import (
-    AffinePiece,
-    Check,
-    IpoptStep,
-    PreparedStep,
-    StepContext,
-    bounds_violation,
-    register,
-    state_rows_on_piece,
-    state_violation,
-)
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.tube.mrpi import _check_symmetric, _dlqr_checked, _mrpi_checked, blas_single_threaded
 from milpreach.core.errors import ShapeError, SolverError, ValidationError
@@ -40,7 +29,7 @@ from milpreach.core.validation import (
     readonly,
 )
 
-__all__ = ["TubeIpopt", "TubeSets", "linearize", "tube_sets_at", "tube_sets_from_linearization"]
+__all__ = ["TubeSets", "linearize", "tube_sets_at", "tube_sets_from_linearization"]
 
 
 def linearize(prob: RobustTracking, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -340,137 +329,3 @@ def _fresh_sets(
             controls = _controls(prob.U, Kc + spread, -Kc + spread, data)
     info = {"mrpi_terms": approx.s, "mrpi_alpha": approx.alpha, "spectral_radius": approx.spectral_radius}
     return TubeSets(A, B, K, Z, shrink, controls, empty, time.perf_counter() - t0, info)
-
-
-@register("tube", "ipopt")
-class TubeIpopt(IpoptStep):
-    r"""The tube baseline (Problem 2) by IPOPT.
-
-    .. math::
-        \min_{\hat u}\ \text{(Problem 2 cost)} \quad\text{s.t.}\quad
-        \hat x_{i+1} = \hat x_i + dt\, f(\hat x_i, \hat u_i),\ \hat x_0 = x_k,\quad
-        \hat x_i \in X \ominus Z_k\ (i = 1..N),\quad
-        \hat u_i \in U \ominus K Z_k \ominus W
-
-    with the nominal dynamics the NNDM itself and :math:`K, Z_k` from
-    :func:`tube_sets_at`. The applied control is :math:`u = \hat u_0 + K(x_k - \hat x_0)`,
-    which is :math:`\hat u_0` since :math:`\hat x_0 = x_k`. ``sets`` is ``(Z_k,)``.
-
-    Parameters
-    ----------
-    prob : RobustTracking
-    mrpi_epsilon : float
-        Accuracy of ``Z_k`` (default 1e-2).
-    mrpi_relative : bool
-        Read ``mrpi_epsilon`` relative to the size of the set (default True).
-    mrpi_max_terms : int
-        Limit on the number of Minkowski terms (default 5000; a nearly uncontrollable
-        linearization, e.g. the car at rest, needs over 1000).
-    set_cache : int
-        How many linearizations' sets to keep (default 64; 0: none). The sets are a
-        deterministic function of ``(A, B)``, which is constant on each activation region
-        of the network, so a step whose ``(A, B)`` is bytewise one already seen reuses its
-        sets: the same numbers, without the DARE and the mRPI sum.
-        ``info["sets_cached"]`` says which steps did.
-    **options
-        Those of :class:`~milpreach.control.mpc.IpoptStep`.
-
-    Notes
-    -----
-    No stabilizing gain or no mRPI set: status FALLBACK. An empty ``X ⊖ Z_k`` or
-    ``U ⊖ K Z_k ⊖ W``: status INFEASIBLE. Both apply the documented fallback.
-    """
-
-    options: ClassVar[tuple[str, ...]] = (
-        *IpoptStep.options,
-        "mrpi_epsilon",
-        "mrpi_max_terms",
-        "mrpi_relative",
-        "set_cache",
-    )
-
-    def __init__(
-        self,
-        prob: RobustTracking,
-        *,
-        mrpi_epsilon: float = 1e-2,
-        mrpi_relative: bool = True,
-        mrpi_max_terms: int = 5000,
-        set_cache: int = 64,
-        **options: Any,
-    ) -> None:
-        self.mrpi_epsilon = check_positive_float("mrpi_epsilon", mrpi_epsilon)
-        if isinstance(set_cache, bool) or not isinstance(set_cache, int) or set_cache < 0:
-            raise ValidationError(f"`set_cache` must be an integer >= 0; got {set_cache!r}.")
-        self.set_cache = set_cache
-        # (A, B) bytes -> TubeSets, or the message of the error they raised
-        self._sets: OrderedDict[bytes, TubeSets | str] = OrderedDict()
-        if not isinstance(mrpi_relative, bool):
-            raise ValidationError(f"`mrpi_relative` must be True or False; got {mrpi_relative!r}.")
-        self.mrpi_relative = mrpi_relative
-        self.mrpi_max_terms = check_positive_int("mrpi_max_terms", mrpi_max_terms)
-        super().__init__(prob, **options)
-
-    def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
-        import casadi as ca
-
-        return ca.vertcat(*[ca.mtimes(ca.DM(np.array(P.H)), xs[i]) for P, i in self.blocks])
-
-    def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> PreparedStep:
-        t0 = time.perf_counter()
-        A, B = linearize(self.prob, x, context.u_prev)
-        key = A.tobytes() + B.tobytes()
-        found = self._sets.get(key)
-        cached = found is not None
-        if found is None:
-            try:  # linearize's A, B are checked: tube_sets_from_linearization without re-validating them
-                found = _fresh_sets(
-                    self.prob,
-                    _problem_data(self.prob),
-                    A,
-                    B,
-                    self.mrpi_epsilon,
-                    self.mrpi_relative,
-                    self.mrpi_max_terms,
-                    t0,
-                )
-            except (ValidationError, SolverError) as exc:
-                found = f"tube sets: {exc}"
-            if self.set_cache:
-                self._sets[key] = found
-                if len(self._sets) > self.set_cache:
-                    self._sets.popitem(last=False)
-        else:
-            self._sets.move_to_end(key)
-        set_time = time.perf_counter() - t0
-        if isinstance(found, str):
-            return PreparedStep(None, np.zeros(0), np.zeros(0), set_time, failed=found)
-        tube = found
-        blocks = self.blocks
-        ubg = np.concatenate([P.h - s for (P, _), s in zip(blocks, tube.state_shrink, strict=True)])
-        infeasible = None
-        if tube.state_empty:
-            infeasible = "X ⊖ Z_k is empty"
-        elif tube.controls is None:
-            infeasible = "U ⊖ K Z_k ⊖ W is empty"
-        data = {"tube": tube, "sets_cached": cached}
-        return PreparedStep(tube.controls, ubg, np.zeros(0), set_time, infeasible, data=data)
-
-    def _polish_rows(self, piece: AffinePiece, prep: PreparedStep) -> tuple[FloatArray, FloatArray] | None:
-        return state_rows_on_piece(self.blocks, piece, prep.ubg)
-
-    def _check(self, x: FloatArray, u: FloatArray, prep: PreparedStep) -> Check:
-        tube: TubeSets | None = prep.data.get("tube")
-        xs = self.prob.dyn.rollout(x, u)
-        if tube is None:  # no tube this step: report the nominal states against X itself
-            return Check(state_violation(self.prob, xs), (), {})
-        worst = max(state_violation(self.prob, xs, list(tube.state_shrink)), bounds_violation(u, prep.controls))
-        info = {"K": tube.K, **tube.info, "sets_cached": prep.data["sets_cached"]}
-        return Check(worst, (tube.Z,), info)
-
-    def _applied(self, x: FloatArray, u: FloatArray, xs: FloatArray, prep: PreparedStep) -> FloatArray:
-        tube: TubeSets | None = prep.data.get("tube")
-        if tube is None:
-            return np.array(u[0])
-        # u = û_0 + K (x_k - x̂_0); x̂_0 = x_k, written out so the feedback law is explicit
-        return np.asarray(u[0] + tube.K @ (x - xs[0]), dtype=np.float64)
