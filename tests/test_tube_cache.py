@@ -304,14 +304,14 @@ def test_tube_sets_are_the_public_set_operations(seed: int) -> None:
 # ====================================================================== LAPACK without numpy.linalg's wrappers
 @pytest.mark.parametrize("seed", range(6))
 def test_small_lapack_calls_are_numpys(seed: int) -> None:
-    from milpreach.control.tube.mrpi import _complement, _solve, _spectral_radius
+    from milpreach.control.tube.mrpi import _complement, _solve, spectral_radius
 
     rng = np.random.default_rng(seed)
     n = 1 + seed % 4
     A = rng.normal(size=(n, n)) * 10.0 ** (seed - 3)
     b = rng.normal(size=(n, 2))
     # the same LAPACK routines: equal to rounding on any build (bitwise on this one)
-    assert _spectral_radius(A) == pytest.approx(float(np.abs(np.linalg.eigvals(A)).max()), rel=1e-13)
+    assert spectral_radius(A) == pytest.approx(float(np.abs(np.linalg.eigvals(A)).max()), rel=1e-13)
     np.testing.assert_allclose(_solve(A, b), np.linalg.solve(A, b), rtol=1e-12, atol=1e-300)
     G = rng.normal(size=(n + 1, n))  # rank n in R^(n+1): a one-column complement
     N = _complement(G)

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from milpreach.control.tube.mrpi import (
-    _openblas_libraries,
     blas_single_threaded,
     disturbance_sum,
     dlqr,
@@ -293,21 +292,25 @@ def test_batched_algorithm_matches_the_term_by_term_loop(rho: float, seed: int) 
 
 # ====================================================================== BLAS threads
 def test_blas_single_threaded_restores_the_thread_counts() -> None:
-    libs = _openblas_libraries()
-    if not libs:
-        pytest.skip("no OpenBLAS is loaded in this process (not Linux, or another BLAS)")
-    before = [get() for get, _ in libs]
+    from threadpoolctl import threadpool_info
+
+    def counts() -> list[int]:
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
     K0, _ = dlqr(A_PAPER, B_PAPER, np.eye(2), np.eye(1))
+    before = counts()
+    if not before:
+        pytest.skip("threadpoolctl finds no BLAS library in this process")
     with blas_single_threaded():
-        assert [get() for get, _ in libs] == [1] * len(libs)
+        assert counts() == [1] * len(before)
         with blas_single_threaded():
             K1, _ = dlqr(A_PAPER, B_PAPER, np.eye(2), np.eye(1))
-        assert [get() for get, _ in libs] == [1] * len(libs)  # the inner exit keeps the outer limit
-    assert [get() for get, _ in libs] == before
+        assert counts() == [1] * len(before)  # the inner exit keeps the outer limit
+    assert counts() == before
     np.testing.assert_array_equal(K0, K1)  # one thread, the same numbers
     with pytest.raises(RuntimeError, match="inside"), blas_single_threaded():
         raise RuntimeError("inside")
-    assert [get() for get, _ in libs] == before
+    assert counts() == before
 
 
 # ====================================================================== X ⊖ Z emptiness

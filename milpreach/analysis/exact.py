@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from milpreach.bounds.reach import ReachResult, register_reach_method
+from milpreach.core import tolerances
 from milpreach.core.errors import SolverError, ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box
@@ -24,18 +25,12 @@ from milpreach.encoders.encoding import Encoding, encode
 from milpreach.milp.result import MILPResult
 from milpreach.milp.status import SolveStatus
 from milpreach.solvers.bnb import Branching
-from milpreach.solvers.highs import HighsSolver
+from milpreach.solvers.highs import EXACT_MILP_OPTIONS, HighsSolver
 
 __all__ = ["check_condensed_solution", "check_solution", "reach_exact"]
 
-#: HiGHS options of the exact reach MILPs. HiGHS's solutions are usually vertices and
-#: re-simulate to ~1e-15, but its default tolerances would allow a binary at 1e-6, which
-#: bends a ReLU by up to big-M * 1e-6; held 1000x tighter, the 1e-6 re-check stays
-#: meaningful for big-M constants up to ~1e3 (measured: no slower on these models).
-_EXACT_OPTIONS: dict[str, Any] = {
-    "mip_feasibility_tolerance": 1e-9,
-    "primal_feasibility_tolerance": 1e-9,
-}
+# HiGHS options of the exact reach MILPs (binaries held tight enough to re-simulate).
+_EXACT_OPTIONS = EXACT_MILP_OPTIONS
 
 
 #: ``reach_exact(ideal_inputs=...)``: at 6 (up to 62 rows a neuron) the shipped DubinsCar's
@@ -46,7 +41,7 @@ DEFAULT_IDEAL_INPUTS = 6
 _RETRY = frozenset({SolveStatus.ERROR, SolveStatus.UNKNOWN, SolveStatus.NOT_SOLVED})
 
 
-def check_solution(enc: Encoding, x: Any, *, upto: int | None = None, tol: float = 1e-6) -> float:
+def check_solution(enc: Encoding, x: Any, *, upto: int | None = None, tol: float = tolerances.RESIMULATION) -> float:
     """Re-simulate a solution's inputs and compare with its encoded states; raise when they differ.
 
     Parameters
@@ -97,7 +92,12 @@ def _clip_dual(res: MILPResult, sense: str, col_lo: float, col_hi: float) -> flo
 
 
 def check_condensed_solution(
-    ce: CondensedEncoding, y: Any, *, upto: int | None = None, tol: float = 1e-6, simulated: Any = None
+    ce: CondensedEncoding,
+    y: Any,
+    *,
+    upto: int | None = None,
+    tol: float = tolerances.RESIMULATION,
+    simulated: Any = None,
 ) -> float:
     """:func:`check_solution` for a :class:`~milpreach.encoders.condensed.CondensedEncoding` point.
 
@@ -247,7 +247,7 @@ def reach_exact(
     node_limit: int | None = None,
     warm_start: bool = True,
     recheck: bool = True,
-    recheck_tol: float = 1e-6,
+    recheck_tol: float = tolerances.RESIMULATION,
     big_m_limit: float = DEFAULT_BIG_M_LIMIT,
     options: Mapping[str, Any] | None = None,
     milp_method: str = "auto",

@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike
 
 from milpreach.analysis import exact as _exact  # noqa: F401  (registers reach(method="exact"))
 from milpreach.bounds.reach import REACH_METHODS, ReachResult, control_boxes, reach_boxes
+from milpreach.core import tolerances
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box
@@ -324,7 +325,7 @@ def check_soundness(
     methods: Sequence[str] = DEFAULT_METHODS,
     vertices: bool = True,
     *,
-    rtol: float = 1e-9,
+    rtol: float = tolerances.SOUNDNESS,
     options: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> SoundnessReport:
     r"""Check reach methods against sampled perturbed trajectories.
@@ -541,7 +542,8 @@ def check_exact_hull(
     )
 
 
-def recheck_solution(enc: Any, result: Any, *, upto: int | None = None, tol: float = 1e-6) -> InvariantCheck:
+def recheck_solution(enc: Any, result: Any, *, upto: int | None = None, tol: float = tolerances.RESIMULATION
+) -> InvariantCheck:
     r"""Invariant 4: a MILP solution, re-evaluated by ``net.forward``, matches its encoded states.
 
     The solution's inputs :math:`(x_0, u_i, w_i)` are re-simulated with

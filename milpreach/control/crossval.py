@@ -23,6 +23,7 @@ from milpreach.control.polish import bounds_violation
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.results import StepResult, StepStatus
 from milpreach.control.simulate import violation_tolerance
+from milpreach.core import tolerances
 from milpreach.core.errors import ValidationError
 from milpreach.core.validation import FloatArray, check_positive_float, readonly
 
@@ -36,7 +37,7 @@ __all__ = [
 ]
 
 #: Largest allowed ``|encoded - NNDM.rollout|`` of an exact solution (invariant 4).
-RESIMULATION_TOL = 1e-6
+RESIMULATION_TOL = tolerances.RESIMULATION
 
 # Formulations whose feasible set lies inside exact's: every R_i is a sound outer bound of
 # the perturbed states, so R_i ⊆ X makes every perturbed trajectory stay in X.
@@ -145,7 +146,7 @@ def cross_validate(
     x: ArrayLike,
     refs: ArrayLike,
     pairs: Iterable[Pair] | None = None,
-    tol: float = 1e-6,
+    tol: float = tolerances.RESIMULATION,
     *,
     options: Mapping[Pair, Mapping[str, Any]] | None = None,
 ) -> CrossValidation:
@@ -388,7 +389,7 @@ def cross_validate(
 def _gap_allowed(r: StepResult) -> float:
     """The gap a closed HiGHS step may report: its search tolerance plus rounding of the cost."""
     up = abs(r.upper_bound or 0.0)
-    return float(r.info.get("gap_tol", 0.0)) + 1e-12 * (1.0 + up)
+    return float(r.info.get("gap_tol", 0.0)) + tolerances.ROUNDING * (1.0 + up)
 
 
 def _sampled_worst(prob: RobustTracking, x: FloatArray, us: FloatArray, samples: int = 256, seed: int = 0) -> float:

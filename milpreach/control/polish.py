@@ -16,11 +16,12 @@ import numpy as np
 
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.step import nominal_rollout
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import MissingDependencyError
 from milpreach.core.nndm import AffineRegion
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray
-from milpreach.solvers.highs import new_highs, solve_dense_qp
+from milpreach.solvers.highs import new_qp_highs, solve_dense_qp
 from milpreach.solvers.qp import clarabel_dense_qp
 
 __all__ = [
@@ -74,10 +75,7 @@ QP_ITERATION_LIMIT = 1000
 
 def qp_highs() -> Any:
     """A silent HiGHS instance for the polish QPs."""
-    h = new_highs()
-    h.setOptionValue("primal_feasibility_tolerance", 1e-10)
-    h.setOptionValue("dual_feasibility_tolerance", 1e-10)
-    return h
+    return new_qp_highs()
 
 
 def _solve_qp_clarabel(
@@ -93,7 +91,7 @@ def _solve_qp_clarabel(
     lam = np.maximum(lam, 0.0)
     # an interior-point method leaves ~1e-8 on inactive rows; the polish reads a multiplier
     # as a pressed region face, so only rows that hold (to 1e-7) keep theirs
-    lam[A @ x < b - 1e-7 * (1.0 + np.abs(b))] = 0.0
+    lam[A @ x < b - tol.ACTIVE_ROW * (1.0 + np.abs(b))] = 0.0
     return x, lam
 
 
@@ -168,12 +166,12 @@ def polish_piecewise(
         cand, lam = out
         cand = cand.reshape(N, nu)
         obj = prob.objective(nominal_rollout(prob.dyn, x, cand), cand, refs)
-        improved = obj < best_obj - 1e-13 * (1.0 + abs(best_obj))
+        improved = obj < best_obj - tol.IMPROVEMENT * (1.0 + abs(best_obj))
         if improved:
             best, best_obj = cand, obj
         faces = lam[: piece.A.shape[0]]
         j = int(np.argmax(faces)) if faces.size else -1
-        scale = 1e-9 * (1.0 + float(np.abs(g).max()))
+        scale = tol.MULTIPLIER * (1.0 + float(np.abs(g).max()))
         if j < 0 or faces[j] <= scale:
             return best, best_obj, count, True
         if not improved and count > 1:
@@ -247,7 +245,7 @@ def kink_probe(
     )
     here = prob.objective(nominal_rollout(prob.dyn, x, u), u, refs) if objective is None else objective
     best = int(np.argmin(cost))
-    if not cost[best] < here - 1e-13 * (1.0 + abs(here)):
+    if not cost[best] < here - tol.IMPROVEMENT * (1.0 + abs(here)):
         return None
     return np.asarray(probes[best], dtype=np.float64)
 

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from milpreach.bounds.reach import reach_boxes
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box, HPolytope, pontryagin_difference
@@ -66,7 +67,7 @@ def _sym_psd(name: str, value: ArrayLike, n: int, what: str, scalar_ok: bool) ->
     check_finite(name, M)
     scale = max(1.0, float(np.abs(M).max()))
     asym = np.abs(M - M.T)
-    if asym.max() > 1e-10 * scale:
+    if asym.max() > tol.SYMMETRY * scale:
         i, j = (int(k) for k in np.unravel_index(np.argmax(asym), asym.shape))
         raise ValidationError(
             f"`{name}` must be symmetric; {name}[{i}, {j}] = {float(M[i, j])!r} "
@@ -74,7 +75,7 @@ def _sym_psd(name: str, value: ArrayLike, n: int, what: str, scalar_ok: bool) ->
         )
     M = (M + M.T) / 2.0
     low = float(np.linalg.eigvalsh(M).min())
-    if low < -1e-10 * scale:
+    if low < -tol.SYMMETRY * scale:
         raise ValidationError(f"`{name}` must be positive semidefinite; its smallest eigenvalue is {low:.6g}.")
     return readonly(np.ascontiguousarray(M))
 

@@ -15,6 +15,7 @@ from numpy.typing import ArrayLike
 from milpreach.control.mpc import MPC
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepResult, Trajectory
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, as_float_array, as_vector, check_finite, check_positive_int
@@ -39,7 +40,7 @@ def violation_tolerance(prob: RobustTracking) -> float:
     """
     X = prob.X
     bounds = np.concatenate([X.lower, X.upper]) if isinstance(X, Box) else X.h
-    return 1e-9 * (1.0 + float(np.abs(bounds).max(initial=0.0)))
+    return tol.STATE_CONSTRAINT * (1.0 + float(np.abs(bounds).max(initial=0.0)))
 
 
 def _reference_array(refs: ArrayLike, nx: int) -> FloatArray:

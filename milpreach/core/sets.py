@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import ShapeError, SolverError, ValidationError
 from milpreach.core.validation import (
     FloatArray,
@@ -526,7 +527,7 @@ class Zonotope:
         for g in G.T[1:]:
             last = merged[-1]
             scale = np.linalg.norm(last) * np.linalg.norm(g)
-            if abs(last[0] * g[1] - last[1] * g[0]) <= 1e-12 * scale:
+            if abs(last[0] * g[1] - last[1] * g[0]) <= tol.ROUNDING * scale:
                 merged[-1] = last + g
             else:
                 merged.append(g.copy())
@@ -752,7 +753,7 @@ def shrunk_box(lower: FloatArray, upper: FloatArray, up: FloatArray, down: Float
     if not np.any(cross > 0):  # the usual case: nothing crosses
         return Box._trusted(lo, hi)
     scale = 1.0 + np.maximum(np.abs(lower), np.abs(upper))
-    if np.any(cross > 1e-12 * scale):
+    if np.any(cross > tol.ROUNDING * scale):
         return None
     mid = np.where(cross > 0, (lo + hi) / 2.0, 0.0)
     return Box._trusted(np.where(cross > 0, mid, lo), np.where(cross > 0, mid, hi))

@@ -11,11 +11,11 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike
 
 from milpreach.bounds.linear import LinearBounds
 from milpreach.bounds.reach import recursion_bounds, step_bounds
+from milpreach.control.tube.mrpi import dlqr, spectral_radius
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.nndm import NNDM
@@ -143,13 +143,7 @@ def lqr_gain(A: ArrayLike, B: ArrayLike, q: float = 1.0, r: float = 1.0) -> Floa
     if Am.shape != (n, n):
         raise ShapeError(f"`A` has shape {Am.shape}; expected a square matrix.")
     Bm = as_matrix("B", B, (n, None))
-    Q, R = q * np.eye(n), r * np.eye(Bm.shape[1])
-    P = scipy.linalg.solve_discrete_are(Am, Bm, Q, R)
-    return np.asarray(-np.linalg.solve(Bm.T @ P @ Bm + R, Bm.T @ P @ Am))
-
-
-def _spectral_radius(M: FloatArray) -> float:
-    return float(np.max(np.abs(np.linalg.eigvals(M))))
+    return dlqr(Am, Bm, q * np.eye(n), r * np.eye(Bm.shape[1]))[0]
 
 
 #: Contraction rates tried, fastest first, by :func:`common_lyapunov_gain`.
@@ -199,7 +193,7 @@ def common_lyapunov_gain(systems: list[tuple[FloatArray, FloatArray]]) -> FloatA
             continue
         if prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and S.value is not None:
             G = np.asarray(Y.value @ np.linalg.inv(S.value))
-            if max(_spectral_radius(A + B @ G) for A, B in systems) < 1.0:
+            if max(spectral_radius(A + B @ G) for A, B in systems) < 1.0:
                 return G
     return None
 
@@ -283,14 +277,14 @@ def closed_loop_reach(
             Ax_up, Au_up = open_loop.upper_A[:, :nx], open_loop.upper_A[:, nx:]
             Ax_lo, Au_lo = open_loop.lower_A[:, :nx], open_loop.lower_A[:, nx:]
             G = lqr_gain((Ax_up + Ax_lo) / 2, (Au_up + Au_lo) / 2, lqr_q, lqr_r)
-            ru, rl = _spectral_radius(Ax_up + Au_up @ G), _spectral_radius(Ax_lo + Au_lo @ G)
+            ru, rl = spectral_radius(Ax_up + Au_up @ G), spectral_radius(Ax_lo + Au_lo @ G)
             if max(ru, rl) >= 1.0:
                 # LQR on the mean need not stabilise both bound systems; the Remark asks for
                 # both, which a common quadratic Lyapunov function certifies.
                 common = common_lyapunov_gain([(Ax_up, Au_up), (Ax_lo, Au_lo)])
                 if common is not None:
                     G = common
-                    ru, rl = _spectral_radius(Ax_up + Au_up @ G), _spectral_radius(Ax_lo + Au_lo @ G)
+                    ru, rl = spectral_radius(Ax_up + Au_up @ G), spectral_radius(Ax_lo + Au_lo @ G)
             G_prev = G
         step = closed_loop_step(dyn, xh, uh, G)
         steps.append(step_bounds(step, R, W))

@@ -17,6 +17,7 @@ import highspy
 import numpy as np
 from numpy.typing import ArrayLike
 
+from milpreach.core import tolerances as tol
 from milpreach.core.validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
 from milpreach.milp.result import MILPResult, Sense, relative_gap
 from milpreach.milp.status import SolveStatus
@@ -24,7 +25,7 @@ from milpreach.solvers.highs import HighsSolver
 
 __all__ = ["Branching", "Heuristic", "branch_and_bound"]
 
-_INT_TOL = 1e-9
+_INT_TOL = tol.INTEGRALITY
 
 #: A primal heuristic: from a node's LP point, a feasible point of the MILP and its objective
 #: value (in the model's own sense, offset included), or None when it finds none.

@@ -13,6 +13,7 @@ import sys
 import time
 from collections.abc import Mapping
 from dataclasses import replace
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import highspy
@@ -20,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import ShapeError, SolverError, ValidationError
 from milpreach.core.validation import FloatArray, check_nonneg_float, check_positive_float, check_positive_int
 from milpreach.milp.model import MILPModel
@@ -66,6 +68,21 @@ def _silent_first_highs() -> highspy.Highs:
         os.dup2(saved, 1)
         os.close(saved)
     _banner_done = True
+    return h
+
+
+#: HiGHS options of every MILP whose solutions are re-simulated (exact reach, adversaries,
+#: MPC masters): see :data:`milpreach.core.tolerances.MILP_FEASIBILITY`.
+EXACT_MILP_OPTIONS: Mapping[str, Any] = MappingProxyType(
+    {"mip_feasibility_tolerance": tol.MILP_FEASIBILITY, "primal_feasibility_tolerance": tol.MILP_FEASIBILITY}
+)
+
+
+def new_qp_highs() -> highspy.Highs:
+    """A silent HiGHS instance for small dense QPs, at :data:`~milpreach.core.tolerances.QP_FEASIBILITY`."""
+    h = new_highs()
+    h.setOptionValue("primal_feasibility_tolerance", tol.QP_FEASIBILITY)
+    h.setOptionValue("dual_feasibility_tolerance", tol.QP_FEASIBILITY)
     return h
 
 
@@ -682,7 +699,7 @@ def solve_qp(
     *,
     time_limit: float | None = None,
     options: Mapping[str, Any] | None = None,
-    psd_tol: float = 1e-9,
+    psd_tol: float = tol.PSD,
 ) -> MILPResult:
     r"""Solve a continuous convex QP :math:`\min c^\top x + x^\top P x` with HiGHS's QP solver.
 
@@ -729,7 +746,7 @@ class QuadraticFactor:
         return int(self.L.shape[0])
 
 
-def factor_quadratic(P: Any, psd_tol: float = 1e-9) -> QuadraticFactor:
+def factor_quadratic(P: Any, psd_tol: float = tol.PSD) -> QuadraticFactor:
     """Factor a symmetric PSD ``P`` block by block; refuse one that is not PSD.
 
     Parameters
@@ -773,7 +790,7 @@ def factor_quadratic(P: Any, psd_tol: float = 1e-9) -> QuadraticFactor:
             )
         keep = lam > psd_tol * scale
         F = np.sqrt(lam[keep])[:, None] * V[:, keep].T  # (k, |idx|): block = F' F
-        F[np.abs(F) < 1e-15 * scale] = 0.0
+        F[np.abs(F) < 1e-3 * tol.ROUNDING * scale] = 0.0
         for row in F:
             nz = np.flatnonzero(row)
             rows.append(np.full(nz.size, r, dtype=np.float64))
@@ -818,7 +835,7 @@ def solve_miqp_oa(
     max_iter: int = 100,
     time_limit: float | None = None,
     node_limit: int | None = None,
-    psd_tol: float = 1e-9,
+    psd_tol: float = tol.PSD,
     options: Mapping[str, Any] | None = None,
 ) -> MILPResult:
     r"""Solve a convex MIQP :math:`\min c^\top x + x^\top P x` by outer approximation on HiGHS.

@@ -18,9 +18,10 @@ import highspy
 import numpy as np
 import scipy.sparse as sp
 
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import MissingDependencyError, ValidationError
 from milpreach.core.validation import FloatArray
-from milpreach.solvers.highs import new_highs, solve_dense_qp
+from milpreach.solvers.highs import new_qp_highs, solve_dense_qp
 
 __all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound", "sparse_qp_lower_bound"]
 
@@ -124,8 +125,8 @@ def _polish(
     """
     m = A.shape[0]
     scale = 1.0 + np.abs(b)
-    active = np.flatnonzero(A @ u - b >= -1e-7 * scale) if m else np.zeros(0, dtype=np.intp)
-    width = 1e-7 * (1.0 + np.abs(lo) + np.abs(hi))
+    active = np.flatnonzero(A @ u - b >= -tol.ACTIVE_ROW * scale) if m else np.zeros(0, dtype=np.intp)
+    width = tol.ACTIVE_ROW * (1.0 + np.abs(lo) + np.abs(hi))
     at_lo, at_hi = u <= lo + width, u >= hi - width
     fixed = at_lo | at_hi
     free = np.flatnonzero(~fixed)
@@ -150,12 +151,12 @@ def _polish(
     new[free] = sol[: free.size]
     lam = np.zeros(m)
     lam[active] = sol[free.size :]
-    tol = 1e-12 * (1.0 + np.abs(new).max())
-    if np.any(new < lo - tol) or np.any(new > hi + tol):
+    slack = tol.ROUNDING * (1.0 + np.abs(new).max())
+    if np.any(new < lo - slack) or np.any(new > hi + slack):
         return None
-    if m and np.any(lam < -1e-9 * (1.0 + np.abs(lam).max())):
+    if m and np.any(lam < -tol.MULTIPLIER * (1.0 + np.abs(lam).max())):
         return None
-    if m and np.any(A @ new - b > 1e-12 * scale):
+    if m and np.any(A @ new - b > tol.ROUNDING * scale):
         return None
     return np.clip(new, lo, hi), np.maximum(lam, 0.0)
 
@@ -369,11 +370,8 @@ class SmallQP:
         bc: FloatArray,
     ) -> QPOutcome | None:
         if self._h is None:
-            h = new_highs()
             # the candidates are re-checked at 1e-9 of the problem's scale: keep HiGHS below it
-            h.setOptionValue("primal_feasibility_tolerance", 1e-10)
-            h.setOptionValue("dual_feasibility_tolerance", 1e-10)
-            self._h = h
+            self._h = new_qp_highs()
         h = self._h
         # HiGHS's active-set QP solver can cycle on a degenerate QP (seen on a relaxation QP
         # of 2 controls and 8 rows: no answer after minutes); bounded, it hands over to Clarabel
@@ -397,7 +395,7 @@ def _drop_constant_rows(
     const = scale <= _ZERO_ROW * (1.0 + np.abs(bc))
     if not const.any():
         return A, b, bc, True
-    if np.any(bc[const] < -1e-12 * (1.0 + np.abs(bc[const]))):
+    if np.any(bc[const] < -tol.ROUNDING * (1.0 + np.abs(bc[const]))):
         return A, b, bc, False
     keep = ~const
     return A[keep], b[keep], bc[keep], True
@@ -416,7 +414,7 @@ def _solve_1d(
         left = max(left, float(np.max(b[neg] / a[neg])))
     if left > right:
         # infeasible unless the interval is empty by rounding alone
-        if left - right > 1e-12 * (1.0 + abs(left) + abs(right)):
+        if left - right > tol.ROUNDING * (1.0 + abs(left) + abs(right)):
             return QPOutcome(False, None, math.inf, math.inf)
         left = right = (left + right) / 2.0
     q, p = float(H[0, 0]), float(g[0])
@@ -685,9 +683,9 @@ def clarabel_dense_qp(
     rhs = np.concatenate([b, hi, -lo])
     settings = clarabel.DefaultSettings()  # type: ignore[attr-defined]
     settings.verbose = False
-    settings.tol_gap_abs = 1e-10
-    settings.tol_gap_rel = 1e-10
-    settings.tol_feas = 1e-10
+    settings.tol_gap_abs = tol.CLARABEL_TIGHT
+    settings.tol_gap_rel = tol.CLARABEL_TIGHT
+    settings.tol_feas = tol.CLARABEL_TIGHT
     cones = [clarabel.NonnegativeConeT(rhs.size)]  # type: ignore[attr-defined]
     q = np.asarray(g, dtype=np.float64)
     try:
@@ -771,9 +769,9 @@ def sparse_qp_lower_bound(
     # loss of tightness (about the tolerance) costs no cells, while the last interior-point
     # iterations do cost time (measured: 10-13% of two 3-hidden-layer N = 3 steps whose
     # cells are mostly triangle QPs, the same cells)
-    settings.tol_gap_abs = 1e-7
-    settings.tol_gap_rel = 1e-7
-    settings.tol_feas = 1e-8
+    settings.tol_gap_abs = tol.CLARABEL_CERTIFIED
+    settings.tol_gap_rel = tol.CLARABEL_CERTIFIED
+    settings.tol_feas = tol.CLARABEL_CERTIFIED_FEASIBILITY
     cones = [clarabel.ZeroConeT(k), clarabel.NonnegativeConeT(m + 2 * n)]  # type: ignore[attr-defined]
     Hc = sp.coo_array(H)
     up = Hc.row <= Hc.col

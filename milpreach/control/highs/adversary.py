@@ -26,20 +26,18 @@ from numpy.typing import ArrayLike
 from milpreach.bounds.reach import reach
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.simulate import violation_tolerance
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, as_float_array, check_finite, check_nonneg_float, readonly
 from milpreach.encoders.encoding import encode
 from milpreach.milp.status import SolveStatus
+from milpreach.solvers.highs import EXACT_MILP_OPTIONS
 
 __all__ = ["ADVERSARY_OPTIONS", "AdversaryReport", "AdversaryRow", "adversary", "check_controls"]
 
-#: HiGHS options of the adversary MILPs: feasibility 1000x tighter than HiGHS's default,
-#: so that a binary at 1e-9 cannot bend a ReLU and every solution re-simulates to 1e-6.
-ADVERSARY_OPTIONS: dict[str, Any] = {
-    "mip_feasibility_tolerance": 1e-9,
-    "primal_feasibility_tolerance": 1e-9,
-}
+#: HiGHS options of the adversary MILPs (binaries held tight enough to re-simulate).
+ADVERSARY_OPTIONS: Mapping[str, Any] = EXACT_MILP_OPTIONS
 
 
 @dataclass(frozen=True)
@@ -141,7 +139,7 @@ class AdversaryReport:
         out: list[FloatArray] = []
         for r in bad:
             assert r.w is not None
-            if not any(np.allclose(r.w, w, rtol=0.0, atol=1e-12) for w in out):
+            if not any(np.allclose(r.w, w, rtol=0.0, atol=tol.ROUNDING) for w in out):
                 out.append(r.w)
         return tuple(out if limit is None else out[:limit])
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import highspy
@@ -38,22 +38,20 @@ from milpreach.control.highs.cells import (
     _Net,
     _region_at,
 )
+from milpreach.core import tolerances as tol
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray
 from milpreach.encoders.encoding import Encoding, encode
 from milpreach.milp.status import SolveStatus
-from milpreach.solvers.highs import HighsSolver
+from milpreach.solvers.highs import EXACT_MILP_OPTIONS, HighsSolver
 from milpreach.solvers.qp import SmallQP
 
 __all__ = ["MilpSearch"]
 
 _INF = highspy.kHighsInf
 
-#: HiGHS options of the master: the solutions must re-simulate to 1e-6 (see encoders.exact).
-MASTER_OPTIONS: dict[str, Any] = {
-    "mip_feasibility_tolerance": 1e-9,
-    "primal_feasibility_tolerance": 1e-9,
-}
+#: HiGHS options of the master (its solutions are re-simulated).
+MASTER_OPTIONS: Mapping[str, Any] = EXACT_MILP_OPTIONS
 
 Certifier = Callable[[FloatArray], Certification]
 
@@ -61,7 +59,7 @@ Certifier = Callable[[FloatArray], Certification]
 def _factor(M: FloatArray) -> FloatArray:
     """Rows ``L`` with ``L' L = M`` for a PSD block (zero eigenvalues dropped)."""
     lam, V = np.linalg.eigh((M + M.T) / 2.0)
-    keep = lam > 1e-12 * max(1.0, float(np.abs(lam).max()))
+    keep = lam > tol.ROUNDING * max(1.0, float(np.abs(lam).max()))
     return np.sqrt(lam[keep])[:, None] * V[:, keep].T
 
 
@@ -161,7 +159,7 @@ class MilpSearch:
 
     def _add_copy(self, w: FloatArray) -> bool:
         for s in self.shifts[1:]:
-            if np.allclose(s, w, rtol=0.0, atol=1e-12):
+            if np.allclose(s, w, rtol=0.0, atol=tol.ROUNDING):
                 return False
         p, N = self.p, self.N
         boxes = [Box._trusted(p.lower[i] + w[i], p.upper[i] + w[i]) for i in range(N)]

@@ -7,7 +7,6 @@ invariant set ``Z`` of the error dynamics ``e+ = (A + B K) e + w``; both are bui
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import functools
 import math
 import sys
@@ -18,7 +17,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
+from threadpoolctl import ThreadpoolController
 
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import ShapeError, SolverError, ValidationError
 from milpreach.core.sets import Box, Zonotope
 from milpreach.core.validation import FloatArray, as_matrix, check_positive_float, check_positive_int, readonly
@@ -31,77 +32,42 @@ __all__ = [
     "mrpi_alpha",
     "mrpi_approximation",
     "mrpi_outer",
+    "spectral_radius",
 ]
 
 
-# ====================================================================== BLAS threads
-# (get, set) symbol names of OpenBLAS's thread count, as exported by the builds NumPy, SciPy
-# and CasADi ship (``scipy_`` prefix, ``64_`` suffix for the 64-bit integer builds).
-_OPENBLAS_SYMBOLS = (
-    ("openblas_get_num_threads", "openblas_set_num_threads"),
-    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
-    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
-    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
-)
-# Packages that load their own OpenBLAS; the libraries are listed again once one more is imported.
+# Packages that load their own BLAS; the libraries are listed again once one more is imported.
 _BLAS_PACKAGES = ("numpy", "scipy.linalg", "casadi")
 _blas_lock = threading.Lock()
-_blas_libraries: list[tuple[Any, Any]] = []
-_blas_scanned: frozenset[str] | None = None
+_blas_controller: tuple[frozenset[str], ThreadpoolController] | None = None
 _blas_depth = 0
-_blas_saved: list[int] = []
+_blas_limit: Any = None
 
 
-def _openblas_libraries() -> list[tuple[Any, Any]]:
-    """The (get, set) thread-count functions of every OpenBLAS loaded in this process.
-
-    Found by listing the shared libraries mapped into the process, once per set of
-    imported BLAS-carrying packages (SciPy's and CasADi's copies load with them).
-    """
-    global _blas_libraries, _blas_scanned
+def _controller() -> ThreadpoolController:
+    """threadpoolctl's view of the BLAS libraries loaded, rebuilt when a BLAS-carrying package was imported since."""
+    global _blas_controller
     import scipy.linalg  # noqa: F401 - loads SciPy's OpenBLAS, which solve_discrete_are uses
 
     present = frozenset(name for name in _BLAS_PACKAGES if name in sys.modules)
-    if present == _blas_scanned:
-        return _blas_libraries
-    found: list[tuple[Any, Any]] = []
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = sorted({line.split()[-1] for line in fh if "openblas" in line.rsplit("/", 1)[-1].lower()})
-    except OSError:  # not Linux: no way to list the loaded libraries, leave the threads alone
-        paths = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for get, set_ in _OPENBLAS_SYMBOLS:
-            if hasattr(lib, get) and hasattr(lib, set_):
-                found.append((getattr(lib, get), getattr(lib, set_)))
-                break
-    _blas_libraries, _blas_scanned = found, present
-    return found
+    if _blas_controller is None or _blas_controller[0] != present:
+        _blas_controller = (present, ThreadpoolController())
+    return _blas_controller[1]
 
 
 @contextlib.contextmanager
 def blas_single_threaded() -> Iterator[None]:
-    """Run the block with every loaded OpenBLAS limited to one thread, then restore the counts.
+    """Run the block with every loaded BLAS limited to one thread (threadpoolctl), then restore the counts.
 
-    The tube's matrices are 2x2 to 5x5, where OpenBLAS's threads only cost: on a loaded
-    2-core machine, ``scipy.linalg.solve_discrete_are`` measured 12 ms per triangular solve
-    with the default two threads and 10 us with one, and the woken threads kept spinning
-    through the IPOPT solve that followed (tube step 41 ms -> 13 ms). The results are the
-    same numbers: only the thread count changes. Nested and concurrent uses share one
-    saved state; the last one out restores it. Without ``/proc/self/maps`` (not Linux)
-    it does nothing.
+    The tube's matrices are 2x2 to 5x5, where BLAS threads only cost: woken threads keep
+    spinning through the solve that follows. The results are the same numbers: only the
+    thread count changes. Nested and concurrent uses share one limit; the last one out
+    restores the counts.
     """
-    global _blas_depth, _blas_saved
+    global _blas_depth, _blas_limit
     with _blas_lock:
-        libs = _openblas_libraries()
         if _blas_depth == 0:
-            _blas_saved = [int(get()) for get, _ in libs]
-            for _, set_ in libs:
-                set_(1)
+            _blas_limit = _controller().limit(limits=1, user_api="blas")
         _blas_depth += 1
     try:
         yield
@@ -109,20 +75,20 @@ def blas_single_threaded() -> Iterator[None]:
         with _blas_lock:
             _blas_depth -= 1
             if _blas_depth == 0:
-                for (_, set_), n in zip(libs, _blas_saved, strict=True):
-                    set_(n)
+                _blas_limit.restore_original_limits()
+                _blas_limit = None
 
 
 # ====================================================================== LQR
 def _check_symmetric(name: str, M: FloatArray, *, definite: bool) -> None:
     scale = max(1.0, float(np.abs(M).max()))
     asym = float(np.abs(M - M.T).max())
-    if asym > 1e-10 * scale:
+    if asym > tol.SYMMETRY * scale:
         raise ValidationError(f"`{name}` must be symmetric; max |{name} - {name}^T| is {asym:.3g}.")
     low = float(np.linalg.eigvalsh((M + M.T) / 2.0).min())
     if definite and low <= 0:
         raise ValidationError(f"`{name}` must be positive definite; its smallest eigenvalue is {low:.3g}.")
-    if not definite and low < -1e-10 * scale:
+    if not definite and low < -tol.SYMMETRY * scale:
         raise ValidationError(f"`{name}` must be positive semidefinite; its smallest eigenvalue is {low:.3g}.")
 
 
@@ -146,8 +112,12 @@ def _lapack() -> Any:
     return lapack
 
 
-def _spectral_radius(A: FloatArray) -> float:
-    """``max |eig(A)|`` as ``np.abs(np.linalg.eigvals(A)).max()``: ``dgeev``, then the complex modulus."""
+def spectral_radius(A: FloatArray) -> float:
+    """``max |eig(A)|`` of a square float64 matrix (trusted), as ``np.abs(np.linalg.eigvals(A)).max()``.
+
+    LAPACK's ``dgeev`` called directly, then the complex modulus: the same numbers without
+    numpy's per-call checks, for the tiny matrices of the tube.
+    """
     wr, wi, _, _, info = _lapack().dgeev(A, compute_vl=0, compute_vr=0)
     if info > 0:
         raise np.linalg.LinAlgError("Eigenvalues did not converge")
@@ -231,7 +201,7 @@ def _dlqr_checked(
         ) from None
     BtP = Bm.T @ P  # (the left-to-right products of B^T P B and B^T P A share it)
     K = -_solve(Rm + BtP @ Bm, BtP @ Am)
-    rho = _spectral_radius(Am + Bm @ K)
+    rho = spectral_radius(Am + Bm @ K)
     if not rho < 1.0:
         raise ValidationError(
             f"dlqr: the computed gain does not stabilise (A, B): spectral radius of A + B K is {rho:.6g}; "
@@ -275,7 +245,7 @@ class MRPIApproximation:
 
 def _closed_loop(Acl: ArrayLike) -> tuple[FloatArray, float]:
     A = _square("Acl", Acl)
-    rho = _spectral_radius(A)
+    rho = spectral_radius(A)
     if not rho < 1.0:
         raise ValidationError(
             f"`Acl` must be Schur stable (spectral radius < 1); got spectral radius {rho:.6g}. "
