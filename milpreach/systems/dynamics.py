@@ -1,7 +1,8 @@
 """Ground-truth continuous-time dynamics of the benchmark systems, and their RK4 step.
 
-These are the RobotZoo.jl models the paper's NNDMs were fitted to; the NNDMs in
-:mod:`milpreach.systems` are trained on :func:`rk4_step` increments of these right-hand sides.
+The pendulum and the car are the RobotZoo.jl models the paper's NNDMs were fitted to, the
+unicycle extends the car with speed as a state; the NNDMs in :mod:`milpreach.systems` are
+trained on :func:`rk4_step` increments of these right-hand sides.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ __all__ = [
     "dubins_ode",
     "pendulum_ode",
     "rk4_step",
+    "unicycle_ode",
 ]
 
 #: A batched right-hand side ``f(x, u)``: ``(batch, n_x), (batch, n_u) -> (batch, n_x)``.
@@ -71,6 +73,24 @@ def dubins_ode(x: FloatArray, u: FloatArray) -> FloatArray:
     v, phi = u[:, 0], u[:, 1]
     alpha = x[:, 2]
     return np.stack([v * np.cos(alpha), v * np.sin(alpha), phi], axis=1)
+
+
+def unicycle_ode(x: FloatArray, u: FloatArray) -> FloatArray:
+    r"""Unicycle with speed: :math:`\dot p_x = v\cos\theta,\ \dot p_y = v\sin\theta,\ \dot v = a,\ \dot\theta = \omega`.
+
+    Parameters
+    ----------
+    x : ndarray, shape ``(batch, 4)``
+        ``[p_x, p_y, v, θ]`` (position in m, forward speed in m/s, heading in rad).
+    u : ndarray, shape ``(batch, 2)``
+        ``[a (m/s²), ω (rad/s)]``.
+
+    Returns
+    -------
+    ndarray, shape ``(batch, 4)``
+    """
+    v, theta = x[:, 2], x[:, 3]
+    return np.stack([v * np.cos(theta), v * np.sin(theta), u[:, 0], u[:, 1]], axis=1)
 
 
 def rk4_step(ode: ODE, x: FloatArray, u: FloatArray, dt: float) -> FloatArray:

@@ -21,6 +21,8 @@ __all__ = [
     "PendulumReference",
     "Planner",
     "ReferenceTask",
+    "UnicycleFigureEight",
+    "UnicyclePlanner",
     "check_step_index",
 ]
 
@@ -226,6 +228,172 @@ class DubinsPlanner:
             p = p_next
         out[0, :2] = state[:2]
         out[0, 2] = out[1, 2]
+        return readonly(out)
+
+
+@dataclass(frozen=True)
+class UnicycleFigureEight:
+    r"""The unicycle's tracking task: a figure-eight (lemniscate of Gerono) at constant period.
+
+    With :math:`s = 2\pi t / T`, :math:`t = k\,dt`, amplitude :math:`A` and :math:`\Omega = 2\pi/T`,
+
+    .. math::
+
+        p_r = A \begin{bmatrix} -\tfrac12 \sin 2s \\ \sin s \end{bmatrix}, \qquad
+        v_r = \lVert \dot p_r \rVert = A\Omega \sqrt{\cos^2 2s + \cos^2 s}, \qquad
+        \theta_r = \operatorname{atan2}(\cos s,\ -\cos 2s),
+
+    the position, the speed and the heading of the velocity :math:`\dot p_r`. The eight is
+    upright (``p_x ∈ [-A/2, A/2]``, ``p_y ∈ [-A, A]``) because then the heading stays in
+    :math:`[-3\pi/4, 3\pi/4]` for ever: :math:`|\theta_r| > 3\pi/4` would need
+    :math:`|\cos s| < \cos 2s = 2\cos^2 s - 1`, impossible for :math:`|\cos s| \le 1`. A circle
+    would not do: one lap turns the heading by :math:`2\pi`, the whole width of ``X``'s
+    ``θ ∈ [-π, π]`` (angles are not wrapped in the NNDM), so it leaves ``X`` or jumps.
+    The speed lies in :math:`[A\Omega\sqrt{7}/4,\ A\Omega\sqrt2]`; with the defaults
+    (``A = 1.5`` m, ``T = 10`` s) that is 0.62 to 1.33 m/s, with turn rate at most
+    2 rad/s and acceleration at most 0.8 m/s², all inside the unicycle's ``X`` and ``U``.
+
+    Parameters
+    ----------
+    amplitude : float
+        ``A > 0`` (m).
+    period : float
+        ``T > 0``, the time of one lap (s).
+    dt : float
+        Sampling time (s).
+    """
+
+    amplitude: float = 1.5
+    period: float = 10.0
+    dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("amplitude", "period", "dt"):
+            object.__setattr__(self, name, check_positive_float(name, getattr(self, name)))
+
+    @property
+    def state_dim(self) -> int:
+        """``n_x = 4``: ``[p_x, p_y, v, θ]``."""
+        return 4
+
+    def refs(self, k: int, x: ArrayLike, horizon: int = 1) -> FloatArray:
+        """``r_{k+i}`` at ``t = (k + i) dt`` for ``i = 0..horizon`` (see the class docstring).
+
+        Parameters
+        ----------
+        k : int
+            Current step index (>= 0).
+        x : array_like, shape ``(4,)``
+            Current state; checked, but the reference does not depend on it.
+        horizon : int
+            ``N >= 1``.
+
+        Returns
+        -------
+        ndarray, shape ``(horizon + 1, 4)``
+            Rows ``[p_x, p_y, v, θ]``.
+        """
+        k = check_step_index(k)
+        as_vector("x", x, self.state_dim)
+        n = check_positive_int("horizon", horizon)
+        omega = 2.0 * np.pi / self.period
+        s = omega * (k + np.arange(n + 1)) * self.dt
+        A = self.amplitude
+        vx, vy = -np.cos(2.0 * s), np.cos(s)  # the velocity over A Ω
+        out = np.stack(
+            [-0.5 * A * np.sin(2.0 * s), A * np.sin(s), A * omega * np.hypot(vx, vy), np.arctan2(vy, vx)], axis=1
+        )
+        return readonly(out)
+
+
+@dataclass(frozen=True, eq=False)
+class UnicyclePlanner:
+    r"""Point-to-point planner of the unicycle: :class:`DubinsPlanner`'s straight line, with speed.
+
+    From the position :math:`p_0 = (p_x, p_y)` the planned positions step straight to the
+    target :math:`p_r` by at most :math:`\delta` = ``max_step`` each,
+    :math:`p_{i} = p_{i-1} + \min(\delta, \lVert p_r - p_{i-1} \rVert)\,(p_r - p_{i-1}) / \lVert p_r - p_{i-1} \rVert`,
+    and row ``i >= 1`` is
+
+    .. math::
+
+        r_i = \big[p_i,\ \lVert p_i - p_{i-1} \rVert / dt,\
+              \operatorname{atan2}(p_{r,y} - p_{i-1,y},\ p_{r,x} - p_{i-1,x})\big],
+
+    the speed that covers the planned step in one sample (``δ / dt`` = 1 m/s by default)
+    and the heading towards the target. Once the target is reached a row is the target
+    state ``[p_r, v_r, θ_r]`` (``v_r = θ_r = 0`` by default). Row 0 is the current position
+    with row 1's speed and heading (a constant in the cost, as for the car). The planner
+    ignores ``v``, ``θ`` and ``k``. A target behind the car asks for ``|θ| → π``, the edge
+    of ``X``, as :class:`DubinsPlanner` does.
+
+    Parameters
+    ----------
+    target : array_like, shape ``(2,)`` or ``(4,)``
+        ``[p_x^r, p_y^r]`` or the target state ``[p_x^r, p_y^r, v_r, θ_r]``.
+    max_step : float
+        ``δ > 0``, the largest planned displacement per step (m).
+    dt : float
+        Sampling time (s).
+    """
+
+    target: FloatArray
+    max_step: float = 0.1
+    dt: float = 0.1
+
+    def __init__(self, target: ArrayLike, max_step: float = 0.1, dt: float = 0.1) -> None:
+        t = as_vector("target", target)
+        if t.shape[0] == 2:
+            t = np.array([t[0], t[1], 0.0, 0.0])
+        elif t.shape[0] != 4:
+            raise ValidationError(f"`target` has length {t.shape[0]}; expected 2 ([px, py]) or 4 ([px, py, v, theta]).")
+        object.__setattr__(self, "target", readonly(t))
+        object.__setattr__(self, "max_step", check_positive_float("max_step", max_step))
+        object.__setattr__(self, "dt", check_positive_float("dt", dt))
+
+    def __repr__(self) -> str:
+        return f"UnicyclePlanner(target={np.array2string(self.target, precision=4)}, max_step={self.max_step})"
+
+    @property
+    def state_dim(self) -> int:
+        """``n_x = 4``: ``[p_x, p_y, v, θ]``."""
+        return 4
+
+    def refs(self, k: int, x: ArrayLike, horizon: int = 1) -> FloatArray:
+        """The planned references ``r_k..r_{k+N}`` seen from the unicycle state ``x``.
+
+        Parameters
+        ----------
+        k : int
+            Current step index (>= 0); the planner does not depend on it.
+        x : array_like, shape ``(4,)``
+            Current state ``[p_x, p_y, v, θ]``.
+        horizon : int
+            ``N >= 1``.
+
+        Returns
+        -------
+        ndarray, shape ``(horizon + 1, 4)``
+            See the class docstring for the meaning of each row.
+        """
+        check_step_index(k)
+        state = as_vector("x", x, self.state_dim)
+        n = check_positive_int("horizon", horizon)
+        out = np.empty((n + 1, 4))
+        p = state[:2].copy()
+        goal = self.target[:2]
+        for i in range(1, n + 1):
+            delta = goal - p
+            dist = float(np.hypot(delta[0], delta[1]))
+            # On the target the direction is undefined; the target state is the reference.
+            if dist == 0.0:
+                out[i] = self.target
+                continue
+            step = min(self.max_step, dist)
+            p = goal.copy() if dist <= self.max_step else p + (step / dist) * delta
+            out[i] = [p[0], p[1], step / self.dt, np.arctan2(delta[1], delta[0])]
+        out[0, :2] = state[:2]
+        out[0, 2:] = out[1, 2:]
         return readonly(out)
 
 
