@@ -104,16 +104,20 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from milpreach.errors import ValidationError
     from milpreach.systems import _training as training
+    from milpreach.systems.base import get_spec
 
+    try:
+        name = get_spec(args.system, args.size).name
+    except ValidationError as exc:
+        raise SystemExit(str(exc)) from None
     recipe: dict[str, Any] = {}
     if args.epochs is not None:
         recipe["epochs"] = args.epochs
     if args.samples is not None:
         recipe["n_samples"] = args.samples
-    path, metrics = training.train_and_save(
-        args.system, out=args.out, seed=args.seed, progress=not args.no_progress, **recipe
-    )
+    path, metrics = training.train_and_save(name, out=args.out, seed=args.seed, progress=not args.no_progress, **recipe)
     print(f"wrote {path}")
     for key, value in metrics.items():
         print(f"  {key}: {value}")
@@ -180,10 +184,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-limit", type=float, default=None, help="seconds per MILP (dual bounds after it)")
     p.set_defaults(func=_cmd_compare)
 
+    from milpreach.systems.base import UNICYCLE_SIZES
+
     p = sub.add_parser("train", help="retrain a shipped NNDM from its recipe")
-    p.add_argument("system", choices=_SYSTEM_NAMES)
+    p.add_argument("system", choices=(*_SYSTEM_NAMES, "unicycle"))
+    p.add_argument(
+        "--size",
+        choices=UNICYCLE_SIZES,
+        default=None,
+        help=f"unicycle network size, layers x width: {', '.join(UNICYCLE_SIZES)} (default {UNICYCLE_SIZES[0]})",
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="output .npz (default: the shipped model's path)")
+    p.add_argument("--out", default=None, help="output .npz (default: ./<name>.npz, e.g. ./unicycle-4x256.npz)")
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the shipped recipe's)")
     p.add_argument("--samples", type=int, default=None, help="training samples (default: the shipped recipe's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

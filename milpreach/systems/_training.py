@@ -32,6 +32,7 @@ __all__ = [
     "TrainResult",
     "relative_mse",
     "sample_increments",
+    "system_recipe",
     "train_and_save",
     "train_system",
 ]
@@ -46,8 +47,8 @@ class TrainRecipe:
     Parameters
     ----------
     hidden : tuple of int
-        Hidden layer widths (the shipped models: two layers of 32, small enough for exact
-        MILP work).
+        Hidden layer widths (the paper's shipped models: two layers of 32, small enough for
+        exact MILP work; the unicycle's go up to four of 256, see ``SystemSpec.recipe``).
     epochs : int
         Passes over the training sample.
     n_samples : int
@@ -185,18 +186,36 @@ def _fold_normalization(
     return ReLUNetwork(ws, bs)
 
 
+def system_recipe(spec: SystemSpec, **overrides: Any) -> TrainRecipe:
+    """The recipe of ``spec``'s shipped model (``SystemSpec.recipe`` over the defaults), with ``overrides``.
+
+    An override of None keeps the system's value, so callers can pass optional
+    arguments straight through.
+
+    Raises
+    ------
+    TypeError
+        For a name that is not a :class:`TrainRecipe` field.
+    """
+    fields = {**spec.recipe, **{key: value for key, value in overrides.items() if value is not None}}
+    unknown = sorted(set(fields) - set(TrainRecipe.__dataclass_fields__))
+    if unknown:
+        raise TypeError(f"unknown training recipe field(s): {', '.join(unknown)}.")
+    return TrainRecipe(**fields)
+
+
 def train_system(
     name: str,
     seed: int = 0,
-    hidden: Sequence[int] = (32, 32),
-    epochs: int = 300,
-    n_samples: int = 50_000,
+    hidden: Sequence[int] | None = None,
+    epochs: int | None = None,
+    n_samples: int | None = None,
     *,
-    n_heldout: int = 20_000,
-    batch_size: int = 256,
-    lr: float = 1e-2,
-    dtype: str = "float64",
-    threads: int = 2,
+    n_heldout: int | None = None,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    dtype: str | None = None,
+    threads: int | None = None,
     progress: bool = False,
 ) -> TrainResult:
     """Train the NNDM right-hand side of a benchmark system.
@@ -215,11 +234,13 @@ def train_system(
     Parameters
     ----------
     name : str
-        ``"pendulum"`` or ``"dubins"``.
+        A registry name (``"pendulum"``, ``"dubins"``, ``"unicycle-4x256"``, ...; see
+        :func:`~milpreach.systems.get_spec`).
     seed : int
         Integer >= 0.
     hidden, epochs, n_samples, n_heldout, batch_size, lr, dtype, threads
-        See :class:`TrainRecipe`.
+        See :class:`TrainRecipe`; None (the default) takes the value of the system's
+        shipped recipe (``SystemSpec.recipe``, else the :class:`TrainRecipe` default).
     progress : bool
         Show a tqdm progress bar over epochs.
 
@@ -233,8 +254,9 @@ def train_system(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValidationError(f"`seed` must be an integer >= 0; got {seed!r}.")
     seed = int(seed)
-    recipe = TrainRecipe(
-        hidden=tuple(hidden),
+    recipe = system_recipe(
+        spec,
+        hidden=None if hidden is None else tuple(hidden),
         epochs=epochs,
         n_samples=n_samples,
         n_heldout=n_heldout,
@@ -342,7 +364,7 @@ def train_system(
         "heldout_rel_mse": rel,
         "heldout_rel_mse_per_output": per.tolist(),
         "operating_rel_mse": oper,
-        "target": "(RK4(x, u, dt) - x) / dt of the RobotZoo.jl ODE",
+        "target": f"(RK4(x, u, dt) - x) / dt of milpreach.systems.dynamics.{getattr(spec.ode, '__name__', 'ode')}",
         "torch_version": torch.__version__,
         "numpy_version": np.__version__,
         "milpreach_version": getattr(milpreach, "__version__", "unknown"),
@@ -376,16 +398,17 @@ def train_and_save(
     Parameters
     ----------
     name : str
-        ``"pendulum"`` or ``"dubins"``.
+        A registry name, see :func:`train_system`.
     out : path, optional
         Output file; default ``./<name>.npz``. The parent directory must exist. Load it
-        with ``milpreach.systems.pendulum(model=out)`` (or ``dubins_car``).
+        with ``milpreach.systems.pendulum(model=out)`` (or ``dubins_car``, or
+        ``unicycle(size, model=out)``).
     seed : int
     progress : bool
         tqdm progress bar over epochs.
     **recipe
-        Any :class:`TrainRecipe` field (``epochs``, ``n_samples``, ...); unknown names are
-        errors.
+        Any :class:`TrainRecipe` field (``epochs``, ``n_samples``, ...) over the system's
+        shipped recipe; unknown names are errors.
 
     Returns
     -------

@@ -1,7 +1,8 @@
-"""The paper's benchmark systems: sets, costs, tasks, ground-truth dynamics and trained NNDMs.
+"""The benchmark systems: sets, costs, tasks, ground-truth dynamics and trained NNDMs.
 
-:data:`SYSTEMS` holds the untrained descriptions (:class:`SystemSpec`); :func:`pendulum`
-and :func:`dubins_car` load the pretrained NNDMs shipped in ``milpreach/systems/models``.
+:data:`SYSTEMS` holds the untrained descriptions (:class:`SystemSpec`); :func:`pendulum`,
+:func:`dubins_car` and :func:`unicycle` load the pretrained NNDMs shipped in
+``milpreach/systems/models``.
 """
 
 from __future__ import annotations
@@ -23,11 +24,19 @@ from milpreach.errors import ShapeError, ValidationError
 from milpreach.network import ReLUNetwork
 from milpreach.nndm import NNDM
 from milpreach.sets import Box
-from milpreach.systems.dynamics import ODE, dubins_ode, pendulum_ode, rk4_step
-from milpreach.systems.references import DubinsPlanner, PendulumReference, Planner, ReferenceTask
+from milpreach.systems.dynamics import ODE, dubins_ode, pendulum_ode, rk4_step, unicycle_ode
+from milpreach.systems.references import (
+    DubinsPlanner,
+    PendulumReference,
+    Planner,
+    ReferenceTask,
+    UnicycleFigureEight,
+    UnicyclePlanner,
+)
 
 __all__ = [
     "SYSTEMS",
+    "UNICYCLE_SIZES",
     "System",
     "SystemSpec",
     "decode_metadata",
@@ -38,6 +47,9 @@ __all__ = [
     "get_spec",
     "pendulum",
     "pendulum_initial_states",
+    "unicycle",
+    "unicycle_near_constraint_tasks",
+    "unicycle_tasks",
 ]
 
 #: Sampling time of every benchmark NNDM (s), as in the paper.
@@ -80,7 +92,7 @@ class SystemSpec:
     Parameters
     ----------
     name : str
-        Registry key (``"pendulum"``, ``"dubins"``).
+        Registry key (``"pendulum"``, ``"dubins"``, ``"unicycle-2x32"``, ...).
     state_dim, control_dim : int
         ``n_x`` and ``n_u``.
     X, U : Box
@@ -103,6 +115,10 @@ class SystemSpec:
         ``target -> ReferenceTask``; None when the system has no target-based task.
     state_names, control_names : tuple of str
         Labels for tables and plots.
+    recipe : mapping
+        :class:`~milpreach.systems.TrainRecipe` fields of this system's shipped model
+        that differ from the recipe's defaults (e.g. ``hidden``); training uses them
+        unless told otherwise. Empty for the paper's two systems.
     """
 
     name: str
@@ -121,8 +137,10 @@ class SystemSpec:
     task_factory: Callable[[FloatArray], ReferenceTask] | None = None
     state_names: tuple[str, ...] = ()
     control_names: tuple[str, ...] = ()
+    recipe: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "recipe", MappingProxyType(dict(self.recipe)))
         nx, nu = self.state_dim, self.control_dim
         if self.X.dim != nx or self.X.is_batch:
             raise ShapeError(f"`X` must be one box of dimension {nx} (= `state_dim`); got {self.X!r}.")
@@ -214,7 +232,7 @@ class SystemSpec:
 class System:
     """A benchmark system with its trained NNDM, sets, costs and tracking task.
 
-    Build one with :func:`pendulum`, :func:`dubins_car` or :meth:`SystemSpec.load`.
+    Build one with :func:`pendulum`, :func:`dubins_car`, :func:`unicycle` or :meth:`SystemSpec.load`.
 
     Attributes
     ----------
@@ -227,7 +245,8 @@ class System:
         ``torch_version``, ``date``, ... (empty for a network built in memory).
     task : ReferenceTask or None
         The tracking task :meth:`reference` answers from; None for the car until a target
-        is given (:meth:`with_target`).
+        is given (:meth:`with_target`). The unicycle starts with its figure-eight and
+        switches to its point-to-point planner with :meth:`with_target`.
     """
 
     spec: SystemSpec
@@ -294,6 +313,9 @@ class System:
     def with_target(self, target: ArrayLike) -> System:
         """The same system tracking ``target`` (the car: ``[p_x^r, p_y^r]`` or ``[p_x^r, p_y^r, α_r]``).
 
+        The unicycle takes ``[p_x^r, p_y^r]`` or ``[p_x^r, p_y^r, v_r, θ_r]`` (see
+        :class:`~milpreach.systems.UnicyclePlanner`).
+
         Raises
         ------
         ValidationError
@@ -328,8 +350,9 @@ class System:
         Returns
         -------
         ndarray, shape ``(horizon + 1, n_x)``
-            Row ``i`` is ``r_{k+i}``; see :class:`~milpreach.systems.PendulumReference` and
-            :class:`~milpreach.systems.DubinsPlanner` for each task's definition.
+            Row ``i`` is ``r_{k+i}``; see :class:`~milpreach.systems.PendulumReference`,
+            :class:`~milpreach.systems.DubinsPlanner`, :class:`~milpreach.systems.UnicycleFigureEight`
+            and :class:`~milpreach.systems.UnicyclePlanner` for each task's definition.
         """
         return self._task().refs(k, x, horizon)
 
@@ -339,7 +362,8 @@ class System:
         Parameters
         ----------
         target : array_like, optional
-            The car's target (see :meth:`with_target`); must be omitted for the pendulum.
+            The car's or the unicycle's target (see :meth:`with_target`); must be omitted
+            for the pendulum. Without it the unicycle tracks its figure-eight.
         horizon : int
             ``N >= 1``: each call returns ``N + 1`` rows.
         """
@@ -369,7 +393,7 @@ class System:
         return np.broadcast_to(X2, (n, nx)), np.broadcast_to(U2, (n, nu)), single
 
     def true_dynamics(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
-        """The RobotZoo.jl right-hand side ``dx/dt = f(x, u)``, the ground truth the NNDM fits.
+        """The true right-hand side ``dx/dt = f(x, u)`` (RobotZoo.jl's for the paper's systems), which the NNDM fits.
 
         Parameters
         ----------
@@ -425,18 +449,88 @@ _DUBINS = SystemSpec(
     control_names=("v", "phi"),
 )
 
-#: The benchmark systems by name (read-only).
-SYSTEMS: Mapping[str, SystemSpec] = MappingProxyType({"pendulum": _PENDULUM, "dubins": _DUBINS})
+#: Network sizes of the shipped unicycle NNDMs, ``"<hidden layers>x<width>"``.
+UNICYCLE_SIZES = ("2x32", "2x64", "3x128", "4x256")
 
-_ALIASES = {"dubins_car": "dubins", "dubinscar": "dubins"}
+# Training recipes of the shipped unicycle models (TrainRecipe fields over its defaults:
+# 50 000 samples, batch 256, lr 1e-2 one-cycle), each a few minutes on a shared 2-core
+# machine. One thread: with two, other processes on the cores slowed an epoch of 4x256
+# twenty-fold (19 s against 1 s). float32 for the two big ones, whose float64 epochs are
+# 1.6x (3x128) and 2.6x (4x256) slower, with a like fit over the first epochs; 150 epochs
+# of 4x256 already fit better than 300 of 3x128. The weights are stored in float64 either way.
+_UNICYCLE_RECIPES: dict[str, dict[str, Any]] = {
+    "2x32": {"hidden": (32, 32), "threads": 1},
+    "2x64": {"hidden": (64, 64), "threads": 1},
+    "3x128": {"hidden": (128, 128, 128), "dtype": "float32", "threads": 1},
+    "4x256": {"hidden": (256, 256, 256, 256), "dtype": "float32", "epochs": 150, "threads": 1},
+}
 
 
-def get_spec(name: Any) -> SystemSpec:
-    """The :class:`SystemSpec` called ``name`` (``"pendulum"`` or ``"dubins"``; ``"dubins_car"`` works too)."""
+def _unicycle_spec(size: str) -> SystemSpec:
+    """The unicycle with the network size ``size``: one spec per shipped model, same system."""
+    return SystemSpec(
+        name=f"unicycle-{size}",
+        state_dim=4,
+        control_dim=2,
+        X=Box([-2.0, -2.0, -2.0, -np.pi], [2.0, 2.0, 2.0, np.pi]),
+        U=Box([-4.0, -np.pi], [4.0, np.pi]),
+        Q=np.eye(4),
+        R=0.01 * np.eye(2),
+        ode=unicycle_ode,
+        model_file=f"unicycle-{size}.npz",
+        default_task=UnicycleFigureEight(dt=DT),
+        task_factory=UnicyclePlanner,
+        state_names=("px", "py", "v", "theta"),
+        control_names=("a", "omega"),
+        recipe=_UNICYCLE_RECIPES[size],
+    )
+
+
+_UNICYCLES = {f"unicycle-{size}": _unicycle_spec(size) for size in UNICYCLE_SIZES}
+
+#: The benchmark systems by name (read-only): the paper's two and one unicycle per size.
+SYSTEMS: Mapping[str, SystemSpec] = MappingProxyType({"pendulum": _PENDULUM, "dubins": _DUBINS, **_UNICYCLES})
+
+_ALIASES = {
+    "dubins_car": "dubins",
+    "dubinscar": "dubins",
+    "unicycle": f"unicycle-{UNICYCLE_SIZES[0]}",
+    **{f"unicycle_{size}": f"unicycle-{size}" for size in UNICYCLE_SIZES},
+}
+
+
+def get_spec(name: Any, size: str | None = None) -> SystemSpec:
+    """The :class:`SystemSpec` called ``name``.
+
+    Parameters
+    ----------
+    name : str
+        ``"pendulum"``, ``"dubins"`` (or ``"dubins_car"``), ``"unicycle-2x32"``,
+        ``"unicycle-2x64"``, ``"unicycle-3x128"``, ``"unicycle-4x256"`` (``_`` for ``-``
+        works too; a bare ``"unicycle"`` is ``"unicycle-2x32"``). Case is ignored.
+    size : str, optional
+        With ``name="unicycle"`` only: the network size, one of :data:`UNICYCLE_SIZES`
+        (``get_spec("unicycle", "4x256")`` is ``get_spec("unicycle-4x256")``).
+
+    Raises
+    ------
+    ValidationError
+        For an unknown name or size, or a size given with another name.
+    """
+    if size is not None:
+        if not (isinstance(name, str) and name.lower() == "unicycle"):
+            raise ValidationError(f"`size` goes with name 'unicycle' only; got name {name!r} and size {size!r}.")
+        return SYSTEMS[f"unicycle-{_check_size(size)}"]
     key = _ALIASES.get(name.lower(), name.lower()) if isinstance(name, str) else ""
     if key not in SYSTEMS:
         raise ValidationError(f"`name` must be one of {sorted(SYSTEMS)}; got {name!r}.")
     return SYSTEMS[key]
+
+
+def _check_size(size: Any) -> str:
+    if not isinstance(size, str) or size not in UNICYCLE_SIZES:
+        raise ValidationError(f"`size` must be one of {list(UNICYCLE_SIZES)}; got {size!r}.")
+    return size
 
 
 def pendulum(model: str | PathLike[str] | None = None) -> System:
@@ -459,6 +553,40 @@ def dubins_car(model: str | PathLike[str] | None = None, target: ArrayLike | Non
     """
     car = _DUBINS.load(model)
     return car if target is None else car.with_target(target)
+
+
+def unicycle(size: str = "2x32", model: str | PathLike[str] | None = None, target: ArrayLike | None = None) -> System:
+    """A unicycle with speed as a state, with the trained NNDM of network size ``size``.
+
+    ``x = [p_x, p_y, v, θ]``, ``u = [a, ω]``, ground truth
+    ``ṡ = (v cos θ, v sin θ, a, ω)`` (:func:`~milpreach.systems.dynamics.unicycle_ode`)
+    and ``x+ = x + 0.1 f(x, u)`` like the paper's systems. ``|p_x|, |p_y| <= 2`` m,
+    ``|v| <= 2`` m/s (reversing allowed), ``|θ| <= π``; ``|a| <= 4`` m/s²,
+    ``|ω| <= π`` rad/s; ``Q = I₄``, ``R = 0.01 I₂`` (the car's weights, one more state).
+
+    Its default task is the :class:`~milpreach.systems.UnicycleFigureEight` reference
+    (``reference(k, x, horizon)`` works at once); with ``target`` (or later
+    :meth:`System.with_target`) it follows the point-to-point
+    :class:`~milpreach.systems.UnicyclePlanner` instead, as in :func:`unicycle_tasks` and
+    :func:`unicycle_near_constraint_tasks`.
+
+    Parameters
+    ----------
+    size : {"2x32", "2x64", "3x128", "4x256"}
+        ``<hidden layers>x<width>`` of the shipped network (:data:`UNICYCLE_SIZES`); each
+        is its own registry entry ``"unicycle-<size>"``.
+    model : path, optional
+        Weights to load instead of the shipped ones (trained for the same size's spec).
+    target : array_like, optional
+        ``[p_x^r, p_y^r]`` or ``[p_x^r, p_y^r, v_r, θ_r]`` for the planner.
+
+    Raises
+    ------
+    ValidationError
+        For a size not in :data:`UNICYCLE_SIZES`.
+    """
+    uni = get_spec("unicycle", size).load(model)
+    return uni if target is None else uni.with_target(target)
 
 
 # ---------------------------------------------------------------------- experiment tasks
@@ -536,3 +664,67 @@ def dubins_near_constraint_tasks(
         target_y = np.full(n, float(_DUBINS.X.upper[1]))
     zeros = np.zeros(n)
     return np.stack([start_x, start_y, zeros], axis=1), np.stack([target_x, target_y, zeros], axis=1)
+
+
+# The unicycle's position box is [-_UNI_POS, _UNI_POS]²; its tasks are the car's scaled to it.
+_UNI_POS = float(_UNICYCLES[f"unicycle-{UNICYCLE_SIZES[0]}"].X.upper[0])
+
+
+def unicycle_tasks(n: int, seed: int = 0) -> tuple[FloatArray, FloatArray]:
+    """Random start/target pairs for the unicycle planner, :func:`dubins_tasks` scaled to its ``X``.
+
+    Positions uniform in ``[-1.5, 1.5]²`` (three quarters of ``X``'s ``[-2, 2]²``, so the
+    planner's straight path keeps 0.5 m from the walls), ``v = 0`` and ``θ = 0``. Task ``j``
+    depends on ``seed`` and ``j`` only, not on ``n``.
+
+    Returns
+    -------
+    starts, targets : ndarray, shape ``(n, 4)``
+        Row ``j`` is the start state and the target state ``[p_x^r, p_y^r, 0, 0]`` of task ``j``.
+    """
+    n = check_positive_int("n", n)
+    rng = _rng(seed)
+    # one row [start p_x, start p_y, target p_x, target p_y] per task, drawn in task order
+    draws = rng.uniform(-0.75 * _UNI_POS, 0.75 * _UNI_POS, size=(n, 4))
+    zeros = np.zeros((n, 2))
+    return np.hstack([draws[:, :2], zeros]), np.hstack([draws[:, 2:], zeros])
+
+
+def unicycle_near_constraint_tasks(
+    n: int, seed: int = 0, *, target_on_boundary: bool = False
+) -> tuple[FloatArray, FloatArray]:
+    """Tasks along the top edge ``p_y = 2`` of the unicycle's ``X``: :func:`dubins_near_constraint_tasks` scaled by 2.
+
+    Start ``p_x ~ U[-1.8, -1.0]``, target ``p_x ~ U[1.0, 1.8]``, both ``p_y ~ U[1.7, 1.9]``
+    (drawn independently), ``v = θ = 0``: the planner's straight path runs within 0.3 m
+    of the constraint, at the planner's 1 m/s. Task ``j`` depends on ``seed`` and ``j``
+    only.
+
+    Parameters
+    ----------
+    n : int
+        Number of tasks.
+    seed : int
+    target_on_boundary : bool
+        Put every target on the constraint, ``p_y^r = 2``, with the same draws otherwise.
+
+    Returns
+    -------
+    starts, targets : ndarray, shape ``(n, 4)``
+    """
+    n = check_positive_int("n", n)
+    if not isinstance(target_on_boundary, (bool, np.bool_)):
+        raise ValidationError(f"`target_on_boundary` must be True or False; got {target_on_boundary!r}.")
+    rng = _rng(seed)
+    # one row [start p_x, start p_y, target p_x, target p_y] in [0, 1) per task, in task order
+    u = rng.uniform(0.0, 1.0, size=(n, 4))
+    scale = _UNI_POS
+    start_x, target_x = scale * (-0.9 + 0.4 * u[:, 0]), scale * (0.5 + 0.4 * u[:, 2])
+    start_y, target_y = scale * (0.85 + 0.1 * u[:, 1]), scale * (0.85 + 0.1 * u[:, 3])
+    if target_on_boundary:
+        target_y = np.full(n, scale)
+    zeros = np.zeros(n)
+    return (
+        np.stack([start_x, start_y, zeros, zeros], axis=1),
+        np.stack([target_x, target_y, zeros, zeros], axis=1),
+    )
