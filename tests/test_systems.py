@@ -92,7 +92,8 @@ def test_system_sets_and_costs_follow_the_paper(pend, car):
             assert M.dtype == np.float64 and not M.flags.writeable
             with pytest.raises(ValueError):
                 M[0, 0] = 5.0
-    assert set(SYSTEMS) == {"pendulum", "dubins"}
+    unicycles = {"unicycle-2x32", "unicycle-2x64", "unicycle-3x128", "unicycle-4x256"}
+    assert set(SYSTEMS) == {"pendulum", "dubins", *unicycles}
     assert get_spec("dubins_car") is SYSTEMS["dubins"]
 
 
@@ -314,7 +315,8 @@ def test_bad_inputs_give_clear_errors(pend, car):
         (ValidationError, "`n` must be an integer >= 1; got 0.", lambda: pendulum_initial_states(0)),
         (
             ValidationError,
-            "`name` must be one of ['dubins', 'pendulum']; got 'cartpole'.",
+            "`name` must be one of ['dubins', 'pendulum', 'unicycle-2x32', 'unicycle-2x64', 'unicycle-3x128', "
+            "'unicycle-4x256']; got 'cartpole'.",
             lambda: get_spec("cartpole"),
         ),
         (
