@@ -300,8 +300,9 @@ class UnicycleFigureEight:
         s = omega * (k + np.arange(n + 1)) * self.dt
         A = self.amplitude
         vx, vy = -np.cos(2.0 * s), np.cos(s)  # the velocity over A Ω
+        # `0.0 - ...` gives +0.0 rather than -0.0 at s = 0, for tidy printed references.
         out = np.stack(
-            [-0.5 * A * np.sin(2.0 * s), A * np.sin(s), A * omega * np.hypot(vx, vy), np.arctan2(vy, vx)], axis=1
+            [0.0 - 0.5 * A * np.sin(2.0 * s), A * np.sin(s), A * omega * np.hypot(vx, vy), np.arctan2(vy, vx)], axis=1
         )
         return readonly(out)
 
