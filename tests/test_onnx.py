@@ -260,6 +260,152 @@ def test_torch_sequential_export(tmp_path: Path) -> None:
     np.testing.assert_array_equal(net.weights[0], seq[1].weight.detach().double().numpy())
 
 
+# ====================================================================== as exported in the wild
+def acas_like(tmp_path: Path, dtype: int = TensorProto.DOUBLE) -> tuple[Path, np.dtype]:
+    """VNN-COMP style: a (1, 1, 1, 5) input, Sub/Div normalization, Flatten, MatMul + Add, output Mul/Add."""
+    npdt = np.float64 if dtype == TensorProto.DOUBLE else np.float32
+    (W1, b1), (W2, b2), (W3, b3) = mlp_weights((5, 8, 8, 3))
+    inits = {
+        "mean": np.array([0.1, -0.2, 0.3, 0.0, 0.5]).reshape(1, 1, 1, 5),
+        "range": np.array([2.0, 3.0, 0.5, 1.0, 4.0]).reshape(1, 1, 1, 5),
+        "M1": W1.T,
+        "c1": b1,
+        "M2": W2.T,
+        "c2": b2,
+        "M3": W3.T,
+        "c3": b3,
+        "out_scale": np.array(7.5),
+        "out_mean": np.array([1.0, -1.0, 0.5]),
+        "shape": np.array([1, 5], dtype=np.int64),
+    }
+    inits = {k: v if v.dtype == np.int64 else v.astype(npdt) for k, v in inits.items()}
+    nodes = [
+        helper.make_node("Sub", ["x", "mean"], ["n1"], name="center"),
+        helper.make_node("Div", ["n1", "range"], ["n2"], name="scale"),
+        helper.make_node("Reshape", ["n2", "shape"], ["f"], name="flat"),
+        helper.make_node("MatMul", ["f", "M1"], ["m1"]),
+        helper.make_node("Add", ["m1", "c1"], ["h1"]),
+        helper.make_node("Relu", ["h1"], ["r1"]),
+        helper.make_node("MatMul", ["r1", "M2"], ["m2"]),
+        helper.make_node("Add", ["m2", "c2"], ["h2"]),
+        helper.make_node("Relu", ["h2"], ["r2"]),
+        helper.make_node("MatMul", ["r2", "M3"], ["m3"]),
+        helper.make_node("Add", ["m3", "c3"], ["o1"]),
+        helper.make_node("Mul", ["out_scale", "o1"], ["o2"]),
+        helper.make_node("Add", ["o2", "out_mean"], ["y"]),
+    ]
+    return save_model(tmp_path, nodes, inits, [1, 1, 1, 5], [1, 3], dtype=dtype), npdt
+
+
+@pytest.mark.parametrize("dtype", [TensorProto.DOUBLE, TensorProto.FLOAT])
+def test_vnncomp_style_normalized_network(tmp_path: Path, dtype: int) -> None:
+    path, npdt = acas_like(tmp_path, dtype)
+    net = ReLUNetwork.from_onnx(path)
+    assert net.widths == (5, 8, 8, 3)
+    X = RNG.uniform(-1, 1, size=(40, 5))
+    expected = np.concatenate([run_ort(path, x.reshape(1, 1, 1, 5).astype(npdt)) for x in X])
+    tol = 1e-9 if npdt == np.float64 else 1e-5 * max(1.0, float(np.abs(expected).max()))
+    np.testing.assert_allclose(net.forward(X.astype(npdt)), expected, rtol=tol, atol=tol)
+
+
+def test_sub_of_the_input_and_squeeze_unsqueeze(tmp_path: Path) -> None:
+    (W1, b1), (W2, b2) = mlp_weights((3, 4, 2))
+    nodes = [
+        helper.make_node("Sub", ["offset", "x"], ["s"]),  # c - x
+        helper.make_node("Squeeze", ["s", "ax01"], ["v"]),  # (1, 1, 3) -> (3,)
+        helper.make_node("Unsqueeze", ["v", "ax0"], ["row"]),  # (3,) -> (1, 3)
+        helper.make_node("Gemm", ["row", "W1", "b1"], ["h"], transB=1),
+        helper.make_node("Relu", ["h"], ["r"]),
+        helper.make_node("Dropout", ["r"], ["d"]),
+        helper.make_node("Gemm", ["d", "W2", "b2"], ["z"], transB=1),
+        helper.make_node("Mul", ["z", "gain"], ["y"]),
+    ]
+    inits = {
+        "offset": np.array([0.5, 1.0, -2.0]),
+        "ax01": np.array([0, 1], dtype=np.int64),
+        "ax0": np.array([0], dtype=np.int64),
+        "W1": W1,
+        "b1": b1,
+        "W2": W2,
+        "b2": b2,
+        "gain": np.array([2.0, -0.5]),
+    }
+    path = save_model(tmp_path, nodes, inits, [1, 1, 3], [1, 2])
+    net = ReLUNetwork.from_onnx(path)
+    assert net.widths == (3, 4, 2)
+    X = RNG.normal(size=(10, 3))
+    expected = np.concatenate([run_ort(path, x.reshape(1, 1, 3)) for x in X])
+    np.testing.assert_allclose(net.forward(X), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_batchnorm_after_gemm_is_folded(tmp_path: Path) -> None:
+    (W1, b1), (W2, b2) = mlp_weights((3, 4, 2))
+    bn = {
+        "s": RNG.uniform(0.5, 2, 4),
+        "beta": RNG.normal(size=4),
+        "mu": RNG.normal(size=4),
+        "var": RNG.uniform(0.1, 2, 4),
+    }
+    nodes = [
+        helper.make_node("Gemm", ["x", "W1", "b1"], ["h"], transB=1),
+        helper.make_node("BatchNormalization", ["h", "s", "beta", "mu", "var"], ["n"], epsilon=1e-3),
+        helper.make_node("Relu", ["n"], ["r"]),
+        helper.make_node("Gemm", ["r", "W2", "b2"], ["y"], transB=1),
+    ]
+    path = save_model(tmp_path, nodes, {"W1": W1, "b1": b1, "W2": W2, "b2": b2, **bn}, ["batch", 3], ["batch", 2])
+    net = ReLUNetwork.from_onnx(path)
+    X = RNG.normal(size=(30, 3))
+    np.testing.assert_allclose(net.forward(X), run_ort(path, X), rtol=1e-9, atol=1e-9)
+
+
+def test_shape_gather_concat_reshape_of_a_view(tmp_path: Path) -> None:
+    """``x.view(x.size(0), -1)`` as the TorchScript exporter writes it."""
+    W = RNG.normal(size=(2, 6))
+    nodes = [
+        helper.make_node("Shape", ["x"], ["shp"]),
+        helper.make_node("Gather", ["shp", "zero"], ["n"], axis=0),
+        helper.make_node("Unsqueeze", ["n", "ax0"], ["n1"]),
+        helper.make_node("Concat", ["n1", "minus1"], ["target"], axis=0),
+        helper.make_node("Cast", ["target"], ["target64"], to=TensorProto.INT64),
+        helper.make_node("Reshape", ["x", "target64"], ["f"]),
+        helper.make_node("Gemm", ["f", "W"], ["y"], transB=1),
+    ]
+    inits = {
+        "zero": np.array(0, dtype=np.int64),
+        "ax0": np.array([0], dtype=np.int64),
+        "minus1": np.array([-1], dtype=np.int64),
+        "W": W,
+    }
+    path = save_model(tmp_path, nodes, inits, ["batch", 2, 3], ["batch", 2])
+    net = ReLUNetwork.from_onnx(path)
+    X = RNG.normal(size=(1, 2, 3))
+    np.testing.assert_allclose(net.forward(X.reshape(1, 6)), run_ort(path, X), rtol=1e-12, atol=1e-12)
+
+
+def test_torch_batchnorm_dropout_export(tmp_path: Path) -> None:
+    torch = pytest.importorskip("torch")
+    torch.manual_seed(1)
+    seq = torch.nn.Sequential(
+        torch.nn.Linear(4, 6), torch.nn.BatchNorm1d(6), torch.nn.ReLU(), torch.nn.Dropout(0.3), torch.nn.Linear(6, 2)
+    )
+    with torch.no_grad():  # non-trivial running statistics
+        seq[1].running_mean.copy_(torch.randn(6))
+        seq[1].running_var.copy_(torch.rand(6) + 0.5)
+        seq[1].weight.copy_(torch.rand(6) + 0.5)
+    seq.eval()
+    path = tmp_path / "bn.onnx"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            torch.onnx.export(seq, (torch.zeros(1, 4),), str(path), dynamo=False, input_names=["x"], output_names=["y"])
+    except (ImportError, ModuleNotFoundError) as exc:
+        pytest.skip(f"the TorchScript ONNX exporter (dynamo=False) is unavailable in this torch: {exc}")
+    net = ReLUNetwork.from_onnx(path)
+    assert net.widths == (4, 6, 2)
+    X = RNG.normal(size=(1, 4)).astype(np.float32)
+    np.testing.assert_allclose(net.forward(X), run_ort(path, X), rtol=1e-5, atol=1e-5)
+
+
 # ====================================================================== errors
 def test_unsupported_op_names_node_and_type(tmp_path: Path) -> None:
     (W1, b1), _ = mlp_weights((2, 3, 1))
@@ -270,7 +416,8 @@ def test_unsupported_op_names_node_and_type(tmp_path: Path) -> None:
     path = save_model(tmp_path, nodes, {"W1": W1, "b1": b1}, ["batch", 2], ["batch", 3])
     msg = (
         "ONNX node 1 ('act', Sigmoid) is not supported; from_onnx accepts "
-        "Gemm, MatMul, Add, Relu, Flatten, Identity, Constant."
+        "Gemm, MatMul, Add, Sub, Mul, Div, Relu, BatchNormalization, Flatten, Reshape, Squeeze, Unsqueeze, "
+        "Dropout, Identity, Constant, Shape, Gather, Concat, Cast."
     )
     with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
         ReLUNetwork.from_onnx(path)
@@ -282,12 +429,17 @@ def test_unnamed_unsupported_op(tmp_path: Path) -> None:
         load_onnx_ops(path)
 
 
-def test_trans_a_is_refused(tmp_path: Path) -> None:
-    nodes = [helper.make_node("Gemm", ["x", "W"], ["y"], name="fc", transA=1)]
-    path = save_model(tmp_path, nodes, {"W": np.ones((2, 2))}, [2, "batch"], ["batch", 2])
-    msg = "ONNX node 0 ('fc', Gemm) has transA=1; from_onnx supports Gemm with transA=0 only."
-    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
-        load_onnx_ops(path)
+def test_trans_a_of_a_column_input(tmp_path: Path) -> None:
+    (W1, b1), (W2, b2) = mlp_weights((3, 4, 2))
+    nodes = [  # x is a column (3, batch): transA makes it a row
+        helper.make_node("Gemm", ["x", "W1", "b1"], ["h"], name="fc", transA=1, transB=1, alpha=0.5),
+        helper.make_node("Relu", ["h"], ["r"]),
+        helper.make_node("Gemm", ["r", "W2", "b2"], ["y"], transB=1),
+    ]
+    path = save_model(tmp_path, nodes, {"W1": W1, "b1": b1, "W2": W2, "b2": b2}, [3, "batch"], ["batch", 2])
+    net = ReLUNetwork.from_onnx(path)
+    x = RNG.normal(size=3)
+    np.testing.assert_allclose(net.forward(x), run_ort(path, x[:, None])[0], rtol=1e-12, atol=1e-12)
 
 
 def test_residual_graph_is_not_a_chain(tmp_path: Path) -> None:
@@ -305,12 +457,13 @@ def test_residual_graph_is_not_a_chain(tmp_path: Path) -> None:
         load_onnx_ops(path)
 
 
-def test_left_matmul_of_a_batch_is_refused(tmp_path: Path) -> None:
-    nodes = [helper.make_node("MatMul", ["M", "x"], ["y"], name="mm")]
-    path = save_model(tmp_path, nodes, {"M": np.ones((2, 2))}, [2, 2], [2, 2])
-    msg = "ONNX node 0 ('mm', MatMul): a constant on the left of MatMul (M @ x) is a linear layer only for a 1-D input"
-    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
-        load_onnx_ops(path)
+def test_left_matmul_of_a_matrix_input(tmp_path: Path) -> None:
+    M = RNG.normal(size=(3, 2))
+    nodes = [helper.make_node("MatMul", ["M", "x"], ["y"], name="mm")]  # (3, 2) @ (2, 4): 8 inputs, 12 outputs
+    path = save_model(tmp_path, nodes, {"M": M}, [2, 4], [3, 4])
+    net = ReLUNetwork.from_onnx(path)
+    X = RNG.normal(size=(2, 4))
+    np.testing.assert_allclose(net.forward(X.reshape(-1)), run_ort(path, X).reshape(-1), rtol=1e-12, atol=1e-12)
 
 
 def test_two_graph_inputs_are_refused(tmp_path: Path) -> None:
@@ -333,8 +486,11 @@ def test_width_mismatch_is_named(tmp_path: Path) -> None:
 def test_bias_shape_is_checked(tmp_path: Path) -> None:
     nodes = [helper.make_node("Gemm", ["x", "W", "C"], ["y"], name="fc", transB=1)]
     path = save_model(tmp_path, nodes, {"W": np.ones((2, 3)), "C": np.ones(3)}, ["batch", 3], ["batch", 2])
-    msg = "ONNX node 0 ('fc', Gemm): the bias C has shape (3,); expected (), (1,), (2,) or (1, 2)"
-    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
+    msg = (
+        "ONNX node 0 ('fc', Gemm): the bias C has shape (3,); expected a shape that broadcasts to the output "
+        "shape (1, 2)."
+    )
+    with pytest.raises(ShapeError, match=re.escape(msg)):
         load_onnx_ops(path)
 
 
@@ -345,12 +501,16 @@ def test_output_relu_is_refused_by_the_network(tmp_path: Path) -> None:
         ReLUNetwork.from_onnx(path)
 
 
-def test_flatten_axis_must_be_one(tmp_path: Path) -> None:
-    nodes = [helper.make_node("Flatten", ["x"], ["y"], name="flat", axis=2)]
-    path = save_model(tmp_path, nodes, {}, ["batch", 2, 3], ["batch", 6])
-    msg = "ONNX node 0 ('flat', Flatten) has axis=2; from_onnx supports Flatten with axis=1."
-    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
-        load_onnx_ops(path)
+def test_flatten_of_any_axis_keeps_the_c_order(tmp_path: Path) -> None:
+    W = RNG.normal(size=(2, 3))
+    nodes = [
+        helper.make_node("Flatten", ["x"], ["f"], name="flat", axis=2),  # (1, 2, 3) -> (2, 3)
+        helper.make_node("Gemm", ["f", "W"], ["y"], transB=1),  # (2, 3) @ (3, 2) -> (2, 2)
+    ]
+    path = save_model(tmp_path, nodes, {"W": W}, [1, 2, 3], [2, 2])
+    net = ReLUNetwork.from_onnx(path)
+    X = RNG.normal(size=(1, 2, 3))
+    np.testing.assert_allclose(net.forward(X.reshape(-1)), run_ort(path, X).reshape(-1), rtol=1e-12, atol=1e-12)
 
 
 def test_missing_file(tmp_path: Path) -> None:
@@ -371,3 +531,57 @@ def test_missing_onnx_names_the_extra(tmp_path: Path, monkeypatch: pytest.Monkey
     msg = "reading ONNX files needs the optional `onnx` package: pip install milpreach[onnx]"
     with pytest.raises(MissingDependencyError, match=re.escape(msg)):
         ReLUNetwork.from_onnx(tmp_path / "any.onnx")
+
+
+def test_division_by_the_network_is_refused(tmp_path: Path) -> None:
+    nodes = [helper.make_node("Div", ["one", "x"], ["y"], name="inv")]
+    path = save_model(tmp_path, nodes, {"one": np.ones(2)}, ["batch", 2], ["batch", 2])
+    msg = "ONNX node 0 ('inv', Div): a division by the network's tensor is not affine."
+    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
+        load_onnx_ops(path)
+
+
+def test_batchnorm_in_training_mode_is_refused(tmp_path: Path) -> None:
+    ones = np.ones(2)
+    inits = {"s": ones, "b": ones, "m": ones, "v": ones}
+    nodes = [helper.make_node("BatchNormalization", ["x", "s", "b", "m", "v"], ["y"], name="bn", training_mode=1)]
+    path = save_model(tmp_path, nodes, inits, ["batch", 2], ["batch", 2])
+    msg = "ONNX node 0 ('bn', BatchNormalization) has training_mode=1; from_onnx reads inference graphs only."
+    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
+        load_onnx_ops(path)
+
+
+def test_dropout_in_training_mode_is_refused(tmp_path: Path) -> None:
+    nodes = [helper.make_node("Dropout", ["x", "", "train"], ["y"], name="drop")]
+    path = save_model(tmp_path, nodes, {"train": np.array(True)}, ["batch", 2], ["batch", 2])
+    msg = "ONNX node 0 ('drop', Dropout) has training_mode=True; from_onnx reads inference graphs only."
+    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
+        load_onnx_ops(path)
+
+
+def test_an_input_without_a_shape_is_refused(tmp_path: Path) -> None:
+    X = helper.make_tensor_value_info("x", TensorProto.DOUBLE, None)
+    Y = helper.make_tensor_value_info("y", TensorProto.DOUBLE, None)
+    graph = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g", [X], [Y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    path = tmp_path / "noshape.onnx"
+    onnx.save(model, str(path))
+    msg = "the ONNX graph input 'x' declares no shape; from_onnx needs its rank and sizes"
+    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
+        load_onnx_ops(path)
+
+
+def test_shape_ops_on_network_values_are_refused(tmp_path: Path) -> None:
+    nodes = [helper.make_node("Cast", ["x"], ["y"], name="cast", to=TensorProto.FLOAT)]
+    path = save_model(tmp_path, nodes, {}, ["batch", 2], ["batch", 2])
+    msg = "ONNX node 0 ('cast', Cast): Cast is supported on constants and shapes only, not on the network's values."
+    with pytest.raises(UnsupportedLayerError, match=re.escape(msg)):
+        load_onnx_ops(path)
+
+
+def test_gemm_needs_a_matrix_input(tmp_path: Path) -> None:
+    nodes = [helper.make_node("Gemm", ["x", "W"], ["y"], name="fc", transB=1)]
+    path = save_model(tmp_path, nodes, {"W": np.ones((2, 3))}, [1, 1, 3], [1, 2])
+    msg = "ONNX node 0 ('fc', Gemm): Gemm needs a 2-D input; the previous tensor has shape (1, 1, 3)."
+    with pytest.raises(ShapeError, match=re.escape(msg)):
+        load_onnx_ops(path)

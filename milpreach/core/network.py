@@ -250,9 +250,13 @@ class ReLUNetwork:
 
     @classmethod
     def from_onnx(cls, path: str | PathLike[str]) -> ReLUNetwork:
-        """Load a network from an ONNX file of ``Gemm`` / ``MatMul``+``Add`` / ``Relu`` nodes.
+        """Load a network from a dense ReLU ONNX graph (torch, tf2onnx, VNN-COMP exports).
 
-        ``Flatten`` and ``Identity`` are accepted and ignored. Needs the ``onnx`` extra.
+        Every affine node between two ``Relu`` nodes (``Gemm``, ``MatMul``, constant
+        ``Add``/``Sub``/``Mul``/``Div`` normalization, inference ``BatchNormalization``,
+        reshapes, ``Dropout``, ``Identity``) is folded into the weights; the network is the
+        function of one sample, its inputs and outputs the tensors' entries in C order
+        (see :func:`~milpreach.core.onnx_reader.load_onnx_ops`). Needs the ``onnx`` extra.
         """
         from milpreach.core.onnx_reader import load_onnx_ops
 

@@ -1,4 +1,4 @@
-"""ONNX import: read a sequential Gemm / MatMul+Add / Relu graph as a list of layer operations.
+"""ONNX import: read a dense ReLU graph, as torch, tf2onnx and VNN-COMP export it, as layer operations.
 
 :meth:`milpreach.ReLUNetwork.from_onnx` folds the operations into a network; ``onnx`` is
 an optional dependency, imported here and only when a file is read.
@@ -17,10 +17,33 @@ from milpreach.core.validation import FloatArray
 
 __all__ = ["SUPPORTED_OPS", "load_onnx_ops"]
 
-#: ONNX operators :func:`load_onnx_ops` understands.
-SUPPORTED_OPS = ("Gemm", "MatMul", "Add", "Relu", "Flatten", "Identity", "Constant")
+#: ONNX operators :func:`load_onnx_ops` understands (``Shape``, ``Gather``, ``Concat`` and
+#: ``Cast`` only on constants and shapes, as exporters emit them around ``Reshape``).
+SUPPORTED_OPS = (
+    "Gemm",
+    "MatMul",
+    "Add",
+    "Sub",
+    "Mul",
+    "Div",
+    "Relu",
+    "BatchNormalization",
+    "Flatten",
+    "Reshape",
+    "Squeeze",
+    "Unsqueeze",
+    "Dropout",
+    "Identity",
+    "Constant",
+    "Shape",
+    "Gather",
+    "Concat",
+    "Cast",
+)
 
 Op = tuple[str, FloatArray | None, FloatArray | None]
+
+_ARITH = {"Add": np.add, "Sub": np.subtract, "Mul": np.multiply, "Div": np.divide}
 
 
 def _import_onnx() -> Any:
@@ -34,18 +57,28 @@ def _import_onnx() -> Any:
 
 
 def load_onnx_ops(path: str | PathLike[str]) -> list[Op]:
-    """Read an ONNX model as ``("linear", W, b)`` and ``("relu", None, None)`` operations, in order.
+    r"""Read an ONNX model as ``("linear", W, b)`` and ``("relu", None, None)`` operations, in order.
 
     The graph must be one chain from its single input to its single output: every node
-    consumes the previous node's output plus constants (initializers or ``Constant``
-    nodes). Recognised nodes:
+    consumes the previous node's output plus constants (initializers, ``Constant`` nodes,
+    or values computed from them). Between two ``Relu`` nodes every operation is affine,
+    and the reader composes them into one ``("linear", W, b)``:
 
-    - ``Gemm`` with ``transA = 0``, any ``transB``, ``alpha`` and ``beta``:
-      ``y = alpha * x B' + beta * C`` gives ``W = alpha * B'^T``, ``b = beta * C``;
-    - ``MatMul`` with a constant matrix on the right (``x @ M``: ``W = M^T``), or on the
-      left of a 1-D input (``M @ x``: ``W = M``);
-    - ``Add`` of a constant (the bias; merged into the linear layer before it);
-    - ``Relu``; ``Flatten`` (``axis = 1``) and ``Identity``, which change nothing.
+    - ``Gemm`` with any ``alpha``, ``beta``, ``transA``, ``transB``:
+      :math:`y = \alpha\, op(x)\, op(B) + \beta C`;
+    - ``MatMul`` with a constant on either side (``x @ M`` or ``M @ x``), ``Add``,
+      ``Sub``, ``Mul``, ``Div`` with a constant operand (bias, normalization; ``c - x``
+      too, but a division *by* the input is not affine);
+    - ``BatchNormalization`` in inference mode (channel axis 1):
+      :math:`y = s (x - \mu) / \sqrt{\sigma^2 + \epsilon} + \beta`;
+    - ``Flatten``, ``Reshape``, ``Squeeze``, ``Unsqueeze``, ``Dropout`` (inference) and
+      ``Identity``, which move no value.
+
+    The network is the function of **one sample**: symbolic dimensions of the graph input
+    (the batch) are taken as 1, the network's inputs are the entries of the input tensor
+    in C order (an input of shape ``(1, 1, 1, 5)`` gives 5 inputs), and its outputs the
+    entries of the output tensor in C order. Forward passes then equal onnxruntime's on
+    ``x.reshape(input_shape)``.
 
     Parameters
     ----------
@@ -63,7 +96,9 @@ def load_onnx_ops(path: str | PathLike[str]) -> list[Op]:
         When ``onnx`` is not installed.
     UnsupportedLayerError
         For any other operator, or a graph that is not a sequential chain, naming the
-        node's index, name and operator.
+        node's index, name and operator and listing :data:`SUPPORTED_OPS`.
+    ShapeError
+        When the shapes of a node's operands do not fit, naming the node.
     """
     onnx = _import_onnx()
     p = Path(path)
@@ -77,7 +112,12 @@ def load_onnx_ops(path: str | PathLike[str]) -> list[Op]:
 
 
 class _GraphReader:
-    """Walks one ONNX graph, keeping the current tensor of the chain and its width."""
+    """Walks one ONNX graph keeping the chain's tensor as an affine map of the segment input.
+
+    The current tensor ``T`` (shape ``self.shape``) is ``A @ z + c`` with ``z`` the input of
+    the current affine segment (the graph input, or the output of the last ``Relu``):
+    ``self.A`` has shape ``(*shape, n_z)`` and ``self.c`` shape ``shape``.
+    """
 
     def __init__(self, onnx: Any, graph: Any) -> None:
         self.onnx = onnx
@@ -94,24 +134,44 @@ class _GraphReader:
         if len(graph.output) != 1:
             raise UnsupportedLayerError(f"the ONNX graph has {len(graph.output)} outputs; from_onnx needs exactly one.")
         self.current: str = inputs[0].name
-        dims = self._static_dims(inputs[0])
-        self.rank: int | None = None if dims is None else len(dims)
-        self.width: int | None = None
-        if dims is not None and len(dims) in (1, 2) and dims[-1] is not None:
-            self.width = dims[-1]
-        # a Flatten(axis=1) of a (batch, d1, d2, ...) input has width d1 * d2 * ...
-        self.flat_width: int | None = None
-        if dims is not None and len(dims) >= 2 and all(d is not None for d in dims[1:]):
-            self.flat_width = int(np.prod([d for d in dims[1:] if d is not None]))
+        self.shape = self._input_shape(inputs[0])
+        self._start_segment()
         self.result: list[Op] = []
-        self.ends_linear = False  # whether the current tensor is the output of result[-1] (a linear op)
 
     @staticmethod
-    def _static_dims(value_info: Any) -> list[int | None] | None:
+    def _input_shape(value_info: Any) -> tuple[int, ...]:
         tensor = value_info.type.tensor_type
-        if not tensor.HasField("shape"):
-            return None
-        return [d.dim_value if d.HasField("dim_value") and d.dim_value > 0 else None for d in tensor.shape.dim]
+        if not tensor.HasField("shape") or len(tensor.shape.dim) == 0:
+            raise UnsupportedLayerError(
+                f"the ONNX graph input {value_info.name!r} declares no shape; from_onnx needs its rank and "
+                "sizes (symbolic batch dimensions are fine)."
+            )
+        # symbolic dimensions are the batch: one sample
+        return tuple(int(d.dim_value) if d.HasField("dim_value") and d.dim_value > 0 else 1 for d in tensor.shape.dim)
+
+    def _start_segment(self) -> None:
+        n = int(np.prod(self.shape))
+        self.A: np.ndarray = np.eye(n).reshape(*self.shape, n)
+        self.c: np.ndarray = np.zeros(self.shape)
+        self.dirty = False  # whether a value-changing op was applied since the segment started
+
+    def _set(self, A: np.ndarray, c: np.ndarray) -> None:
+        self.A, self.c, self.shape, self.dirty = A, c, tuple(c.shape), True
+
+    def _reshape(self, shape: tuple[int, ...]) -> None:
+        n_z = self.A.shape[-1]
+        self.A = self.A.reshape(*shape, n_z)
+        self.c = self.c.reshape(shape)
+        self.shape = tuple(shape)
+
+    def _commit(self) -> None:
+        """Append the segment so far as one linear operation (nothing when it moved no value)."""
+        if not self.dirty:
+            return
+        n_z = self.A.shape[-1]
+        W = np.ascontiguousarray(self.A.reshape(-1, n_z), dtype=np.float64)
+        self.result.append(("linear", W, np.ascontiguousarray(self.c.reshape(-1), dtype=np.float64)))
+        self._start_segment()
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -126,120 +186,213 @@ class _GraphReader:
         attrs = self._attrs(node)
         if "value" in attrs:
             return np.asarray(self.onnx.numpy_helper.to_array(attrs["value"]))
-        for key in ("value_float", "value_floats", "value_int", "value_ints"):
+        for key in ("value_float", "value_floats"):
             if key in attrs:
                 return np.asarray(attrs[key], dtype=np.float64)
+        for key in ("value_int", "value_ints"):
+            if key in attrs:
+                return np.asarray(attrs[key], dtype=np.int64)
         raise UnsupportedLayerError(
             f"{self._label(index, node)}: only numeric tensor constants are supported; got attributes {sorted(attrs)}."
         )
 
-    def _split(self, index: int, node: Any) -> tuple[list[str], dict[int, np.ndarray]]:
-        """The node's chain inputs (must be the current tensor) and its constant inputs by position."""
-        chain, consts = [], {}
+    def _split(self, index: int, node: Any) -> dict[int, np.ndarray]:
+        """The node's constant inputs by position; the others must be the current tensor, once."""
+        chain, consts = 0, {}
         for pos, name in enumerate(node.input):
             if name == "":  # an omitted optional input
                 continue
             if name in self.constants:
-                consts[pos] = np.asarray(self.constants[name], dtype=np.float64)
+                consts[pos] = self.constants[name]
             elif name == self.current:
-                chain.append(name)
+                chain += 1
             else:
                 raise UnsupportedLayerError(
                     f"{self._label(index, node)} consumes {name!r}, which is neither the output of the previous "
                     "node nor a constant; from_onnx reads sequential chains only."
                 )
-        if len(chain) != 1:
+        if chain != 1:
             raise UnsupportedLayerError(
                 f"{self._label(index, node)} must consume the previous node's output exactly once; "
-                f"it does {len(chain)} times."
+                f"it does {chain} times."
             )
-        return chain, consts
+        return consts
 
-    def _advance(self, node: Any) -> None:
-        if len(node.output) != 1:
-            raise UnsupportedLayerError(f"ONNX node {node.name!r} ({node.op_type}) has {len(node.output)} outputs.")
+    def _advance(self, index: int, node: Any) -> None:
+        extra = [o for o in node.output[1:] if o]
+        if extra and node.op_type != "Dropout":  # Dropout's optional mask is never read
+            raise UnsupportedLayerError(f"{self._label(index, node)} has {len(node.output)} outputs; expected one.")
         self.current = node.output[0]
 
-    def _linear(self, index: int, node: Any, W: np.ndarray, b: np.ndarray) -> None:
-        if self.width is not None and W.shape[1] != self.width:
-            raise ShapeError(
-                f"{self._label(index, node)} takes {W.shape[1]} inputs but follows a tensor of width {self.width}."
-            )
-        self.result.append(("linear", np.ascontiguousarray(W, dtype=np.float64), np.asarray(b, dtype=np.float64)))
-        self.width = int(W.shape[0])
-        self.ends_linear = True
-
-    def _bias(self, index: int, node: Any, C: np.ndarray, out: int, what: str) -> np.ndarray:
-        squeezed = C.reshape(-1) if C.ndim <= 1 or all(d == 1 for d in C.shape[:-1]) else None
-        if squeezed is None or squeezed.shape[0] not in (1, out):
-            raise UnsupportedLayerError(
-                f"{self._label(index, node)}: the {what} has shape {C.shape}; expected (), (1,), ({out},) "
-                f"or (1, {out}) to broadcast over the batch."
-            )
-        return np.broadcast_to(squeezed, (out,)).astype(np.float64)
-
-    # ------------------------------------------------------------------ operators
-    def _gemm(self, index: int, node: Any) -> None:
+    def _axes(self, index: int, node: Any, consts: dict[int, np.ndarray]) -> list[int] | None:
         attrs = self._attrs(node)
-        if int(attrs.get("transA", 0)) != 0:
-            raise UnsupportedLayerError(
-                f"{self._label(index, node)} has transA=1; from_onnx supports Gemm with transA=0 only."
-            )
-        _, consts = self._split(index, node)
+        if 1 in consts:
+            return [int(a) for a in np.asarray(consts[1]).reshape(-1)]
+        if "axes" in attrs:
+            return [int(a) for a in attrs["axes"]]
+        return None
+
+    # ------------------------------------------------------------------ affine operators on the chain
+    def _gemm(self, index: int, node: Any, consts: dict[int, np.ndarray]) -> None:
+        attrs = self._attrs(node)
+        label = self._label(index, node)
         if node.input[0] != self.current or 1 not in consts:
             raise UnsupportedLayerError(
-                f"{self._label(index, node)}: Gemm's first input must be the previous output and its second "
-                "a constant weight matrix."
+                f"{label}: Gemm's first input must be the previous output and its second a constant weight matrix."
             )
-        B = consts[1]
+        B = np.asarray(consts[1], dtype=np.float64)
         if B.ndim != 2:
-            raise ShapeError(f"{self._label(index, node)}: the weight has shape {B.shape}; expected a matrix.")
+            raise ShapeError(f"{label}: the weight has shape {B.shape}; expected a matrix.")
+        if len(self.shape) != 2:
+            raise ShapeError(f"{label}: Gemm needs a 2-D input; the previous tensor has shape {self.shape}.")
         alpha = float(attrs.get("alpha", 1.0))
         beta = float(attrs.get("beta", 1.0))
-        # y = alpha * x @ op(B) + beta * C; as a layer on feature vectors W = alpha * op(B)^T
-        W = alpha * (B if int(attrs.get("transB", 0)) else B.T)
-        b = beta * self._bias(index, node, consts[2], W.shape[0], "bias C") if 2 in consts else np.zeros(W.shape[0])
-        self._linear(index, node, W, b)
-        self.rank = 2  # Gemm's output is always a matrix
+        A, c = self.A, self.c
+        if int(attrs.get("transA", 0)):
+            A, c = A.transpose(1, 0, 2), c.T
+        opB = alpha * (B.T if int(attrs.get("transB", 0)) else B)
+        if opB.shape[0] != c.shape[1]:
+            raise ShapeError(f"{label} takes {opB.shape[0]} inputs but follows a tensor of width {c.shape[1]}.")
+        A = np.einsum("mkz,kn->mnz", A, opB)
+        c = c @ opB
+        if 2 in consts:
+            C = np.asarray(consts[2], dtype=np.float64)
+            if not _broadcasts_to(C.shape, c.shape):
+                raise ShapeError(
+                    f"{label}: the bias C has shape {C.shape}; expected a shape that broadcasts to the output "
+                    f"shape {c.shape}."
+                )
+            c = c + beta * C
+        self._set(A, c)
 
-    def _matmul(self, index: int, node: Any) -> None:
-        _, consts = self._split(index, node)
+    def _matmul(self, index: int, node: Any, consts: dict[int, np.ndarray]) -> None:
+        label = self._label(index, node)
         if len(consts) != 1:
-            raise UnsupportedLayerError(f"{self._label(index, node)}: MatMul needs one constant matrix operand.")
+            raise UnsupportedLayerError(f"{label}: MatMul needs one constant operand.")
         ((pos, M),) = consts.items()
+        M = np.asarray(M, dtype=np.float64)
         if M.ndim != 2:
-            raise ShapeError(f"{self._label(index, node)}: the weight has shape {M.shape}; expected a matrix.")
-        if self.rank is not None and self.rank > 2:
-            raise UnsupportedLayerError(
-                f"{self._label(index, node)}: MatMul of a rank-{self.rank} tensor acts on its last axis only, "
-                "which is not a linear layer of the features; Flatten the input first."
-            )
-        if pos == 1:  # x @ M
-            self._linear(index, node, M.T, np.zeros(M.shape[1]))
-        elif self.rank == 1:  # M @ x with x a single feature vector
-            self._linear(index, node, M, np.zeros(M.shape[0]))
-        else:
-            raise UnsupportedLayerError(
-                f"{self._label(index, node)}: a constant on the left of MatMul (M @ x) is a linear layer only "
-                "for a 1-D input; this input is batched or of unknown rank."
-            )
+            raise ShapeError(f"{label}: the weight has shape {M.shape}; expected a matrix.")
+        width = self.shape[-1] if pos == 1 else self.shape[0] if len(self.shape) == 1 else self.shape[-2]
+        k = M.shape[0] if pos == 1 else M.shape[1]
+        if k != width:
+            raise ShapeError(f"{label} takes {k} inputs but follows a tensor of shape {self.shape}.")
+        if pos == 1:  # x @ M on the last axis
+            self._set(np.einsum("...kz,kn->...nz", self.A, M), self.c @ M)
+        elif len(self.shape) == 1:  # M @ x with x a vector
+            self._set(np.einsum("mk,kz->mz", M, self.A), M @ self.c)
+        else:  # M @ x on the second-last axis
+            self._set(np.einsum("mk,...knz->...mnz", M, self.A), M @ self.c)
 
-    def _add(self, index: int, node: Any) -> None:
-        _, consts = self._split(index, node)
+    def _arith(self, index: int, node: Any, consts: dict[int, np.ndarray]) -> None:
+        label, op = self._label(index, node), node.op_type
         if len(consts) != 1:
-            raise UnsupportedLayerError(f"{self._label(index, node)}: Add needs one constant operand (the bias).")
-        (C,) = consts.values()
-        if self.ends_linear:
-            kind, W, b = self.result[-1]
-            assert W is not None and b is not None
-            self.result[-1] = (kind, W, b + self._bias(index, node, C, W.shape[0], "bias"))
-            return
-        if self.width is None:
+            raise UnsupportedLayerError(f"{label}: {op} needs one constant operand.")
+        ((pos, C),) = consts.items()
+        C = np.asarray(C, dtype=np.float64)
+        try:
+            shape = np.broadcast_shapes(self.shape, C.shape)
+        except ValueError:
+            raise ShapeError(
+                f"{label}: the constant of shape {C.shape} does not broadcast with the tensor of shape {self.shape}."
+            ) from None
+        A = np.broadcast_to(self.A, (*shape, self.A.shape[-1]))
+        c = np.broadcast_to(self.c, shape)
+        Cb = np.broadcast_to(C, shape)
+        if op == "Add":
+            self._set(A.copy(), c + Cb)
+        elif op == "Sub":
+            self._set(A.copy(), c - Cb) if pos == 1 else self._set(-A, Cb - c)
+        elif op == "Mul":
+            self._set(A * Cb[..., None], c * Cb)
+        elif pos == 1:  # Div by a constant
+            self._set(A / Cb[..., None], c / Cb)
+        else:
+            raise UnsupportedLayerError(f"{label}: a division by the network's tensor is not affine.")
+
+    def _batchnorm(self, index: int, node: Any, consts: dict[int, np.ndarray]) -> None:
+        label = self._label(index, node)
+        attrs = self._attrs(node)
+        if int(attrs.get("training_mode", 0)):
+            raise UnsupportedLayerError(f"{label} has training_mode=1; from_onnx reads inference graphs only.")
+        if node.input[0] != self.current or sorted(consts) != [1, 2, 3, 4]:
             raise UnsupportedLayerError(
-                f"{self._label(index, node)}: a bias Add that does not follow a Gemm or MatMul needs the "
-                "input width, which the graph does not declare."
+                f"{label}: BatchNormalization needs the previous output and constant scale, bias, mean and variance."
             )
-        self._linear(index, node, np.eye(self.width), self._bias(index, node, C, self.width, "bias"))
+        if len(self.shape) < 2:
+            raise ShapeError(f"{label}: BatchNormalization needs an input of rank >= 2; got shape {self.shape}.")
+        n_ch = self.shape[1]
+        params = [np.asarray(consts[i], dtype=np.float64).reshape(-1) for i in (1, 2, 3, 4)]
+        if any(p.shape != (n_ch,) for p in params):
+            shapes = [p.shape for p in params]
+            raise ShapeError(f"{label}: the parameters have shapes {shapes}; expected ({n_ch},) each (axis 1).")
+        scale, bias, mean, var = params
+        eps = float(attrs.get("epsilon", 1e-5))
+        expand = (n_ch,) + (1,) * (len(self.shape) - 2)
+        s = (scale / np.sqrt(var + eps)).reshape(expand)
+        self._set(self.A * s[..., None], (self.c - mean.reshape(expand)) * s + bias.reshape(expand))
+
+    def _shape_op(self, index: int, node: Any, consts: dict[int, np.ndarray]) -> None:
+        """Flatten, Reshape, Squeeze, Unsqueeze: move no value, change the shape."""
+        op, label, attrs = node.op_type, self._label(index, node), self._attrs(node)
+        shape = self.shape
+        try:
+            if op == "Flatten":
+                axis = int(attrs.get("axis", 1)) % (len(shape) + 1) if shape else 0
+                new = (int(np.prod(shape[:axis])), int(np.prod(shape[axis:])))
+            elif op == "Reshape":
+                if 1 not in consts:
+                    raise UnsupportedLayerError(f"{label}: the target shape must be a constant.")
+                target = [int(v) for v in np.asarray(consts[1]).reshape(-1)]
+                if not int(attrs.get("allowzero", 0)):
+                    target = [shape[i] if v == 0 else v for i, v in enumerate(target)]
+                new = tuple(np.empty(shape, dtype=np.int8).reshape(target).shape)
+            elif op == "Squeeze":
+                axes = self._axes(index, node, consts)
+                new = tuple(
+                    np.squeeze(np.empty(shape, dtype=np.int8), axis=None if axes is None else tuple(axes)).shape
+                )
+            else:  # Unsqueeze
+                axes = self._axes(index, node, consts)
+                if axes is None:
+                    raise UnsupportedLayerError(f"{label}: Unsqueeze needs its axes.")
+                new = tuple(np.expand_dims(np.empty(shape, dtype=np.int8), tuple(axes)).shape)
+        except (ValueError, IndexError) as exc:  # numpy's reshape and axis errors
+            raise ShapeError(f"{label} cannot reshape a tensor of shape {shape}: {exc}.") from None
+        self._reshape(new)
+
+    # ------------------------------------------------------------------ constant folding
+    def _fold(self, index: int, node: Any) -> np.ndarray:
+        """The value of a node whose inputs are all constants (or ``Shape`` of the chain)."""
+        op, attrs = node.op_type, self._attrs(node)
+        if op == "Shape":
+            start, end = attrs.get("start", 0), attrs.get("end", None)
+            return np.asarray(self.shape[start:end], dtype=np.int64)
+        ins = [self.constants[n] if n else None for n in node.input]
+        x = ins[0]
+        assert x is not None
+        if op in ("Identity", "Dropout"):
+            return x
+        if op == "Cast":
+            return x
+        if op in _ARITH:
+            return np.asarray(_ARITH[op](x, ins[1]))
+        if op == "Gather":
+            return np.take(x, np.asarray(ins[1]).astype(np.int64), axis=int(attrs.get("axis", 0)))
+        if op == "Concat":
+            return np.concatenate([np.atleast_1d(v) for v in ins if v is not None], axis=int(attrs.get("axis", 0)))
+        if op == "Unsqueeze":
+            axes = self._axes(index, node, {1: ins[1]} if len(ins) > 1 and ins[1] is not None else {})
+            return np.expand_dims(x, tuple(axes or ()))
+        if op == "Squeeze":
+            axes = self._axes(index, node, {1: ins[1]} if len(ins) > 1 and ins[1] is not None else {})
+            return np.squeeze(x, axis=None if axes is None else tuple(axes))
+        if op == "Reshape":
+            return np.reshape(x, [int(v) for v in np.asarray(ins[1]).reshape(-1)])
+        if op == "Flatten":
+            axis = int(attrs.get("axis", 1))
+            return x.reshape(int(np.prod(x.shape[:axis])), -1)
+        raise UnsupportedLayerError(f"{self._label(index, node)}: from_onnx cannot fold {op} of constants.")
 
     def ops(self) -> list[Op]:
         """Translate every node, in graph order."""
@@ -254,34 +407,51 @@ class _GraphReader:
             if op == "Constant":
                 self.constants[node.output[0]] = self._constant_value(index, node)
                 continue
-            if op == "Identity" and node.input[0] in self.constants:
-                self.constants[node.output[0]] = self.constants[node.input[0]]
+            on_chain = any(name == self.current for name in node.input)
+            if not on_chain and all(name == "" or name in self.constants for name in node.input):
+                self.constants[node.output[0]] = self._fold(index, node)
                 continue
-            if op == "Gemm":
-                self._gemm(index, node)
-            elif op == "MatMul":
-                self._matmul(index, node)
-            elif op == "Add":
-                self._add(index, node)
-            else:
+            if op == "Shape":
                 self._split(index, node)
-                if op == "Relu":
-                    self.result.append(("relu", None, None))
-                    self.ends_linear = False
-                elif op == "Flatten":
-                    axis = int(self._attrs(node).get("axis", 1))
-                    if axis != 1:
-                        raise UnsupportedLayerError(
-                            f"{self._label(index, node)} has axis={axis}; from_onnx supports Flatten with axis=1."
-                        )
-                    if self.rank is not None and self.rank > 2:
-                        self.width = self.flat_width
-                    self.rank = 2
-                # Identity: nothing to record
-            self._advance(node)
+                self.constants[node.output[0]] = self._fold(index, node)
+                continue  # the chain goes on from the tensor Shape read
+            consts = self._split(index, node)
+            if op == "Gemm":
+                self._gemm(index, node, consts)
+            elif op == "MatMul":
+                self._matmul(index, node, consts)
+            elif op in _ARITH:
+                self._arith(index, node, consts)
+            elif op == "BatchNormalization":
+                self._batchnorm(index, node, consts)
+            elif op in ("Flatten", "Reshape", "Squeeze", "Unsqueeze"):
+                self._shape_op(index, node, consts)
+            elif op == "Relu":
+                self._commit()
+                self.result.append(("relu", None, None))
+            elif op == "Dropout":
+                training = consts.get(2)
+                if training is not None and bool(np.asarray(training).reshape(-1)[0]):
+                    raise UnsupportedLayerError(
+                        f"{self._label(index, node)} has training_mode=True; from_onnx reads inference graphs only."
+                    )
+            elif op not in ("Identity",):  # Shape/Gather/Concat/Cast of the network's values
+                raise UnsupportedLayerError(
+                    f"{self._label(index, node)}: {op} is supported on constants and shapes only, not on the "
+                    "network's values."
+                )
+            self._advance(index, node)
         if self.graph.output[0].name != self.current:
             raise UnsupportedLayerError(
                 f"the ONNX graph output {self.graph.output[0].name!r} is not the end of the node chain "
                 f"(which ends at {self.current!r})."
             )
+        self._commit()
         return self.result
+
+
+def _broadcasts_to(src: tuple[int, ...], dst: tuple[int, ...]) -> bool:
+    try:
+        return tuple(np.broadcast_shapes(src, dst)) == tuple(dst)
+    except ValueError:
+        return False
