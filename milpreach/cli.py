@@ -25,9 +25,22 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers; got {text!r}") from None
 
 
-def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any | None]:
-    """An NNDM from a shipped system name or a .npz/.onnx file, and the System if shipped."""
+def _load_network(spec: str, what: str) -> Any:
+    """A ReLUNetwork from a .npz, .onnx or .nnet file."""
     from milpreach.core.network import ReLUNetwork
+
+    path = Path(spec)
+    if path.suffix == ".onnx":
+        return ReLUNetwork.from_onnx(path)
+    if path.suffix == ".npz":
+        return ReLUNetwork.load(path)
+    if path.suffix == ".nnet":
+        return ReLUNetwork.from_nnet(path)
+    raise SystemExit(f"{what} a .npz, .onnx or .nnet file; got {spec!r}.")
+
+
+def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any | None]:
+    """An NNDM from a shipped system name or a .npz/.onnx/.nnet file, and the System if shipped."""
     from milpreach.core.nndm import NNDM
 
     if spec in _SYSTEM_NAMES:
@@ -35,13 +48,7 @@ def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any |
 
         system = systems.pendulum() if spec == "pendulum" else systems.dubins_car()
         return system.dyn, system
-    path = Path(spec)
-    if path.suffix == ".onnx":
-        net = ReLUNetwork.from_onnx(path)
-    elif path.suffix == ".npz":
-        net = ReLUNetwork.load(path)
-    else:
-        raise SystemExit(f"MODEL must be {' or '.join(_SYSTEM_NAMES)}, a .npz or an .onnx file; got {spec!r}.")
+    net = _load_network(spec, f"MODEL must be {' or '.join(_SYSTEM_NAMES)}, or")
     if state_dim is None:
         if net.n_out >= net.n_in:
             raise SystemExit(f"--state-dim is required: {spec} has {net.n_in} inputs and {net.n_out} outputs.")
@@ -144,7 +151,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _add_problem_options(p: argparse.ArgumentParser, methods: Sequence[str]) -> None:
-    p.add_argument("model", help="pendulum | dubins | a .npz network file | an .onnx file")
+    p.add_argument("model", help="pendulum | dubins | a .npz, .onnx or .nnet network file")
     p.add_argument("--state-dim", type=int, default=None, help="state size n_x (default: the network's outputs)")
     p.add_argument("--dt", type=float, default=0.1, help="sampling time (default 0.1)")
     p.add_argument("--x0", type=_floats, default=None, help="initial state center, comma-separated")

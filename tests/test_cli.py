@@ -31,6 +31,16 @@ def test_verify_npz_model_with_state_dim(tmp_path, capsys):
     assert "unrolled" in capsys.readouterr().out
 
 
+def test_verify_nnet_model(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    net = ReLUNetwork([rng.normal(size=(6, 3)), rng.normal(size=(2, 6))], [rng.normal(size=6), np.zeros(2)])
+    path = tmp_path / "f.nnet"
+    net.to_nnet(path)
+    code = main(["verify", str(path), "--state-dim", "2", "--steps", "2", "--samples", "200", "--methods", "ibp"])
+    assert code == 0
+    assert "sound: every sample inside every box" in capsys.readouterr().out
+
+
 def test_compare_reports_exact_hull_inside_relaxed_boxes(capsys):
     code = main(["compare", "pendulum", "--steps", "2", "--eps", "0.5", "--methods", "recursion"])
     out = capsys.readouterr().out
@@ -43,7 +53,7 @@ def test_compare_reports_exact_hull_inside_relaxed_boxes(capsys):
 
 def test_bad_model_name_is_a_clear_exit(capsys):
     with pytest.raises(
-        SystemExit, match=re.escape("MODEL must be pendulum or dubins, a .npz or an .onnx file; got 'cart'")
+        SystemExit, match=re.escape("MODEL must be pendulum or dubins, or a .npz, .onnx or .nnet file; got 'cart'")
     ):
         main(["verify", "cart"])
 

@@ -262,6 +262,29 @@ class ReLUNetwork:
 
         return cls._from_ops(load_onnx_ops(path), source=f"ONNX file {str(path)!r}")
 
+    @classmethod
+    def from_nnet(cls, path: str | PathLike[str]) -> ReLUNetwork:
+        """Load a network from an NNet (``.nnet``) file, its normalization folded into the weights.
+
+        The network takes raw inputs and gives raw outputs. It equals the NNet function
+        exactly on the file's input box ``[mins, maxes]`` (NNet readers clip inputs to it;
+        clipping is not affine and is not folded): read that box with
+        ``milpreach.core.nnet.read_nnet(path).input_box``. See :mod:`milpreach.core.nnet`.
+        """
+        from milpreach.core.nnet import read_nnet
+
+        return read_nnet(path).network
+
+    def to_nnet(self, path: str | PathLike[str], input_box: Any = None) -> None:
+        """Write the network as an NNet file (means 0, ranges 1, ``input_box`` as mins/maxes).
+
+        :meth:`from_nnet` reads it back to the same weights; see
+        :func:`milpreach.core.nnet.write_nnet`.
+        """
+        from milpreach.core.nnet import write_nnet
+
+        write_nnet(self, path, input_box)
+
     def save(self, path: str | PathLike[str], **metadata: Any) -> None:
         """Write the network to ``.npz`` (``W0, b0, W1, b1, ...``), with optional metadata.
 
