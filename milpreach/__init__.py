@@ -30,7 +30,7 @@ from milpreach.core.network import ReLUNetwork
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box, HPolytope, Zonotope, pontryagin_difference
 from milpreach.core.version import __version__
-from milpreach.encoders import Encoding, EncodingMap, MILPModel, encode
+from milpreach.encoders import Encoding, EncodingMap, MILPModel, NetworkEncoding, encode, encode_network
 from milpreach.solvers import MILPResult, SolveStatus
 
 __all__ = [
@@ -46,6 +46,7 @@ __all__ = [
     "LinearBounds",
     "MILPModel",
     "MILPResult",
+    "NetworkEncoding",
     "ReLUNetwork",
     "ReachResult",
     "RobustTracking",
@@ -62,6 +63,7 @@ __all__ = [
     "cross_validate",
     "crown",
     "encode",
+    "encode_network",
     "errors",
     "ibp",
     "pontryagin_difference",

@@ -2,7 +2,8 @@
 
 ``encode(dyn, horizon, x0, controls)`` lowers the graph IR to a :class:`MILPModel` with an
 :class:`EncodingMap` back to (step, layer, neuron, role); ``condense(...)`` gives the same
-MILP with its equalities and stable neurons substituted (what exact reach solves).
+MILP with its equalities and stable neurons substituted (what exact reach solves);
+``encode_network(net, box)`` encodes a plain network the same way.
 """
 
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT
@@ -16,6 +17,7 @@ from milpreach.encoders.encoding import (
     EncodingStats,
     encode,
 )
+from milpreach.encoders.network import NetworkEncoding, encode_network
 from milpreach.milp.model import MILPModel
 
 __all__ = [
@@ -28,6 +30,8 @@ __all__ = [
     "EncodingMap",
     "EncodingStats",
     "MILPModel",
+    "NetworkEncoding",
     "condense",
     "encode",
+    "encode_network",
 ]
