@@ -12,6 +12,7 @@ from milpreach.analysis.verify import (
     check_soundness,
     recheck_solution,
 )
+from milpreach.analysis.vnnlib import PropertyResult, verify_property
 from milpreach.bounds import LinearBounds, crown, ibp
 from milpreach.bounds.reach import ReachResult, reach
 from milpreach.control import (
@@ -47,6 +48,7 @@ __all__ = [
     "MILPModel",
     "MILPResult",
     "NetworkEncoding",
+    "PropertyResult",
     "ReLUNetwork",
     "ReachResult",
     "RobustTracking",
@@ -71,4 +73,5 @@ __all__ = [
     "recheck_solution",
     "simulate",
     "systems",
+    "verify_property",
 ]

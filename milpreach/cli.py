@@ -1,4 +1,4 @@
-"""The ``milpreach`` command: reproduce the paper, verify and compare bounds, train models.
+"""The ``milpreach`` command: reproduce the paper, verify and compare bounds, decide VNN-LIB properties, train.
 
 Each subcommand is a thin layer over the Python API; see ``milpreach <command> --help``.
 """
@@ -127,6 +127,20 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_vnnlib(args: argparse.Namespace) -> int:
+    from milpreach.analysis.vnnlib import verify_property
+
+    net = _load_network(args.net, "NET must be")
+    result = verify_property(net, Path(args.prop), timeout=args.timeout)
+    print(f"{result.verdict} ({result.vnncomp}) by {result.method} in {result.time:.3f} s")
+    if result.counterexample is not None:
+        x, y = result.counterexample
+        print(f"counterexample: x = {np.array2string(x, precision=6)}, net(x) = {np.array2string(y, precision=6)}")
+    if args.out is not None:
+        Path(args.out).write_text(result.result_text())
+    return {"holds": 0, "violated": 1}.get(result.verdict, 2)
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from milpreach import experiments
 
@@ -186,6 +200,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem_options(p, ("per-step", "recursion", "unrolled"))
     p.add_argument("--time-limit", type=float, default=None, help="seconds per MILP (dual bounds after it)")
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser(
+        "vnnlib",
+        help="decide a VNN-LIB property for a network (exit 0 holds/unsat, 1 violated/sat, 2 unknown/timeout)",
+    )
+    p.add_argument("net", help="a .onnx, .nnet or .npz network file")
+    p.add_argument("prop", help="a .vnnlib property file (it asserts the unsafe region)")
+    p.add_argument("--timeout", type=float, default=None, help="seconds (default: none); unknown/timeout after it")
+    p.add_argument("--out", default=None, help="write the VNN-COMP result file (unsat | sat + counterexample | ...)")
+    p.set_defaults(func=_cmd_vnnlib)
 
     p = sub.add_parser("train", help="retrain a shipped NNDM from its recipe")
     p.add_argument("system", choices=_SYSTEM_NAMES)

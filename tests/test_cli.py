@@ -41,6 +41,31 @@ def test_verify_nnet_model(tmp_path, capsys):
     assert "sound: every sample inside every box" in capsys.readouterr().out
 
 
+def test_vnnlib_writes_the_competition_result(tmp_path, capsys):
+    net = ReLUNetwork([np.array([[1.0], [-1.0]]), np.array([[1.0, 1.0]])], [np.zeros(2), np.zeros(1)])  # |x|
+    net.to_nnet(tmp_path / "abs.nnet")
+    box = "(declare-const X_0 Real)\n(declare-const Y_0 Real)\n(assert (>= X_0 -1))\n(assert (<= X_0 1))\n"
+    (tmp_path / "safe.vnnlib").write_text(box + "(assert (>= Y_0 1.5))\n")
+    (tmp_path / "unsafe.vnnlib").write_text(box + "(assert (>= Y_0 0.5))\n")
+    out = tmp_path / "result.txt"
+    assert main(["vnnlib", str(tmp_path / "abs.nnet"), str(tmp_path / "safe.vnnlib"), "--out", str(out)]) == 0
+    assert out.read_text() == "unsat\n"
+    assert "holds (unsat)" in capsys.readouterr().out
+    code = main(
+        ["vnnlib", str(tmp_path / "abs.nnet"), str(tmp_path / "unsafe.vnnlib"), "--out", str(out), "--timeout", "10"]
+    )
+    assert code == 1
+    lines = out.read_text().splitlines()
+    assert lines[0] == "sat" and lines[1].startswith("((X_0 ") and lines[-1].startswith(" (Y_0 ")
+    x = float(lines[1].split()[1].rstrip(")"))
+    assert abs(x) >= 0.5 and -1 <= x <= 1
+
+
+def test_vnnlib_bad_net_suffix_is_a_clear_exit():
+    with pytest.raises(SystemExit, match=re.escape("NET must be a .npz, .onnx or .nnet file; got 'net.pt'.")):
+        main(["vnnlib", "net.pt", "p.vnnlib"])
+
+
 def test_compare_reports_exact_hull_inside_relaxed_boxes(capsys):
     code = main(["compare", "pendulum", "--steps", "2", "--eps", "0.5", "--methods", "recursion"])
     out = capsys.readouterr().out
@@ -74,7 +99,7 @@ def test_train_writes_a_loadable_model(tmp_path, capsys):
 
 def test_every_subcommand_has_help():
     parser = build_parser()
-    for command in ("reproduce", "verify", "compare", "train"):
+    for command in ("reproduce", "verify", "compare", "train", "vnnlib"):
         with pytest.raises(SystemExit) as exc:
             parser.parse_args([command, "--help"])
         assert exc.value.code == 0

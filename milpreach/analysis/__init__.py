@@ -1,4 +1,4 @@
-"""Analysis built on the encoders and solvers: exact reachability and the soundness reports.
+"""Analysis built on the encoders and solvers: exact reachability, soundness reports, VNN-LIB properties.
 
 Importing this package registers ``reach(method="exact")`` (:mod:`milpreach.analysis.exact`).
 """
@@ -12,15 +12,20 @@ from milpreach.analysis.verify import (
     check_soundness,
     recheck_solution,
 )
+from milpreach.analysis.vnnlib import PropertyResult, VnnlibProperty, parse_vnnlib, verify_property
 
 __all__ = [
     "InvariantCheck",
+    "PropertyResult",
     "SoundnessReport",
+    "VnnlibProperty",
     "check_condensed_solution",
     "check_exact_hull",
     "check_miqp",
     "check_solution",
     "check_soundness",
+    "parse_vnnlib",
     "reach_exact",
     "recheck_solution",
+    "verify_property",
 ]

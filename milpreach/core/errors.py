@@ -14,6 +14,7 @@ __all__ = [
     "ShapeError",
     "SolverError",
     "UnsupportedLayerError",
+    "UnsupportedSpecError",
     "ValidationError",
 ]
 
@@ -32,6 +33,10 @@ class ShapeError(MilpreachError, ValueError):
 
 class UnsupportedLayerError(MilpreachError, NotImplementedError):
     """A layer or ONNX operator that :class:`~milpreach.ReLUNetwork` cannot represent."""
+
+
+class UnsupportedSpecError(MilpreachError, NotImplementedError):
+    """A VNN-LIB construct outside the subset :func:`~milpreach.analysis.vnnlib.parse_vnnlib` reads."""
 
 
 class BigMError(MilpreachError, ValueError):
