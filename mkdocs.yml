@@ -104,6 +104,7 @@ nav:
       - 3. One robust MPC step: tutorials/03_robust_mpc_step.md
       - 4. Bring your own model: tutorials/04_bring_your_own_model.md
       - 5. Reproduce the paper: tutorials/05_reproduce_the_paper.md
+      - 6. Verify a downloaded network: tutorials/06_verify_a_downloaded_network.md
   - API reference:
       - reference/index.md
       - milpreach.core: reference/core.md
