@@ -12,6 +12,7 @@ from milpreach.analysis.verify import (
     check_soundness,
     recheck_solution,
 )
+from milpreach.analysis.vnnlib import PropertyResult, verify_property
 from milpreach.bounds import LinearBounds, crown, ibp
 from milpreach.bounds.reach import ReachResult, reach
 from milpreach.control import (
@@ -30,7 +31,7 @@ from milpreach.core.network import ReLUNetwork
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box, HPolytope, Zonotope, pontryagin_difference
 from milpreach.core.version import __version__
-from milpreach.encoders import Encoding, EncodingMap, MILPModel, encode
+from milpreach.encoders import Encoding, EncodingMap, MILPModel, NetworkEncoding, encode, encode_network
 from milpreach.solvers import MILPResult, SolveStatus
 
 __all__ = [
@@ -46,6 +47,8 @@ __all__ = [
     "LinearBounds",
     "MILPModel",
     "MILPResult",
+    "NetworkEncoding",
+    "PropertyResult",
     "ReLUNetwork",
     "ReachResult",
     "RobustTracking",
@@ -62,6 +65,7 @@ __all__ = [
     "cross_validate",
     "crown",
     "encode",
+    "encode_network",
     "errors",
     "ibp",
     "pontryagin_difference",
@@ -69,4 +73,5 @@ __all__ = [
     "recheck_solution",
     "simulate",
     "systems",
+    "verify_property",
 ]

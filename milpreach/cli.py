@@ -1,4 +1,4 @@
-"""The ``milpreach`` command: reproduce the paper, verify and compare bounds, train models.
+"""The ``milpreach`` command: reproduce the paper, verify and compare bounds, decide VNN-LIB properties, train.
 
 Each subcommand is a thin layer over the Python API; see ``milpreach <command> --help``.
 """
@@ -25,9 +25,22 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers; got {text!r}") from None
 
 
-def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any | None]:
-    """An NNDM from a shipped system name or a .npz/.onnx file, and the System if shipped."""
+def _load_network(spec: str, what: str) -> Any:
+    """A ReLUNetwork from a .npz, .onnx or .nnet file."""
     from milpreach.core.network import ReLUNetwork
+
+    path = Path(spec)
+    if path.suffix == ".onnx":
+        return ReLUNetwork.from_onnx(path)
+    if path.suffix == ".npz":
+        return ReLUNetwork.load(path)
+    if path.suffix == ".nnet":
+        return ReLUNetwork.from_nnet(path)
+    raise SystemExit(f"{what} a .npz, .onnx or .nnet file; got {spec!r}.")
+
+
+def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any | None]:
+    """An NNDM from a shipped system name or a .npz/.onnx/.nnet file, and the System if shipped."""
     from milpreach.core.nndm import NNDM
 
     if spec in _SYSTEM_NAMES:
@@ -35,13 +48,7 @@ def _load_model(spec: str, state_dim: int | None, dt: float) -> tuple[Any, Any |
 
         system = systems.pendulum() if spec == "pendulum" else systems.dubins_car()
         return system.dyn, system
-    path = Path(spec)
-    if path.suffix == ".onnx":
-        net = ReLUNetwork.from_onnx(path)
-    elif path.suffix == ".npz":
-        net = ReLUNetwork.load(path)
-    else:
-        raise SystemExit(f"MODEL must be {' or '.join(_SYSTEM_NAMES)}, a .npz or an .onnx file; got {spec!r}.")
+    net = _load_network(spec, f"MODEL must be {' or '.join(_SYSTEM_NAMES)}, or")
     if state_dim is None:
         if net.n_out >= net.n_in:
             raise SystemExit(f"--state-dim is required: {spec} has {net.n_in} inputs and {net.n_out} outputs.")
@@ -124,6 +131,20 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_vnnlib(args: argparse.Namespace) -> int:
+    from milpreach.analysis.vnnlib import verify_property
+
+    net = _load_network(args.net, "NET must be")
+    result = verify_property(net, Path(args.prop), timeout=args.timeout)
+    print(f"{result.verdict} ({result.vnncomp}) by {result.method} in {result.time:.3f} s")
+    if result.counterexample is not None:
+        x, y = result.counterexample
+        print(f"counterexample: x = {np.array2string(x, precision=6)}, net(x) = {np.array2string(y, precision=6)}")
+    if args.out is not None:
+        Path(args.out).write_text(result.result_text())
+    return {"holds": 0, "violated": 1}.get(result.verdict, 2)
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from milpreach import experiments
 
@@ -148,7 +169,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _add_problem_options(p: argparse.ArgumentParser, methods: Sequence[str]) -> None:
-    p.add_argument("model", help="pendulum | dubins | a .npz network file | an .onnx file")
+    p.add_argument("model", help="pendulum | dubins | a .npz, .onnx or .nnet network file")
     p.add_argument("--state-dim", type=int, default=None, help="state size n_x (default: the network's outputs)")
     p.add_argument("--dt", type=float, default=0.1, help="sampling time (default 0.1)")
     p.add_argument("--x0", type=_floats, default=None, help="initial state center, comma-separated")
@@ -183,6 +204,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem_options(p, ("per-step", "recursion", "unrolled"))
     p.add_argument("--time-limit", type=float, default=None, help="seconds per MILP (dual bounds after it)")
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser(
+        "vnnlib",
+        help="decide a VNN-LIB property for a network (exit 0 holds/unsat, 1 violated/sat, 2 unknown/timeout)",
+    )
+    p.add_argument("net", help="a .onnx, .nnet or .npz network file")
+    p.add_argument("prop", help="a .vnnlib property file (it asserts the unsafe region)")
+    p.add_argument("--timeout", type=float, default=None, help="seconds (default: none); unknown/timeout after it")
+    p.add_argument("--out", default=None, help="write the VNN-COMP result file (unsat | sat + counterexample | ...)")
+    p.set_defaults(func=_cmd_vnnlib)
 
     from milpreach.systems.base import UNICYCLE_SIZES
 

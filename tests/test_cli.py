@@ -31,6 +31,41 @@ def test_verify_npz_model_with_state_dim(tmp_path, capsys):
     assert "unrolled" in capsys.readouterr().out
 
 
+def test_verify_nnet_model(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    net = ReLUNetwork([rng.normal(size=(6, 3)), rng.normal(size=(2, 6))], [rng.normal(size=6), np.zeros(2)])
+    path = tmp_path / "f.nnet"
+    net.to_nnet(path)
+    code = main(["verify", str(path), "--state-dim", "2", "--steps", "2", "--samples", "200", "--methods", "ibp"])
+    assert code == 0
+    assert "sound: every sample inside every box" in capsys.readouterr().out
+
+
+def test_vnnlib_writes_the_competition_result(tmp_path, capsys):
+    net = ReLUNetwork([np.array([[1.0], [-1.0]]), np.array([[1.0, 1.0]])], [np.zeros(2), np.zeros(1)])  # |x|
+    net.to_nnet(tmp_path / "abs.nnet")
+    box = "(declare-const X_0 Real)\n(declare-const Y_0 Real)\n(assert (>= X_0 -1))\n(assert (<= X_0 1))\n"
+    (tmp_path / "safe.vnnlib").write_text(box + "(assert (>= Y_0 1.5))\n")
+    (tmp_path / "unsafe.vnnlib").write_text(box + "(assert (>= Y_0 0.5))\n")
+    out = tmp_path / "result.txt"
+    assert main(["vnnlib", str(tmp_path / "abs.nnet"), str(tmp_path / "safe.vnnlib"), "--out", str(out)]) == 0
+    assert out.read_text() == "unsat\n"
+    assert "holds (unsat)" in capsys.readouterr().out
+    code = main(
+        ["vnnlib", str(tmp_path / "abs.nnet"), str(tmp_path / "unsafe.vnnlib"), "--out", str(out), "--timeout", "10"]
+    )
+    assert code == 1
+    lines = out.read_text().splitlines()
+    assert lines[0] == "sat" and lines[1].startswith("((X_0 ") and lines[-1].startswith(" (Y_0 ")
+    x = float(lines[1].split()[1].rstrip(")"))
+    assert abs(x) >= 0.5 and -1 <= x <= 1
+
+
+def test_vnnlib_bad_net_suffix_is_a_clear_exit():
+    with pytest.raises(SystemExit, match=re.escape("NET must be a .npz, .onnx or .nnet file; got 'net.pt'.")):
+        main(["vnnlib", "net.pt", "p.vnnlib"])
+
+
 def test_compare_reports_exact_hull_inside_relaxed_boxes(capsys):
     code = main(["compare", "pendulum", "--steps", "2", "--eps", "0.5", "--methods", "recursion"])
     out = capsys.readouterr().out
@@ -43,7 +78,7 @@ def test_compare_reports_exact_hull_inside_relaxed_boxes(capsys):
 
 def test_bad_model_name_is_a_clear_exit(capsys):
     with pytest.raises(
-        SystemExit, match=re.escape("MODEL must be pendulum or dubins, a .npz or an .onnx file; got 'cart'")
+        SystemExit, match=re.escape("MODEL must be pendulum or dubins, or a .npz, .onnx or .nnet file; got 'cart'")
     ):
         main(["verify", "cart"])
 
@@ -64,7 +99,7 @@ def test_train_writes_a_loadable_model(tmp_path, capsys):
 
 def test_every_subcommand_has_help():
     parser = build_parser()
-    for command in ("reproduce", "verify", "compare", "train"):
+    for command in ("reproduce", "verify", "compare", "train", "vnnlib"):
         with pytest.raises(SystemExit) as exc:
             parser.parse_args([command, "--help"])
         assert exc.value.code == 0
