@@ -1,4 +1,4 @@
-"""cross_validate: DESIGN.md's invariants 2-5 on shipped and random models, the report, broken solvers, bad input."""
+"""cross_validate: invariants 2-5 on shipped and random models, the report, broken solvers, bad input."""
 
 from __future__ import annotations
 

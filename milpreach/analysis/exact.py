@@ -161,10 +161,8 @@ class _Exact:
         """Branching scores for objective ``c`` (the condensed encoding only): how far each
         unstable ReLU's LP output exceeds the ReLU of its pre-activation, times the duals of
         the rows that bound it from above (what the LP gains from relaxing it), plus a little
-        of the objective's own weight on it to break ties.
-
-        Measured against the most fractional binary (without the ideal rows): 25-30% fewer
-        LPs on the shipped DubinsCar (N = 1, 2), 4x fewer on random 3-12-12-2 NNDMs.
+        of the objective's own weight on it to break ties. It needs fewer LPs than the most
+        fractional binary (benchmarks/README.md, "Design measurements").
         """
         enc = self.enc
         if not isinstance(enc, CondensedEncoding) or enc.n_binaries == 0:
@@ -407,8 +405,7 @@ def reach_exact(
                 start = points[pid] if warm_start and pid >= 0 else None
                 # A new objective: the root LP starts from HiGHS's slack basis, which is
                 # dual feasible for it, not from the last LP's optimum for another objective
-                # (measured on the shipped DubinsCar hull: 61 instead of 77 root simplex
-                # iterations, 5-8% of the hull's time).
+                # (fewer simplex iterations at the root).
                 solver.reset_basis()
                 res = solver.solve(
                     c,

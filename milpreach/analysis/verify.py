@@ -410,7 +410,7 @@ def check_soundness(
 
 
 # ======================================================================================
-# Exact-encoding invariants (DESIGN.md, invariants 1, 4 and 5)
+# Exact-encoding invariants 1, 4 and 5 (docs/guide/cross-validation.md)
 #
 # Owned by the encoders/solvers side; self-contained (its own imports are local, so
 # importing milpreach.analysis.verify does not import the MILP machinery).

@@ -1,4 +1,4 @@
-"""Cross-validation of the MPC formulations and solvers at one state (DESIGN.md's invariants 2-5).
+"""Cross-validation of the MPC formulations and solvers at one state (invariants 2-5 of docs/guide/cross-validation.md).
 
 :func:`cross_validate` solves one step with every (formulation, solver) pair and checks that
 the answers agree where the mathematics says they must; :func:`adversary` is the worst-case
@@ -150,7 +150,7 @@ def cross_validate(
     *,
     options: Mapping[Pair, Mapping[str, Any]] | None = None,
 ) -> CrossValidation:
-    r"""Solve one step with every (formulation, solver) pair and check DESIGN.md's invariants.
+    r"""Solve one step with every (formulation, solver) pair and check the cross-validation invariants.
 
     Each pair gets a fresh :class:`~milpreach.control.mpc.MPC` (so the tube linearizes at
     ``u = 0`` for both solvers) and solves at ``(x, refs)``. The IPOPT pairs run first, and

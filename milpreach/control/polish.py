@@ -194,13 +194,11 @@ def kink_probe(
 ) -> FloatArray | None:
     r"""A point just across a nearby ReLU kink where the step objective is lower than at ``u``, or None.
 
-    IPOPT can converge to the minimum of one activation region lying a hair from a kink
-    (measured on the car at eps = 0.001: 6 of 400 steps, 1e-6 to 1e-4 above the optimum,
-    the nearest kink 0.001-0.033 away in a control range of 10): stationary there, yet the
-    neighbouring region goes lower. For the ``nearest`` region faces within ``reach`` times the widest control range
-    of ``u`` (:func:`affine_piece`), the objective is evaluated 2 and 10 times the face's
-    distance across it; the best probe below the objective at ``u`` is returned, for
-    :func:`polish_piecewise` to descend from.
+    IPOPT can converge to the minimum of one activation region lying a hair from a kink:
+    stationary there, yet the neighbouring region goes lower. For the ``nearest`` region
+    faces within ``reach`` times the widest control range of ``u`` (:func:`affine_piece`),
+    the objective is evaluated 2 and 10 times the face's distance across it; the best probe
+    below the objective at ``u`` is returned, for :func:`polish_piecewise` to descend from.
 
     Parameters
     ----------

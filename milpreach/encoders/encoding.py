@@ -43,7 +43,7 @@ BOUND_METHODS = ("ibp", "crown", "unrolled", "obbt")
 _NO_LAYER = -1
 
 #: The unrolled graphs built so far, per NNDM (immutable) and horizon: the encoders read them
-#: and never change them, and rebuilding one costs ~40 us of a ~4 ms one-step exact hull.
+#: and never change them, and rebuilding one is a noticeable part of a small exact hull.
 _GRAPHS: weakref.WeakKeyDictionary[NNDM, dict[int, HorizonGraph]] = weakref.WeakKeyDictionary()
 
 

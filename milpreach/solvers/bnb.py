@@ -1,8 +1,8 @@
 """LP-based branch and bound on a :class:`~milpreach.solvers.highs.HighsSolver`'s model.
 
 For the small MILPs of ReLU encodings (a handful of unstable neurons), HiGHS's MIP solver
-spends ~10 ms per call in set-up, presolve and root work while each LP re-solve costs
-~0.2 ms; branching on the binaries over warm-started HiGHS LPs closes them in a few LPs.
+spends far longer per call in set-up, presolve and root work than an LP re-solve costs;
+branching on the binaries over warm-started HiGHS LPs closes them in a few LPs.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def branch_and_bound(
     solver._use_relaxation()  # kept relaxed afterwards: a MIP solve restores integrality itself
     h.setOptionValue("time_limit", math.inf)  # a limit left by an earlier solve must not cut an LP short
     # Node LPs re-solve from the previous basis, where HiGHS skips presolve anyway; off, it is
-    # skipped on the first LP of a fresh model too (measured ~0.1 ms of a ~0.3 ms first LP).
+    # skipped on the first LP of a fresh model too, where it costs a large part of the LP.
     presolve = h.getOptionValue("presolve")[1]
     h.setOptionValue("presolve", "off")
     t0 = time.perf_counter()

@@ -46,8 +46,8 @@ __all__ = [
 _INF = highspy.kHighsInf
 
 #: LPs that ``method="auto"`` spends in milpreach's branch and bound before handing the
-#: MILP to HiGHS's MIP solver (measured on random 2x12 ReLU encodings with up to 20
-#: binaries: 3 to 10x faster than HiGHS's MIP, at most ~160 LPs).
+#: MILP to HiGHS's MIP solver: small encodings close well within it and faster than a MIP
+#: solve; larger ones are better served by HiGHS's cuts and heuristics.
 AUTO_BNB_NODES = 400
 
 
@@ -216,8 +216,8 @@ class HighsSolver:
 
     Integrality reaches HiGHS when a MIP solve needs it: LP solves (``relax=True``, the
     branch and bound's node LPs) drop it from the HiGHS model once and leave it dropped
-    until the next MIP solve, so a run of LPs does not toggle it each time
-    (``changeColsIntegrality`` took 36 us a call in highspy 1.15).
+    until the next MIP solve, so a run of LPs does not toggle it (``changeColsIntegrality``
+    costs as much as a small LP re-solve).
     """
 
     def __init__(self, model: MILPModel, options: Mapping[str, Any] | None = None) -> None:
@@ -485,7 +485,7 @@ class HighsSolver:
             (:func:`~milpreach.solvers.bnb.branch_and_bound`) over this model's HiGHS LPs.
             ``"auto"``: branch and bound for up to :data:`AUTO_BNB_NODES` LPs, then HiGHS's
             MIP warm-started from its incumbent (small ReLU MILPs close in a few LPs, far
-            below HiGHS's ~10 ms set-up per MIP; large ones need HiGHS's cuts).
+            below HiGHS's set-up time per MIP; large ones need HiGHS's cuts).
         heuristic, branching : callable, optional
             A primal heuristic and a branching score for the branch and bound (see
             :func:`~milpreach.solvers.bnb.branch_and_bound`); unused by ``"mip"``.

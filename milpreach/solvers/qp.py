@@ -765,10 +765,9 @@ def sparse_qp_lower_bound(
     rhs = np.concatenate([e, b, hi, -lo])
     settings = clarabel.DefaultSettings()  # type: ignore[attr-defined]
     settings.verbose = False
-    # looser than the dense QPs' 1e-10: only the certified bound below is used, and its
-    # loss of tightness (about the tolerance) costs no cells, while the last interior-point
-    # iterations do cost time (measured: 10-13% of two 3-hidden-layer N = 3 steps whose
-    # cells are mostly triangle QPs, the same cells)
+    # looser than the dense QPs': only the certified bound below is used, and its loss of
+    # tightness (about the tolerance) costs no cells, while the last interior-point
+    # iterations do cost time
     settings.tol_gap_abs = tol.CLARABEL_CERTIFIED
     settings.tol_gap_rel = tol.CLARABEL_CERTIFIED
     settings.tol_feas = tol.CLARABEL_CERTIFIED_FEASIBILITY

@@ -192,13 +192,9 @@ class HighsStep(TemplateStep):
     time_limit : float, optional
         Seconds per step. None (the default): no limit, the search runs until its gap
         closes, so an ``exact`` answer is exact and the same on a fast machine and on a
-        loaded one. Most steps close in well under a second, but at ``N = 3`` with two
-        controls on a deep network (three hidden layers of 16, every neuron unstable over
-        the control box) a step takes thousands of cells and seconds to a minute (measured
-        on four such steps: 1.9-49 s CPU, 6 500-22 500 cells; the triangle relaxation
-        bound switches on once the open cells stop decreasing after 8 000 cells); a
-        real-time loop should pass a
-        limit (or ``node_limit``, the deterministic budget). A step stopped by it is
+        loaded one. Past ``N = 1`` on deep networks whose neurons are unstable over the
+        control box a step can take thousands of cells (benchmarks/results.md); a
+        real-time loop should pass a limit (or ``node_limit``, the deterministic budget). A step stopped by it is
         ``FEASIBLE`` when a certified incumbent exists: that point is applied, ``cost``
         and ``upper_bound`` are its cost, ``lower_bound`` is the proven bound,
         ``info["search_status"]`` is ``"time_limit"`` and ``info["message"]`` says so;

@@ -100,11 +100,9 @@ def _square(name: str, value: ArrayLike) -> FloatArray:
 
 
 # ====================================================================== small LAPACK calls
-# numpy.linalg's routines on 2x2 to 5x5 matrices spend most of their time in Python
-# (about 4-11 us against 1-4 us): the same LAPACK routines are called here through SciPy's
-# wrappers, on the finite inputs of this module. On this build NumPy's and SciPy's
-# OpenBLAS give the same bits for these calls (checked on 20 000 random matrices each);
-# in general they agree to rounding.
+# numpy.linalg's routines on 2x2 to 5x5 matrices spend most of their time in Python: the
+# same LAPACK routines are called here through SciPy's wrappers, on the finite inputs of
+# this module. NumPy's and SciPy's OpenBLAS agree on these calls to rounding.
 @functools.cache
 def _lapack() -> Any:
     from scipy.linalg import lapack
@@ -187,7 +185,7 @@ def _dlqr_checked(
 ) -> tuple[FloatArray, FloatArray, float]:
     """:func:`dlqr` on checked inputs (shapes, symmetry, ``R > 0``); also the spectral radius of ``A + B K``.
 
-    The tube checks ``Q`` and ``R`` once per problem, not once per step (about 60 us).
+    The tube checks ``Q`` and ``R`` once per problem, not once per step.
     ``P`` is SciPy's ``solve_discrete_are`` (already symmetric: it returns ``(x + x^T) / 2``).
     """
     from scipy.linalg import solve_discrete_are
@@ -294,7 +292,7 @@ def _facets(G: FloatArray) -> tuple[FloatArray, FloatArray]:
     if G.shape == (n, n):
         # n generators spanning R^n (the tube's B W widened by the missing directions):
         # G [-1, 1]^n = {x : |G^-1 x| <= 1}, without the facet enumeration of
-        # to_hpolytope (130 us); eq. (11) divides each normal by its offset, so the
+        # to_hpolytope; eq. (11) divides each normal by its offset, so the
         # scaling of the normals does not change alpha
         return _solve(G, _identity(n)), np.ones(n)  # np.linalg.inv(G): dgesv with the identity
     P = Zonotope._trusted(np.zeros(G.shape[0]), G).to_hpolytope()

@@ -57,7 +57,7 @@ def _tightened_empty(P: HPolytope, shrink: FloatArray) -> bool:
 
     A witness first: when the origin satisfies every row (the usual case, ``X`` holds the
     origin and ``Z`` is small) the set is not empty, without the feasibility LP that
-    ``pontryagin_difference`` solves (about 1 ms by HiGHS, 13 ms under load).
+    ``pontryagin_difference`` solves.
     """
     if np.all(shrink <= P.h):
         return False
