@@ -471,19 +471,6 @@ class TubeHighs(TubeStep, HighsStep):
 
     options: ClassVar[tuple[str, ...]] = (*HighsStep.options, *TubeStep.tube_options)
 
-    def __init__(
-        self,
-        prob: RobustTracking,
-        *,
-        mrpi_epsilon: float = 1e-2,
-        mrpi_relative: bool = True,
-        mrpi_max_terms: int = 5000,
-        set_cache: int = 64,
-        **options: Any,
-    ) -> None:
-        self._init_tube(mrpi_epsilon, mrpi_relative, mrpi_max_terms, set_cache)
-        super().__init__(prob, **options)
-
     def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> HighsPrepared:
         found, set_time, cached = self._tube_sets(x, context.u_prev)
         if isinstance(found, str):

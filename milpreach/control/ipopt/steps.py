@@ -607,19 +607,6 @@ class TubeIpopt(TubeStep, IpoptStep):
 
     options: ClassVar[tuple[str, ...]] = (*IpoptStep.options, *TubeStep.tube_options)
 
-    def __init__(
-        self,
-        prob: RobustTracking,
-        *,
-        mrpi_epsilon: float = 1e-2,
-        mrpi_relative: bool = True,
-        mrpi_max_terms: int = 5000,
-        set_cache: int = 64,
-        **options: Any,
-    ) -> None:
-        self._init_tube(mrpi_epsilon, mrpi_relative, mrpi_max_terms, set_cache)
-        super().__init__(prob, **options)
-
     def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
         import casadi as ca
 

@@ -52,9 +52,21 @@ class TubeStep:
 
     prob: RobustTracking
 
-    def _init_tube(
-        self, mrpi_epsilon: float = 1e-2, mrpi_relative: bool = True, mrpi_max_terms: int = 5000, set_cache: int = 64
+    def __init__(
+        self,
+        prob: RobustTracking,
+        *,
+        mrpi_epsilon: float = 1e-2,
+        mrpi_relative: bool = True,
+        mrpi_max_terms: int = 5000,
+        set_cache: int = 64,
+        **options: Any,
     ) -> None:
+        # first in the MRO of a tube step: the solver's step class takes the other options
+        self._init_tube(mrpi_epsilon, mrpi_relative, mrpi_max_terms, set_cache)
+        super().__init__(prob, **options)  # type: ignore[call-arg]
+
+    def _init_tube(self, mrpi_epsilon: float, mrpi_relative: bool, mrpi_max_terms: int, set_cache: int) -> None:
         self.mrpi_epsilon = check_positive_float("mrpi_epsilon", mrpi_epsilon)
         if not isinstance(mrpi_relative, bool):
             raise ValidationError(f"`mrpi_relative` must be True or False; got {mrpi_relative!r}.")
