@@ -267,7 +267,7 @@ def test_options_are_validated() -> None:
         TypeError,
         match=re.escape(
             "the ('reach', 'ipopt') formulation got unexpected option(s) foo; its options are "
-            "check_tol, hessian, ipopt, max_iter, polish, warm_start."
+            "check_tol, hessian, ipopt, max_iter, method, polish, warm_start."
         ),
     ):
         MPC(prob, "reach", "ipopt", foo=1)
@@ -830,7 +830,7 @@ def test_reach_nlp_on_an_sx_graph_takes_the_same_steps() -> None:
         Xf=Box([-0.9, -0.9], [0.9, 0.9]),
     )
     refs = np.tile([1.5, 1.5], (4, 1))  # outside X: the constraints bind
-    solvers = [ipopt_steps.ReachIpopt(prob), ReachSX(prob)]
+    solvers = [ipopt_steps.ReachIpopt(prob, method="ipopt"), ReachSX(prob, method="ipopt")]
     assert [s._nlp.get_function("nlp_g").class_name() for s in solvers] == ["MXFunction", "SXFunction"]
     previous: list[Any] = [None, None]
     x = np.array([0.3, -0.2])

@@ -30,6 +30,7 @@ __all__ = [
     "bounds_violation",
     "kink_probe",
     "n_state_rows",
+    "piece_cost",
     "polish_piecewise",
     "state_rows_on_piece",
     "state_violation",
@@ -50,7 +51,7 @@ def affine_piece(prob: RobustTracking, x: FloatArray, u: FloatArray, active: Flo
     return prob.dyn._affine_region(x, u, None, pattern)
 
 
-def _piece_cost(prob: RobustTracking, piece: AffinePiece, refs: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+def piece_cost(prob: RobustTracking, piece: AffinePiece, refs: FloatArray) -> tuple[FloatArray, FloatArray, float]:
     """``(H, g, c)`` with the step objective ``û' H û + g' û + c`` on ``piece`` (H symmetric PSD)."""
     N, nu = prob.horizon, prob.control_dim
     n = N * nu
@@ -157,7 +158,7 @@ def polish_piecewise(
     h = qp_highs() if highs is None else highs
     for count in range(1, max_pieces + 1):
         piece = affine_piece(prob, x, best, active)
-        H, g, _ = _piece_cost(prob, piece, refs)
+        H, g, _ = piece_cost(prob, piece, refs)
         A, b = piece.A, piece.b
         if rows is not None:
             A_f, b_f = rows(piece)

@@ -22,7 +22,7 @@ from milpreach.core.errors import MissingDependencyError, ValidationError
 from milpreach.core.validation import FloatArray
 from milpreach.solvers.highs import new_highs, solve_dense_qp
 
-__all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound", "sparse_qp_lower_bound"]
+__all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound", "dense_qp", "sparse_qp_lower_bound"]
 
 #: Names accepted by the ``qp`` option of the HiGHS step solvers.
 QP_BACKENDS = ("highs", "clarabel")
@@ -705,6 +705,48 @@ def clarabel_dense_qp(
         return status, None, None
     u = np.clip(np.array(sol.x, dtype=np.float64), lo, hi)
     return status, u, np.array(sol.z, dtype=np.float64)[:m]
+
+
+def dense_qp(
+    H: FloatArray, f: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """``argmin ½ x'Hx + f'x`` s.t. ``lo <= x <= hi``, ``A x <= b`` (``H`` positive definite).
+
+    daqp (a dual active-set method: tens of microseconds for the few dozen variables and
+    rows of a trust-region step) when it is installed and solves it; Clarabel otherwise.
+
+    Returns
+    -------
+    (x, lam) or None
+        The solution ``(n,)`` and the row multipliers ``(m,)`` (``>= 0``); None when the QP
+        is infeasible or neither solver answers.
+    """
+    try:
+        import daqp
+    except ImportError:
+        daqp = None
+    n, m = H.shape[0], A.shape[0]
+    if daqp is not None:
+        upper = np.concatenate([hi, b])
+        lower = np.concatenate([lo, np.full(m, -1e30)])
+        x, _, flag, info = daqp.solve(
+            np.ascontiguousarray(H),
+            np.ascontiguousarray(f),
+            np.ascontiguousarray(A),
+            upper,
+            lower,
+            np.zeros(n + m, dtype=np.int32),
+        )
+        if flag in (1, 2):  # optimal, soft optimal
+            lam = np.maximum(np.asarray(info["lam"], dtype=np.float64)[n:], 0.0)
+            return np.clip(np.asarray(x, dtype=np.float64), lo, hi), lam
+        if flag == -1:  # primal infeasible
+            return None
+    try:
+        _, x, lam = clarabel_dense_qp(H / 2.0, f, lo, hi, A, b)
+    except MissingDependencyError:
+        return None
+    return None if x is None or lam is None else (x, np.maximum(lam, 0.0))
 
 
 def _clarabel_solve(

@@ -11,12 +11,12 @@ import threading
 import time
 from abc import abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
 
-from milpreach.bounds.reach import reach_boxes
+from milpreach.bounds.recursion import ReachResult
 from milpreach.control.ipopt.casadi_crown import nominal_rollout_sx, reach_function
 from milpreach.control.mpc import StepContext, register
 from milpreach.control.polish import (
@@ -37,13 +37,23 @@ from milpreach.control.problem import (
     state_constraint_blocks,
 )
 from milpreach.control.results import StepResult, StepStatus
+from milpreach.control.scp import ReachRows, reach_at, scp_reach
 from milpreach.control.step import Candidate, Check, PreparedStep, TemplateStep, nominal_rollout
 from milpreach.control.tube.step import TubeStep
 from milpreach.core.errors import ValidationError
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, check_positive_float, check_positive_int
 
-__all__ = ["IpoptPrepared", "IpoptStep", "NaiveIpopt", "ReachIpopt", "ReachLinearIpopt", "TubeIpopt"]
+__all__ = [
+    "AUTO_IPOPT_SIZE",
+    "REACH_METHODS",
+    "IpoptPrepared",
+    "IpoptStep",
+    "NaiveIpopt",
+    "ReachIpopt",
+    "ReachLinearIpopt",
+    "TubeIpopt",
+]
 
 # IPOPT return statuses (CasADi's ``stats()["return_status"]``) that mean "converged".
 _IPOPT_CONVERGED = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
@@ -204,8 +214,6 @@ class IpoptStep(TemplateStep):
         ipopt: dict[str, Any] | None = None,
         **unknown: Any,
     ) -> None:
-        import casadi as ca
-
         self._reject_unknown(unknown)
         super().__init__(prob)
         if hessian not in _HESSIANS:
@@ -225,6 +233,24 @@ class IpoptStep(TemplateStep):
         self.blocks = state_constraint_blocks(prob)
         self.tight_controls = prob.tightened_controls()
         self.h = np.concatenate([P.h for P, _ in self.blocks])
+        self._ipopt_options = ipopt
+        self._nlp: Any = None
+        self._call: _BufferedFunction | None = None  # made on first solve (and after unpickling)
+        self._lam_x: FloatArray | None = None
+        self._lam_g: FloatArray | None = None
+        self._qp: Any = None  # the polish's HiGHS instance, made on first use
+        if self._builds_nlp():
+            self._build_nlp()
+
+    def _builds_nlp(self) -> bool:
+        """Whether the constructor builds the NLP (ReachIpopt's SCP path does without it)."""
+        return True
+
+    def _build_nlp(self) -> None:
+        """Build the CasADi ``nlpsol`` of the step (once per controller)."""
+        import casadi as ca
+
+        prob, ipopt, warm_start, hessian = self.prob, self._ipopt_options, self.warm_start, self.hessian
         N, nx, nu = prob.horizon, prob.state_dim, prob.control_dim
         Sym = getattr(ca, self.symbolic)
         u = Sym.sym("u", N * nu)
@@ -272,10 +298,6 @@ class IpoptStep(TemplateStep):
             msg = str(exc).strip().splitlines()[-1]
             raise ValidationError(f"IPOPT rejected the options {sorted(ipopt or {})}: {msg}") from None
         self._n_g = int(g.shape[0])
-        self._call: _BufferedFunction | None = None  # made on first solve (and after unpickling)
-        self._lam_x: FloatArray | None = None
-        self._lam_g: FloatArray | None = None
-        self._qp: Any = None  # the polish's HiGHS instance, made on first use
 
     # ------------------------------------------------------------------ formulation hooks
     def _n_extra(self) -> int:
@@ -441,28 +463,73 @@ class IpoptStep(TemplateStep):
         return cand, cand_check, local
 
 
+#: Paths of the reach step (:class:`ReachIpopt`'s ``method``).
+REACH_METHODS = ("auto", "scp", "ipopt")
+
+#: ``method="auto"`` starts with IPOPT when the network's hidden neurons times the horizon
+#: are at most this (the shipped 2x32 models up to N = 5, where IPOPT converges in 1-4
+#: iterations a step); larger steps, and a controller whose IPOPT step ran into its
+#: iteration limit, take the SCP path (benchmarks/results.md, "reach step scaling").
+AUTO_IPOPT_SIZE = 320
+
+
 @register("reach", "ipopt")
 class ReachIpopt(IpoptStep):
-    r"""The paper's Problem 3 by IPOPT: :math:`R_i(x_k, \hat u) \subseteq X`, :math:`\hat u_i \in U \ominus W`.
+    r"""The paper's Problem 3: :math:`R_i(x_k, \hat u) \subseteq X`, :math:`\hat u_i \in U \ominus W`.
 
     .. math::
         \min_{\hat u}\ \text{(Problem 3 cost on } \hat x = \text{NNDM rollout)}
         \quad\text{s.t.}\quad H_+ \overline R_i + H_- \underline R_i \le h\ (i = 1..N),
         \quad \hat u_i \in U \ominus W
 
-    with ``R_i`` the recursion boxes (Theorem 1 + Corollary 1) over ``[û ± eps]`` built as
-    CasADi expressions (:mod:`milpreach.control.ipopt.casadi_crown`); ``X_f`` adds its rows at
-    ``i = N``. After each solve the boxes are recomputed with numpy ``reach`` at the
-    solution: ``info["casadi_numpy_gap"]`` (expected <= 1e-9) and ``info["violation"]``
-    (the worst ``H_+ \overline R + H_- \underline R - h``) are recorded, and a solution
-    whose violation exceeds ``check_tol`` is not applied.
+    with ``R_i`` the recursion boxes (Theorem 1 + Corollary 1) over ``[û ± eps]``; ``X_f``
+    adds its rows at ``i = N``. Two paths solve it:
 
-    The NLP is a CasADi ``MX`` graph (matrix operations): against the scalar ``SX`` graph
-    in the same closed loops (shipped models, same answers to 1e-13), a step takes 0.7-0.8x
-    the time at N = 1 and 0.4-0.5x at N = 3, and the controller builds 3-20x faster.
+    * ``"ipopt"``: the boxes as CasADi expressions
+      (:mod:`milpreach.control.ipopt.casadi_crown`), differentiated by IPOPT at every
+      iterate. ``info["casadi_numpy_gap"]`` (expected <= 1e-9) compares them with numpy's
+      at the solution. The NLP is a CasADi ``MX`` graph: against the scalar ``SX`` graph
+      (shipped models, same answers to 1e-13) a step takes 0.7-0.8x the time at N = 1 and
+      0.4-0.5x at N = 3, and the controller builds 3-20x faster.
+    * ``"scp"``: sequential convex programming (:func:`milpreach.control.scp.scp_reach`):
+      one numpy recursion per iteration linearizes the constraints (relaxations frozen),
+      the rollout's activation region gives the cost as a QP, and a point is taken only
+      when the numpy recursion there is feasible and the cost lower. Its cost grows with
+      the CROWN passes it needs, not with a differentiated graph of them; no CasADi graph
+      is built.
+
+    Either way the sets in the result are numpy's recursion at the returned controls,
+    ``info["violation"]`` is the worst ``H_+ \overline R + H_- \underline R - h`` there,
+    and a solution violating by more than ``check_tol`` is not applied (fallback).
+    ``info["path"]`` says which path the step took; ``info["iterations"]`` its iterations
+    (IPOPT's, or the SCP's QP iterations with ``info["scp_status"]``: ``"converged"``,
+    ``"stalled"``, ``"infeasible"`` or ``"iteration_limit"``).
+
+    Parameters
+    ----------
+    prob : RobustTracking
+    method : {"auto", "scp", "ipopt"}
+        The path. ``"auto"`` (default): IPOPT when the network's hidden neurons times the
+        horizon are at most :data:`AUTO_IPOPT_SIZE`, until an IPOPT step of this controller
+        ends at its iteration limit; SCP otherwise (then no CasADi graph is built).
+    **options
+        Those of :class:`IpoptStep`; ``max_iter`` and ``warm_start`` serve both paths.
     """
 
     symbolic = "MX"
+    options: ClassVar[tuple[str, ...]] = tuple(sorted((*IpoptStep.options, "method")))
+
+    def __init__(self, prob: RobustTracking, *, method: str = "auto", **options: Any) -> None:
+        if method not in REACH_METHODS:
+            raise ValidationError(f"`method` must be one of {', '.join(map(repr, REACH_METHODS))}; got {method!r}.")
+        self.method = method
+        size = prob.dyn.net.n_relu * prob.horizon
+        self._ipopt_path = method == "ipopt" or (method == "auto" and size <= AUTO_IPOPT_SIZE)
+        self._scp_rows = ReachRows(prob)
+        super().__init__(prob, **options)
+
+    def _builds_nlp(self) -> bool:
+        return self._ipopt_path
 
     def _constraints(self, x: Any, us: list[Any], xs: list[Any], q: Any) -> Any:
         import casadi as ca
@@ -483,6 +550,44 @@ class ReachIpopt(IpoptStep):
     def _prepare(self, x: FloatArray, refs: FloatArray, context: StepContext) -> IpoptPrepared:
         return IpoptPrepared(controls=self.tight_controls, ubg=self.h)
 
+    def _search(self, x: FloatArray, refs: FloatArray, context: StepContext, prep: PreparedStep) -> Candidate:
+        if self._ipopt_path:
+            found = super()._search(x, refs, context, prep)
+            found.info["path"] = "ipopt"
+            if self.method == "auto" and found.info.get("return_status") == "Maximum_Iterations_Exceeded":
+                # IPOPT stalls on this network (ReLU kinks at every iterate): SCP from now on
+                self._ipopt_path = False
+            return found
+        assert prep.controls is not None
+        N, nu = self.prob.horizon, self.prob.control_dim
+        start = context.guess if (self.warm_start and context.guess is not None) else np.zeros((N, nu))
+        t0 = time.perf_counter()
+        out = scp_reach(
+            self.prob,
+            self._scp_rows,
+            prep.controls,
+            x,
+            refs,
+            start,
+            max_iter=self.max_iter,
+            feas_tol=self.check_tol / 10,
+        )
+        solve_time = time.perf_counter() - t0
+        converged = out.status == "converged"
+        return Candidate(
+            out.u,
+            StepStatus.LOCAL if converged else StepStatus.FEASIBLE,
+            {"path": "scp", **out.info()},
+            solve_time,
+            check=self._reach_check(out.u, prep, out.reach, casadi=None),
+            rejected=StepStatus.INFEASIBLE if out.status == "infeasible" else StepStatus.FALLBACK,
+            source=f"the SCP ({out.status})",
+        )
+
+    def _accepted(self, candidate: Candidate) -> None:
+        if candidate.info.get("path") == "ipopt":
+            super()._accepted(candidate)
+
     def _casadi_boxes(self, x: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray]:
         """The CasADi boxes ``R_1..R_N`` at ``(x, u)``: ``(lower, upper)``, each ``(N, n_x)`` (views)."""
         call = self._reach_call
@@ -496,24 +601,31 @@ class ReachIpopt(IpoptStep):
         return call.outputs["lower"].reshape(shape), call.outputs["upper"].reshape(shape)
 
     def _check(self, x: FloatArray, u: FloatArray, prep: IpoptPrepared) -> Check:
-        prob = self.prob
         t0 = time.perf_counter()
-        # reach(..., method="recursion") without re-validating numbers already checked
-        eps = prob.eps
-        controls = [Box._trusted(row - eps, row + eps) for row in u]
-        boxes = reach_boxes(prob.dyn, Box._trusted(x, x), controls, method="recursion").boxes
+        rec = reach_at(self.prob, x, u)
         set_time = time.perf_counter() - t0
+        # the CasADi boxes are compared when IPOPT saw them (the NLP exists)
+        casadi = self._casadi_boxes(x, u) if self._nlp is not None and self._ipopt_path else None
+        return replace(self._reach_check(u, prep, rec, casadi), set_time=set_time)
+
+    def _reach_check(
+        self, u: FloatArray, prep: PreparedStep, rec: ReachResult, casadi: tuple[FloatArray, FloatArray] | None
+    ) -> Check:
+        """The re-check of ``u`` on numpy's recursion ``rec`` at it (and the gap to the CasADi boxes, if given)."""
+        boxes = rec.boxes
         lo = np.stack([b.lower for b in boxes])
         hi = np.stack([b.upper for b in boxes])
-        c_lo, c_hi = self._casadi_boxes(x, u)
-        gap = float(max(np.abs(c_lo - lo).max(), np.abs(c_hi - hi).max()))
-        scale = 1.0 + float(max(np.abs(lo).max(), np.abs(hi).max()))
         worst = bounds_violation(u, prep.controls)
         for P, i in self.blocks:
             worst = max(worst, float(box_in_polytope_violation(P, lo[i - 1], hi[i - 1]).max()))
-        # The violation is measured on the numpy boxes; the gap says whether IPOPT saw them.
-        info = {"casadi_numpy_gap": gap, "casadi_matches_numpy": gap <= 1e-9 * scale}
-        return Check(worst, tuple(boxes), info, set_time)
+        info: dict[str, Any] = {}
+        if casadi is not None:
+            # The violation is measured on the numpy boxes; the gap says whether IPOPT saw them.
+            c_lo, c_hi = casadi
+            gap = float(max(np.abs(c_lo - lo).max(), np.abs(c_hi - hi).max()))
+            scale = 1.0 + float(max(np.abs(lo).max(), np.abs(hi).max()))
+            info = {"casadi_numpy_gap": gap, "casadi_matches_numpy": gap <= 1e-9 * scale}
+        return Check(worst, tuple(boxes), info)
 
 
 @register("reach-linear", "ipopt")
