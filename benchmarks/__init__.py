@@ -29,6 +29,7 @@ SECTIONS: dict[str, tuple[str, str]] = {
     "tightness": ("benchmarks.tightness", "Tightness: relaxed boxes vs the exact hull"),
     "mpc": ("benchmarks.mpc", "MPC step time"),
     "scaling": ("benchmarks.scaling", "Scaling"),
+    "reach_step": ("benchmarks.reach_step", "Reach step scaling"),
 }
 
 
