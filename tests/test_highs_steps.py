@@ -111,7 +111,7 @@ BAD_OPTIONS = [
     ({"time_limit": 0.0}, ValidationError, "`time_limit` must be a finite number > 0; got 0.0."),
     ({"node_limit": 0}, ValidationError, "`node_limit` must be an integer >= 1; got 0."),
     ({"max_patterns": 2.5}, ValidationError, "`max_patterns` must be an integer >= 1; got 2.5."),
-    ({"qp": "gurobi"}, ValidationError, "`qp` must be one of ['auto', 'highs', 'clarabel']; got 'gurobi'."),
+    ({"qp": "gurobi"}, ValidationError, "`qp` must be one of ['auto', 'highs', 'clarabel', 'daqp']; got 'gurobi'."),
     ({"warm_start": True}, ValidationError, "`warm_start` must be one of ['previous', 'ipopt', 'none']; got True."),
     ({"check_tol": -1e-9}, ValidationError, "`check_tol` must be a finite number > 0; got -1e-09."),
     ({"method": "bnb"}, ValidationError, "`method` must be one of ['cells', 'milp']; got 'bnb'."),

@@ -2,7 +2,7 @@ r"""Small dense convex QPs of the control-cell search, with a bound certified by
 
 Every QP here is :math:`\min u^\top H u + g^\top u + c` over :math:`l \le u \le h`,
 :math:`A u \le b` with ``H`` symmetric PSD and a handful of variables. It is solved by
-HiGHS's QP solver (default) or Clarabel; whatever the solver returns, the lower bound used
+HiGHS's QP solver (default), Clarabel or DAQP; whatever the solver returns, the lower bound used
 for pruning is recomputed from the returned primal and dual values (:func:`certified_lower_bound`),
 so a solver's inaccuracy can cost pruning, never soundness.
 """
@@ -26,9 +26,11 @@ from milpreach.solvers.highs import new_qp_highs, solve_dense_qp
 __all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound", "sparse_qp_lower_bound"]
 
 #: Names accepted by the ``qp`` option of the HiGHS step solvers.
-QP_BACKENDS = ("highs", "clarabel")
+QP_BACKENDS = ("highs", "clarabel", "daqp")
 
 _INF = highspy.kHighsInf
+# Rows up to which a batch of two-variable QPs is faster by face enumeration than by DAQP.
+_FACES_MAX_ROWS = 12
 # A constraint row whose coefficients are all below this (relative to the row's right-hand
 # side scale) is a constant: kept out of the solver, checked directly.
 _ZERO_ROW = 1e-13
@@ -84,8 +86,13 @@ def certified_lower_bound(
     bound equals the optimum; elsewhere it is lower but still valid (weak duality), which is
     what makes the pruning of the cell search independent of the QP solver's accuracy.
     """
-    cc = np.array([float(c)])
-    return float(_certified_lower_bounds(H[None], g[None], cc, lo, hi, A[None], b[None], u[None], lam[None])[0])
+    # the batch formula written out for one QP: its stacked einsums cost more than the arithmetic
+    ub = np.clip(u, lo, hi)
+    lm = np.maximum(lam, 0.0)
+    Hu = H @ ub
+    val = float(ub @ Hu + g @ ub + c + lm @ (A @ ub - b))
+    grad = 2.0 * Hu + g + lm @ A
+    return val + float(np.minimum(grad * (lo - ub), grad * (hi - ub)).sum())
 
 
 def _certified_lower_bounds(
@@ -206,13 +213,14 @@ class QPBatch:
 
 
 class SmallQP:
-    """A reusable solver of small dense QPs (one HiGHS instance kept; Clarabel built per solve).
+    """A reusable solver of small dense QPs (one HiGHS instance kept; Clarabel and DAQP set up per solve).
 
     Parameters
     ----------
-    backend : {"highs", "clarabel"}
-        The QP solver. A HiGHS solve that ends in an error status is retried with
-        Clarabel when it is installed (it is a dependency of cvxpy).
+    backend : {"highs", "clarabel", "daqp"}
+        The QP solver. A HiGHS or DAQP solve that ends in an error status (iteration
+        limit, cycling, a singular ``H`` DAQP's regularization cannot handle) is retried
+        with Clarabel when it is installed (it is a dependency of cvxpy).
     """
 
     def __init__(self, backend: str = "highs") -> None:
@@ -225,6 +233,8 @@ class SmallQP:
         self._h: highspy.Highs | None = None
         if backend == "clarabel":
             _clarabel()
+        if backend == "daqp":
+            _daqp()
 
     # ------------------------------------------------------------------ the entry point
     def solve(
@@ -263,9 +273,10 @@ class SmallQP:
         ``H (P, d, d)``, ``g (P, d)``, ``c (P,)``, ``A (P, m, d)``, ``b, b_cert (P, m)``.
 
         Two variables go through one vectorized face enumeration for the whole batch
-        (:func:`_solve_2d_batch`); the QPs it leaves (degenerate ones, constant rows) and
-        every QP of other sizes take the path of :meth:`solve`. Same answers as ``P``
-        calls of :meth:`solve`, counted as ``P`` solves.
+        (:func:`_solve_2d_batch`; with the ``"daqp"`` backend only for ``P >= 2`` QPs of at
+        most ``_FACES_MAX_ROWS`` rows, where it is faster than DAQP); the QPs it leaves
+        (degenerate ones, constant rows) and every QP of other sizes take the path of
+        :meth:`solve`. Same answers as ``P`` calls of :meth:`solve`, counted as ``P`` solves.
         """
         P, d = g.shape
         self.solves += P
@@ -276,7 +287,10 @@ class SmallQP:
         lower = np.full(P, -math.inf)
         todo = np.ones(P, dtype=bool)
         tried = np.zeros(P, dtype=bool)  # the face enumeration already failed on these
-        if d == 2 and not np.any(lo > hi):
+        # the face enumeration against DAQP (benchmarks/README.md, QP section): 2-14x faster
+        # for batches of rows up to 12, even at 16, slower beyond and for one QP
+        faces = self.backend != "daqp" or (P >= 2 and A.shape[1] <= _FACES_MAX_ROWS)
+        if d == 2 and faces and not np.any(lo > hi):
             # QPs with a constant row take the scalar path (which drops the row)
             const = np.abs(A).max(axis=2, initial=0.0) <= _ZERO_ROW * (1.0 + np.abs(b_cert))
             batch = np.flatnonzero(~const.any(axis=1))
@@ -312,7 +326,10 @@ class SmallQP:
         A, b, bc, ok = _drop_constant_rows(A, b, bc)
         if not ok or np.any(lo > hi):
             return QPOutcome(False, None, math.inf, math.inf)
-        if H.shape[0] == 1:
+        # DAQP is as fast as the interval solution in one variable and 6x faster than a
+        # face enumeration of one QP in two: with it, the hand-written paths are not used here
+        hand = self.backend != "daqp"
+        if H.shape[0] == 1 and hand:
             out = _solve_1d(H, g, c, lo, hi, A, b)
             if b_cert is None:
                 return out
@@ -320,7 +337,7 @@ class SmallQP:
             if not out.feasible:
                 return true
             return QPOutcome(True, out.u, out.value, min(true.lower, out.value))
-        if H.shape[0] == 2 and faces:
+        if H.shape[0] == 2 and faces and hand:
             found = _solve_2d(H, g, c, lo, hi, A, b, bc)
             if found is not None:
                 return found
@@ -341,8 +358,12 @@ class SmallQP:
         b: FloatArray,
         bc: FloatArray,
     ) -> QPOutcome:
-        if self.backend == "highs":
-            res = self._highs(H, g, c, lo, hi, A, b, bc)
+        if self.backend != "clarabel":
+            res = (
+                self._highs(H, g, c, lo, hi, A, b, bc)
+                if self.backend == "highs"
+                else _daqp_solve(H, g, c, lo, hi, A, b, bc)
+            )
             if res is not None:
                 return res
             self.retries += 1
@@ -621,6 +642,63 @@ def _farkas_2d_batch(rows: FloatArray, rhs: FloatArray) -> Any:
     h0, h1, h2 = rhs[:, trip[:, 0]], rhs[:, trip[:, 1]], rhs[:, trip[:, 2]]
     scale = np.abs(m0) * (1.0 + np.abs(h0)) + np.abs(m1) * (1.0 + np.abs(h1)) + np.abs(m2) * (1.0 + np.abs(h2))
     return np.any(nonneg & (m0 * h0 + m1 * h1 + m2 * h2 < -1e-9 * scale), axis=1)
+
+
+def _daqp() -> Any:
+    try:
+        import daqp
+    except ImportError as exc:  # pragma: no cover - daqp is a dependency
+        raise MissingDependencyError("qp='daqp' needs the daqp package (pip install daqp).") from exc
+    return daqp
+
+
+# DAQP's exit flags (daqp/include/constants.h): optimal, and proven infeasible
+_DAQP_OPTIMAL, _DAQP_INFEASIBLE = 1, -1
+
+
+def daqp_dense_qp(
+    H: FloatArray, g: FloatArray, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray
+) -> tuple[int, FloatArray | None, FloatArray | None]:
+    """``min u'Hu + g'u`` s.t. ``lo <= u <= hi``, ``A u <= b`` by DAQP: ``(exitflag, u, row multipliers)``.
+
+    DAQP's cost is ``0.5 u'(2H)u + g'u``; the box goes in as its simple bounds (the first
+    ``d`` entries of ``bupper``/``blower``), the rows as one-sided constraints. A singular
+    ``H`` is handled by DAQP's proximal-point iterations (its default ``eps_prox < 0``).
+    ``u`` (clipped into the box) and the multipliers are None unless the exit flag is 1
+    (optimal). Raises MissingDependencyError without DAQP.
+    """
+    daqp = _daqp()
+    d, m = H.shape[0], A.shape[0]
+    upper = np.concatenate([hi, b])
+    lower = np.concatenate([lo, np.full(m, -1e30)])  # DAQP's "no lower bound"
+    x, _fval, flag, info = daqp.solve(
+        2.0 * H,
+        np.asarray(g, dtype=np.float64),
+        np.ascontiguousarray(A, dtype=np.float64),
+        upper,
+        lower,
+        primal_tol=tol.QP_FEASIBILITY,
+    )
+    if flag != _DAQP_OPTIMAL:
+        return int(flag), None, None
+    return int(flag), np.clip(np.asarray(x, dtype=np.float64), lo, hi), np.asarray(info["lam"], dtype=np.float64)[d:]
+
+
+def _daqp_solve(
+    H: FloatArray, g: FloatArray, c: float, lo: FloatArray, hi: FloatArray, A: FloatArray, b: FloatArray, bc: FloatArray
+) -> QPOutcome | None:
+    flag, u, lam = daqp_dense_qp(H, g, lo, hi, A, b)
+    if flag == _DAQP_INFEASIBLE:
+        return QPOutcome(False, None, math.inf, math.inf)
+    if u is None or lam is None:
+        return None
+    # An active-set solution is exact on its active set: when its certified bound already
+    # meets its value, the polish of _finish (a least-squares KKT solve) has nothing to add.
+    value = float(u @ H @ u + g @ u + c)
+    lower = certified_lower_bound(H, g, c, lo, hi, A, bc, u, lam)
+    if lower >= value - tol.ACTIVE_ROW * (1.0 + abs(value)):
+        return QPOutcome(True, u, value, min(lower, value))
+    return _finish(H, g, c, lo, hi, A, b, bc, u, lam)
 
 
 def _clarabel() -> object:

@@ -390,13 +390,20 @@ class HighsStep(TemplateStep):
 
 
 def _resolve_qp(qp: str) -> str:
+    """``qp="auto"``: DAQP, else Clarabel, else HiGHS (the first importable).
+
+    DAQP's dual active set solves the cell search's QPs 10-100x faster than Clarabel or
+    HiGHS with the same optimal values (benchmarks, QP section).
+    """
     if qp != "auto":
         return qp
-    try:
-        import clarabel  # noqa: F401
-    except ImportError:  # pragma: no cover - clarabel comes with cvxpy
-        return "highs"
-    return "clarabel"
+    for name in ("daqp", "clarabel"):
+        try:
+            __import__(name)
+        except ImportError:  # pragma: no cover - both are dependencies
+            continue
+        return name
+    return "highs"
 
 
 # ====================================================================== the formulations
