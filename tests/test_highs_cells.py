@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import scipy.sparse as sp
 from conftest import seeded_nndm
 
 from milpreach.control.highs.cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
+from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.milp.status import SolveStatus
 from milpreach.solvers.qp import SmallQP, _farkas_2d, _farkas_2d_batch, _solve_2d, sparse_qp_lower_bound
@@ -490,3 +492,77 @@ def test_a_root_outside_the_control_rows_is_infeasible_without_children() -> Non
     assert res.status is SolveStatus.INFEASIBLE and res.nodes == 0 and res.lower == math.inf
     root = search._bounds(problem.lower[None], problem.upper[None], search.shifts)[0]
     assert res.root_unstable == sum(cb.unstable for cb in root) > 0
+
+
+# ====================================================================== the QP backends
+def reference_qps() -> list[tuple[str, tuple[np.ndarray, ...]]]:
+    """Small QPs ``(H, g, c, lo, hi, A, b)`` every backend must agree on."""
+    rng = np.random.default_rng(7)
+    out = []
+    for d in (1, 2, 3, 6):
+        L = rng.normal(size=(d, d))
+        H = L.T @ L + 0.05 * np.eye(d)
+        lo, hi = -np.ones(d), np.ones(d)
+        A = rng.normal(size=(8, d))
+        g = rng.normal(size=d) * 3.0
+        out.append((f"feasible d={d}", (H, g, 0.5, lo, hi, A, np.full(8, 0.4))))
+        # rows through the origin pushed past it on both sides: empty
+        out.append((f"infeasible d={d}", (H, g, 0.5, lo, hi, np.vstack([A[:1], -A[:1]]), np.array([-0.1, -0.1]))))
+        # the same row three times and the minimizer on it: degenerate multipliers
+        a = rng.normal(size=d)
+        out.append((f"degenerate d={d}", (np.eye(d), -4.0 * a, 0.0, lo, hi, np.vstack([a, a, a]), np.full(3, 0.1))))
+        # rank-one H and a zero H (an LP over the box and a row)
+        v = rng.normal(size=(d, 1))
+        out.append((f"rank-one H d={d}", (v @ v.T, g, 0.0, lo, hi, A[:3], np.full(3, 0.2))))
+        out.append((f"zero H d={d}", (np.zeros((d, d)), g, 1.0, lo, hi, A[:2], np.full(2, 0.3))))
+    return out
+
+
+@pytest.mark.parametrize(("name", "qp"), reference_qps(), ids=[n for n, _ in reference_qps()])
+def test_daqp_agrees_with_highs_and_clarabel_on_the_reference_qps(name: str, qp: tuple[np.ndarray, ...]) -> None:
+    H, g, c, lo, hi, A, b = qp
+    outs = {backend: SmallQP(backend)._dispatch(H, g, c, lo, hi, A, b, b) for backend in ("daqp", "highs", "clarabel")}
+    ours = outs["daqp"]
+    for backend, ref in outs.items():
+        assert ref.ok, backend
+        assert ref.feasible == ours.feasible, backend
+        if ours.feasible:
+            assert ours.value == pytest.approx(ref.value, rel=1e-7, abs=1e-7), backend
+    if not ours.feasible:
+        assert ours.lower == math.inf and ours.u is None
+        return
+    assert ours.u is not None
+    assert np.all(A @ ours.u <= b + 1e-9) and np.all(ours.u >= lo) and np.all(ours.u <= hi)
+    # the bound is certified by weak duality: below the value, and tight at the optimum
+    assert ours.lower <= ours.value + 1e-12
+    assert ours.lower == pytest.approx(ours.value, rel=1e-7, abs=1e-7)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_a_batch_by_daqp_gives_what_highs_gives(d: int) -> None:
+    # solve_batch with the daqp backend (face enumeration only for d = 2 batches of few rows)
+    # against HiGHS QP by QP, feasible and infeasible, with rows tightened below b_true
+    rng = np.random.default_rng(10 + d)
+    P, m = 20, 4
+    Ls = rng.normal(size=(P, d, d))
+    H = Ls.transpose(0, 2, 1) @ Ls + 0.05 * np.eye(d)
+    g = rng.normal(size=(P, d)) * 3.0
+    c = rng.normal(size=P)
+    lo, hi = -np.ones(d), np.ones(d)
+    A = rng.normal(size=(P, m, d))
+    b_true = rng.normal(size=(P, m)) * 0.5 + np.where(np.arange(P) % 4 == 0, -2.0, 0.3)[:, None]
+    b = b_true - 1e-10
+    out = SmallQP("daqp").solve_batch(H, g, c, lo, hi, A, b, b_true)
+    for p in range(P):
+        ref = SmallQP("highs")._solve(H[p], g[p], float(c[p]), lo, hi, A[p], b[p], b_true[p], faces=False)
+        assert bool(out.feasible[p]) == ref.feasible
+        if ref.feasible:
+            assert out.value[p] == pytest.approx(ref.value, rel=1e-7, abs=1e-7)
+            assert out.lower[p] <= out.value[p] + 1e-12
+
+
+def test_an_unknown_qp_backend_names_the_choices() -> None:
+    with pytest.raises(
+        ValidationError, match=re.escape("`qp` must be one of ['highs', 'clarabel', 'daqp']; got 'osqp'.")
+    ):
+        SmallQP("osqp")
