@@ -30,6 +30,7 @@ SECTIONS: dict[str, tuple[str, str]] = {
     "mpc": ("benchmarks.mpc", "MPC step time"),
     "scaling": ("benchmarks.scaling", "Scaling"),
     "reach_step": ("benchmarks.reach_step", "Reach step scaling"),
+    "qp": ("benchmarks.qp", "Small dense QPs: hand-written paths vs DAQP, HiGHS, Clarabel"),
 }
 
 
