@@ -21,7 +21,9 @@ from milpreach.core.errors import ShapeError, UnsupportedSpecError, ValidationEr
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, readonly
+from milpreach.encoders.network import encode_network
 from milpreach.milp.model import MILPModel
+from milpreach.solvers.highs import HighsSolver
 
 __all__ = ["PropertyResult", "VnnlibProperty", "parse_vnnlib", "verify_property"]
 
@@ -398,9 +400,6 @@ def _milp_case(
     net: ReLUNetwork, prop: VnnlibProperty, k: int, remaining: float | None
 ) -> tuple[str, tuple[FloatArray, FloatArray] | None]:
     """min t s.t. G [x; y] - t <= h over the exact encoding: t > 0 proven refutes the case."""
-    from milpreach.encoders.network import encode_network
-    from milpreach.solvers.highs import HighsSolver
-
     G, h = prop.G[k], prop.h[k]
     enc = encode_network(net, prop.boxes[k])
     model = enc.model

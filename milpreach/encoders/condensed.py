@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from milpreach.bounds.reach import reach_boxes
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.graph import Node
 from milpreach.core.nndm import NNDM
@@ -166,8 +167,6 @@ class CondensedEncoding:
         box = self.node_bounds[("x", k)]
         lo, hi = np.array(box.lower), np.array(box.upper)
         if k == self.horizon and self.stats.bounds in ("crown", "unrolled"):
-            from milpreach.bounds.reach import reach_boxes
-
             for method in ("per-step", "recursion"):
                 r = reach_boxes(self.dyn, self.x0, list(self.controls), method).boxes[k - 1]
                 lo, hi = np.maximum(lo, r.lower), np.minimum(hi, r.upper)

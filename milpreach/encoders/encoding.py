@@ -13,7 +13,7 @@ import time
 import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import highspy
 import numpy as np
@@ -21,6 +21,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from milpreach.bounds.crown import crown_preactivations
+from milpreach.bounds.reach import reach_boxes
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.graph import HorizonGraph, Node, build_graph
 from milpreach.core.nndm import NNDM
@@ -28,9 +29,7 @@ from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, as_float_array, check_positive_float, check_positive_int, readonly
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT, bigm_rows, split_neurons
 from milpreach.milp.model import MILPModel
-
-if TYPE_CHECKING:  # pragma: no cover
-    from milpreach.solvers.highs import HighsSolver
+from milpreach.solvers.highs import HighsSolver, new_highs
 
 __all__ = ["BOUND_METHODS", "ROLES", "ColumnInfo", "Encoding", "EncodingMap", "EncodingStats", "encode"]
 
@@ -370,8 +369,6 @@ class Encoding:
 
     def to_highs(self, options: Mapping[str, Any] | None = None) -> HighsSolver:
         """A :class:`~milpreach.solvers.highs.HighsSolver` built once from :attr:`model`."""
-        from milpreach.solvers.highs import HighsSolver
-
         return HighsSolver(self.model, options)
 
     def to_scipy(self) -> dict[str, Any]:
@@ -432,8 +429,6 @@ def _crown_bounds(
     Without ``final_state`` the box of ``x_N`` stays IBP's: no pre-activation depends on it,
     so an encoding that needs no column bound for ``x_N`` skips its reach (all of it at N = 1).
     """
-    from milpreach.bounds.reach import reach_boxes
-
     dyn, N = graph.dyn, graph.horizon
     last = N if final_state else N - 1
     per = reach_boxes(dyn, x0, net_controls[:last], "per-step").boxes if last else ()
@@ -788,8 +783,6 @@ def encode(
     index: dict[tuple[str, int, int], NDArray[np.intp]] = {}
     lp: highspy.Highs | None = None
     if bounds == "obbt":
-        from milpreach.solvers.highs import new_highs
-
         lp = new_highs()
         # Only costs change between OBBT solves, so the basis stays primal feasible: primal simplex.
         lp.setOptionValue("simplex_strategy", 4)

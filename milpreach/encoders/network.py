@@ -9,7 +9,7 @@ from __future__ import annotations
 import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -22,9 +22,7 @@ from milpreach.core.validation import FloatArray, as_float_array
 from milpreach.encoders.bigm import DEFAULT_BIG_M_LIMIT
 from milpreach.encoders.encoding import BOUND_METHODS, Encoding, EncodingMap, EncodingStats, _check_box, encode
 from milpreach.milp.model import MILPModel
-
-if TYPE_CHECKING:  # pragma: no cover
-    from milpreach.solvers.highs import HighsSolver
+from milpreach.solvers.highs import HighsSolver
 
 __all__ = ["NetworkEncoding", "encode_network"]
 

@@ -13,6 +13,9 @@ from os import PathLike
 from pathlib import Path
 from typing import Any
 
+from milpreach import systems
+from milpreach.control.mpc import MPC
+from milpreach.control.problem import RobustTracking
 from milpreach.core.errors import ValidationError
 from milpreach.experiments.config import EXACT, ReproductionConfig, full_config, quick_config
 from milpreach.experiments.feedback import FeedbackReach, feedback_experiment
@@ -97,10 +100,6 @@ class ReproductionResult:
 def exact_available() -> str | None:
     """None when ``MPC(prob, "exact", "highs")`` constructs on the pendulum; otherwise why not."""
     try:
-        from milpreach import systems
-        from milpreach.control.mpc import MPC
-        from milpreach.control.problem import RobustTracking
-
         pend = systems.pendulum()
         prob = RobustTracking(pend.dyn, Q=pend.Q, R=pend.R, Qf=pend.Qf, X=pend.X, U=pend.U, eps=0.1, horizon=1)
         MPC(prob, formulation=EXACT.formulation, solver=EXACT.solver)
@@ -111,8 +110,6 @@ def exact_available() -> str | None:
 
 def run_feedback(config: ReproductionConfig) -> tuple[FeedbackReach, FeedbackReach]:
     """The DubinsCar feedback experiment of ``config.feedback`` on the shipped NNDM."""
-    from milpreach import systems
-
     fb = config.feedback
     car = systems.dubins_car()
     return feedback_experiment(car.dyn, fb.x0, fb.nominal_control, fb.steps, fb.eps, fb.lqr_q, fb.lqr_r)

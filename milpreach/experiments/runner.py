@@ -20,9 +20,15 @@ from typing import Any
 
 import numpy as np
 
+from milpreach import systems
+from milpreach.control.mpc import MPC
+from milpreach.control.problem import RobustTracking
+from milpreach.control.simulate import simulate
 from milpreach.core.errors import ValidationError
+from milpreach.core.sets import Box, Zonotope
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.experiments.config import Method, SweepConfig, episode_seed
+from milpreach.systems.references import DubinsPlanner, Planner
 
 __all__ = [
     "EpisodeResult",
@@ -193,8 +199,6 @@ Task = tuple[tuple[float, ...], tuple[float, ...] | None]
 
 def episode_tasks(sweep: SweepConfig) -> list[Task]:
     """The sweep's tasks as ``(x0, target)`` pairs, drawn with ``sweep.seed``."""
-    from milpreach import systems
-
     if sweep.env == "pendulum":
         starts = systems.pendulum_initial_states(sweep.episodes, seed=sweep.seed)
         return [(tuple(map(float, x)), None) for x in starts]
@@ -253,8 +257,6 @@ def _set_hull(step: Any, nx: int) -> tuple[FloatArray, FloatArray]:
     ``reach``-type sets are absolute boxes; the tube set ``Z_k`` bounds the error around the
     nominal state, so it is placed at ``x̂_1``.
     """
-    from milpreach.core.sets import Box, Zonotope
-
     first = step.sets[0] if step.sets else None
     if isinstance(first, Box):
         return np.asarray(first.lower), np.asarray(first.upper)
@@ -267,7 +269,6 @@ def _set_hull(step: Any, nx: int) -> tuple[FloatArray, FloatArray]:
 
 
 def _load_system(env: str) -> Any:
-    from milpreach import systems
 
     return systems.pendulum() if env == "pendulum" else systems.dubins_car()
 
@@ -284,10 +285,6 @@ def run_episode(job: Job) -> EpisodeResult:
     message in ``error`` (and no steps), so one failing episode is reported, not fatal.
     Infeasible steps are counted from the trajectory, never dropped.
     """
-    from milpreach.control.mpc import MPC
-    from milpreach.control.problem import RobustTracking
-    from milpreach.control.simulate import simulate
-
     start, cpu = time.perf_counter(), time.thread_time()
     system = _load_system(job.env)
     nx, nu = system.state_dim, system.control_dim
@@ -299,8 +296,6 @@ def run_episode(job: Job) -> EpisodeResult:
         if job.target is None:
             planner = system.planner(horizon=job.horizon)
         else:
-            from milpreach.systems.references import DubinsPlanner, Planner
-
             planner = Planner(DubinsPlanner(job.target, heading=job.heading), job.horizon)
         plant = system.true_step if job.plant == "true" else None
         traj = simulate(ctl, np.array(job.x0), planner, steps=job.steps, seed=job.seed, plant=plant)
@@ -336,8 +331,6 @@ def boundary_margin(X: Any, states: FloatArray) -> float:
 
     Positive: every state strictly inside; zero: one on the boundary; negative: one outside.
     """
-    from milpreach.core.sets import Box
-
     S = np.asarray(states, dtype=np.float64)
     if not isinstance(X, Box) or S.size == 0:
         return float("nan")
