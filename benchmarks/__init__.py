@@ -29,6 +29,7 @@ SECTIONS: dict[str, tuple[str, str]] = {
     "tightness": ("benchmarks.tightness", "Tightness: relaxed boxes vs the exact hull"),
     "mpc": ("benchmarks.mpc", "MPC step time"),
     "scaling": ("benchmarks.scaling", "Scaling"),
+    "bab": ("benchmarks.bab", "Branch and bound on plain networks"),
 }
 
 

@@ -381,7 +381,11 @@ def _final(prep: _Prep, nodes: _Nodes, iters: int, rule: str) -> tuple[FloatArra
     # weighs most in the final linear bound (its coefficient times its half-width)
     many = free.sum(axis=1) > (_INPUT_SPLIT_ABOVE if prep.input_split else prep.N)
     if many.any():
-        branch = np.where(many, prep.N + np.argmax(np.abs(lam) * xr, axis=1), branch)
+        # a floor on the weight: a dimension the final bound ignores can still keep
+        # intermediate neurons unstable (regression: 5-50x4-1 split to depth 247 without it)
+        weight = np.abs(lam)
+        weight = weight + 0.1 * weight.max(axis=1, keepdims=True) + 1e-300
+        branch = np.where(many, prep.N + np.argmax(weight * xr, axis=1), branch)
     return best, best_x, branch
 
 
