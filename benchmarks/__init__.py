@@ -31,6 +31,7 @@ SECTIONS: dict[str, tuple[str, str]] = {
     "scaling": ("benchmarks.scaling", "Scaling"),
     "reach_step": ("benchmarks.reach_step", "Reach step scaling"),
     "qp": ("benchmarks.qp", "Small dense QPs: hand-written paths vs DAQP, HiGHS, Clarabel"),
+    "bab": ("benchmarks.bab", "Branch and bound on plain networks"),
 }
 
 
