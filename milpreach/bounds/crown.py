@@ -7,36 +7,100 @@ General Activation Functions", NeurIPS 2018 (``method="CROWN"`` in auto_LiRPA).
 from __future__ import annotations
 
 import weakref
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from milpreach.bounds._checks import check_domain
 from milpreach.bounds.linear import LinearBounds
+from milpreach.bounds.ops import NUMPY, ArrayOps
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray
 
-__all__ = ["Relaxation", "crown", "crown_preactivations", "relu_relaxation"]
+__all__ = [
+    "Relaxation",
+    "affine_back",
+    "backward",
+    "concretize",
+    "crown",
+    "crown_preactivations",
+    "relu_back",
+    "relu_relaxation",
+]
 
 # Per hidden layer: (upper slope, upper intercept, lower slope), each (batch, n_i).
 Relaxation = tuple[FloatArray, FloatArray, FloatArray]
 
 
-def relu_relaxation(lo: FloatArray, hi: FloatArray) -> Relaxation:
+def relu_relaxation(lo: Any, hi: Any, ops: ArrayOps = NUMPY) -> Relaxation:
     r"""The CROWN linear relaxation of ``relu`` on ``[lo, hi]``, entrywise.
 
     Unstable neurons (:math:`l < 0 < u`): upper line :math:`\frac{u}{u-l}(h - l)`, lower
     line :math:`\alpha h` with the adaptive slope :math:`\alpha = 1` if :math:`u > -l`,
     else 0. Active neurons (:math:`l \ge 0`) are the identity, inactive
-    (:math:`u \le 0`) zero.
+    (:math:`u \le 0`) zero. ``ops`` (:mod:`milpreach.bounds.ops`) chooses the arrays:
+    numpy by default, CasADi expressions for IPOPT (where each case is an ``if_else``).
     """
-    unstable = (lo < 0.0) & (hi > 0.0)
-    active = (lo >= 0.0).astype(np.float64)
-    denom = np.where(unstable, hi - lo, 1.0)
-    su = np.where(unstable, hi / denom, active)
-    tu = np.where(unstable, -hi * lo / denom, 0.0)
-    sl = np.where(unstable, (hi > -lo).astype(np.float64), active)
+    unstable = ops.logical_and(lo < 0.0, hi > 0.0)
+    active = ops.where(lo >= 0.0, 1.0, 0.0)
+    # a safe denominator: the unstable branch is only selected where hi > lo
+    denom = ops.where(unstable, hi - lo, 1.0)
+    su = ops.where(unstable, hi / denom, active)
+    tu = ops.where(unstable, -hi * lo / denom, 0.0)
+    sl = ops.where(unstable, ops.where(hi > -lo, 1.0, 0.0), active)
     return su, tu, sl
+
+
+def relu_back(lam: Any, bias: Any, relax: Relaxation, ops: ArrayOps = NUMPY) -> tuple[Any, Any]:
+    r"""Upper-bound rows on a ReLU's output, pushed back onto its input: one CROWN step.
+
+    ``lam h + bias`` bounds a quantity from above for :math:`h = \operatorname{relu}(z)`;
+    a positive coefficient takes the upper line (slope ``su``, intercept ``tu``), a
+    negative one the lower line (slope ``sl``), so the returned ``(lam', bias')`` bound it
+    from above in :math:`z`. Lower bounds travel as upper bounds of their negation.
+    """
+    su, tu, sl = relax
+    pos = lam > 0.0
+    bias = bias + ops.rowdot(ops.where(pos, lam, 0.0), tu)
+    return lam * ops.select_cols(pos, su, sl), bias
+
+
+def affine_back(lam: Any, bias: Any, W: FloatArray, b: FloatArray, ops: ArrayOps = NUMPY) -> tuple[Any, Any]:
+    """Rows ``lam y + bias`` with ``y = W z + b``, rewritten in ``z``: ``(lam W, bias + lam b)``."""
+    return ops.mul_const(lam, W), bias + ops.dot_const(lam, b)
+
+
+def backward(
+    weights: Sequence[FloatArray],
+    biases: Sequence[FloatArray],
+    relax: Sequence[Relaxation],
+    lam: Any,
+    bias: Any,
+    top: int,
+    ops: ArrayOps = NUMPY,
+    *,
+    keep_first: bool = False,
+) -> tuple[Any, Any]:
+    """Upper-bound rows on the output of hidden layer ``top``'s ReLU, pushed back to the network input.
+
+    Through ReLU ``i`` (:func:`relu_back` with ``relax[i]``) and affine layer ``i``
+    (:func:`affine_back`) for ``i = top, ..., 0``. With ``keep_first`` the last affine
+    layer is left out: the rows are then in the first pre-activation ``W_0 z + b_0``.
+    """
+    for i in range(top, -1, -1):
+        lam, bias = relu_back(lam, bias, relax[i], ops)
+        if i > 0 or not keep_first:
+            lam, bias = affine_back(lam, bias, weights[i], biases[i], ops)
+    return lam, bias
+
+
+def concretize(A: Any, b: Any, c: Any, r: Any, upper: bool, ops: ArrayOps = NUMPY) -> Any:
+    r"""The extreme of ``A z + b`` over the box ``c ± r``: :math:`A c + b \pm |A| r`."""
+    mid = ops.rowdot(A, c) + b
+    spread = ops.rowdot(ops.abs(A), r)
+    return mid + spread if upper else mid - spread
 
 
 class _Constants:
@@ -108,22 +172,8 @@ def _backward(
         lam = net.lam0[j] * np.where(net.lam0[j] > 0.0, su[:, None, :], sl[:, None, :])
         bias = tu @ split[:, :n].T + (lam.reshape(batch * 2 * m, n) @ bi).reshape(batch, 2 * m) + net.bias0[j]
         lam = (lam.reshape(batch * 2 * m, n) @ Wi).reshape(batch, 2 * m, n_in)
-    for i in range(j - 2, -1, -1):
-        su, tu, sl = relax[i]
-        # positive coefficients take the upper line (slope su, intercept tu), negative the lower
-        pos = lam > 0.0
-        bias = bias + np.einsum("bkn,bn->bk", np.where(pos, lam, 0.0), tu)
-        lam = lam * np.where(pos, su[:, None, :], sl[:, None, :])
-        flat = lam.reshape(batch * 2 * m, -1)
-        bias = bias + (flat @ net.b[i]).reshape(batch, 2 * m)
-        lam = (flat @ net.W[i]).reshape(batch, 2 * m, -1)
+    lam, bias = backward(net.W, net.b, relax, lam, bias, j - 2)
     return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
-
-
-def _concretize(A: FloatArray, b: FloatArray, c: FloatArray, r: FloatArray, upper: bool) -> FloatArray:
-    mid = np.matmul(A, c[:, :, None])[:, :, 0] + b
-    spread = np.matmul(np.abs(A), r[:, :, None])[:, :, 0]
-    return mid + spread if upper else mid - spread
 
 
 # Batches are bounded in chunks: (chunk, 2m, n) temporaries that stay in cache are several
@@ -166,8 +216,8 @@ def crown_preactivations(
             lo, hi = mid - rad, mid + rad
         else:
             A_lo, b_lo, A_up, b_up = _backward(k, j, relax, batch)
-            lo = _concretize(A_lo, b_lo, c, r, upper=False)
-            hi = _concretize(A_up, b_up, c, r, upper=True)
+            lo = concretize(A_lo, b_lo, c, r, upper=False)
+            hi = concretize(A_up, b_up, c, r, upper=True)
         pre.append((lo, hi))
         relax.append(relu_relaxation(lo, hi))
     out = _backward(k, net.n_layers - 1, relax, batch) if output else ()

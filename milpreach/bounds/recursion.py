@@ -16,6 +16,7 @@ from numpy.typing import ArrayLike
 from milpreach.bounds.crown import crown_preactivations
 from milpreach.bounds.ibp import ibp_preactivations
 from milpreach.bounds.linear import LinearBounds
+from milpreach.bounds.ops import NUMPY, ArrayOps
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box
@@ -27,6 +28,8 @@ __all__ = [
     "recursion_bounds",
     "stack_boxes",
     "step_bounds",
+    "substitute",
+    "substitute_steps",
 ]
 
 
@@ -198,19 +201,35 @@ def _stacked(step: LinearBounds) -> FloatArray:
     return S if S.ndim == 3 else S[None]
 
 
-def _substitute(stacked: Sequence[FloatArray], nx: int) -> FloatArray:
+def substitute(M: Any, S: Any, nx: int, ops: ArrayOps = NUMPY) -> Any:
+    r"""One substitution of Theorem 1: rows bounding from above, in ``y``, rewritten through ``y``'s bounds.
+
+    ``M`` holds upper-bound rows whose first ``nx`` columns are the coefficients on ``y``
+    (lower bounds travel as upper bounds of their negation); ``S`` stacks
+    ``[[C_up, c_up], [C_lo, c_lo]]``, the linear bounds of ``y`` with the bias as the last
+    column. A positive coefficient takes ``y``'s upper bound, a negative one its lower:
+
+    .. math:: [M_y^+\;\; M_y^-] \begin{bmatrix} [C_{up}\; c_{up}] \\ [C_{lo}\; c_{lo}] \end{bmatrix},
+
+    the rows' new coefficients on ``S``'s variables and, last column, the bias they pick up.
+    """
+    My = ops.cols(M, 0, nx)
+    return ops.matmul(ops.hcat([ops.pos(My), ops.neg(My)]), S)
+
+
+def substitute_steps(stacked: Sequence[Any], nx: int, ops: ArrayOps = NUMPY) -> Any:
     """Theorem 1 on stacked one-step bounds; returns ``[[W_up, b_up], [-W_lo, -b_lo]]``.
 
-    A lower bound is carried as an upper bound of its negation, so one rule serves both:
-    positive coefficients on ``x_j`` take the upper one-step bound, negative ones the lower.
-    The running matrix has columns ``[x_j | u_j .. u_{k-1} | 1]``.
+    ``stacked[j]`` is ``[[A_up, b_up], [A_lo, b_lo]]`` of ``x_{j+1}`` in ``(x_j, u_j)``.
+    The one-step bounds are substituted backwards (:func:`substitute`); the running
+    matrix has columns ``[x_j | u_j .. u_{k-1} | 1]``.
     """
     last = stacked[-1]
-    M = np.concatenate([last[:, :nx], -last[:, nx:]], axis=1)
+    M = ops.vcat([ops.rows(last, 0, nx), -ops.rows(last, nx)])
     for S in reversed(stacked[:-1]):
-        Mx = M[:, :, :nx]
-        new = np.concatenate([np.maximum(Mx, 0.0), np.minimum(Mx, 0.0)], axis=2) @ S
-        M = np.concatenate([new[:, :, :-1], M[:, :, nx:-1], M[:, :, -1:] + new[:, :, -1:]], axis=2)
+        new = substitute(M, S, nx, ops)
+        ncol = M.shape[-1]
+        M = ops.hcat([ops.cols(new, 0, -1), ops.cols(M, nx, ncol - 1), ops.cols(M, ncol - 1) + ops.cols(new, -1)])
     return M
 
 
@@ -229,7 +248,7 @@ def recursion_bounds(steps: Sequence[LinearBounds], nx: int) -> tuple[FloatArray
     where :math:`S` is the one-step bound of the state being eliminated (the identity on
     the control columns), and likewise for the biases.
     """
-    return _split(_substitute([_stacked(s) for s in steps], nx), nx)
+    return _split(substitute_steps([_stacked(s) for s in steps], nx), nx)
 
 
 def _split(M: FloatArray, nx: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -249,7 +268,7 @@ def _reach_recursion(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
         S = step_bounds(dyn, R, U)
         steps.append(S)
         stacked.append(_stacked(S))
-        W_lo, b_lo, W_up, b_up = _split(_substitute(stacked, nx), nx)
+        W_lo, b_lo, W_up, b_up = _split(substitute_steps(stacked, nx), nx)
         dom = Box.product(dom, U)  # (x_0, u_0, .., u_k)
         if single:
             W_lo, b_lo, W_up, b_up = W_lo[0], b_lo[0], W_up[0], b_up[0]

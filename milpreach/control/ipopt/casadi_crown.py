@@ -22,6 +22,9 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+from milpreach.bounds.crown import affine_back, backward, concretize, relu_relaxation
+from milpreach.bounds.recursion import substitute_steps
+from milpreach.control.ipopt.casadi_ops import CASADI, dm
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.nndm import NNDM
@@ -63,15 +66,11 @@ class SXBounds:
     upper_b: Any
 
 
-def _dm(a: FloatArray) -> ca.DM:
-    return ca.DM(np.ascontiguousarray(a, dtype=np.float64))
-
-
 def network_sx(net: ReLUNetwork, z: Any) -> Any:
     """``net(z)`` as a CasADi expression (ReLU as ``fmax(., 0)``), ``z`` of shape ``(n_in, 1)``."""
     last = net.n_layers - 1
     for i, (W, b) in enumerate(zip(net.weights, net.biases, strict=True)):
-        z = ca.mtimes(_dm(W), z) + _dm(b)
+        z = ca.mtimes(dm(W), z) + dm(b)
         if i < last:
             z = ca.fmax(z, 0.0)
     return z
@@ -88,57 +87,24 @@ def nominal_rollout_sx(dyn: NNDM, x: Any, us: list[Any]) -> list[Any]:
 def relu_relaxation_sx(lo: Any, hi: Any) -> tuple[Any, Any, Any]:
     r"""The CROWN relaxation of ``relu`` on ``[lo, hi]`` as SX or MX: ``(upper slope, upper intercept, lower slope)``.
 
-    Same cases as :func:`milpreach.bounds.crown.relu_relaxation`: unstable
-    (:math:`l < 0 < u`) takes the upper line :math:`\frac{u}{u-l}(h - l)` and the adaptive
-    lower slope (1 iff :math:`u > -l`); active (:math:`l \ge 0`) the identity; inactive zero.
-    ``if_else`` keeps one graph for every stability pattern; its derivative is that of the
-    selected branch, so IPOPT sees the gradient of the relaxation actually in force.
+    :func:`milpreach.bounds.crown.relu_relaxation` with the CasADi operations: each case
+    is an ``if_else``, so one graph serves every stability pattern and its derivative is
+    that of the relaxation actually in force.
     """
-    unstable = ca.logic_and(lo < 0.0, hi > 0.0)
-    active = ca.if_else(lo >= 0.0, 1.0, 0.0)
-    # A safe denominator, as in numpy: the unstable branch is only selected when hi > lo.
-    denom = ca.if_else(unstable, hi - lo, 1.0)
-    su = ca.if_else(unstable, hi / denom, active)
-    tu = ca.if_else(unstable, -hi * lo / denom, 0.0)
-    sl = ca.if_else(unstable, ca.if_else(hi > -lo, 1.0, 0.0), active)
-    return su, tu, sl
+    return relu_relaxation(lo, hi, CASADI)
 
 
-def _relax_rows(lam: Any, relax: tuple[Any, Any, Any], numeric: bool) -> tuple[Any, Any]:
-    """Push rows of upper-bound coefficients through one ReLU relaxation.
-
-    Positive coefficients take the upper line (slope ``su``, intercept ``tu``), negative
-    ones the lower line (slope ``sl``). Returns the new coefficients and the intercept
-    they pick up. With numeric ``lam`` the sign split is known, one product per entry.
-    """
-    su, tu, sl = relax
-    if numeric:
-        pos, neg = np.maximum(lam, 0.0), np.minimum(lam, 0.0)
-        return ca.mtimes(_dm(pos), ca.diag(su)) + ca.mtimes(_dm(neg), ca.diag(sl)), ca.mtimes(_dm(pos), tu)
-    pos = ca.fmax(lam, 0.0)
-    return ca.mtimes(lam, ca.diag(sl)) + ca.mtimes(pos, ca.diag(su - sl)), ca.mtimes(pos, tu)
-
-
-def _backward_to_first(net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]], kind: Any) -> tuple[Any, Any]:
+def _backward_to_first(net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]]) -> tuple[Any, Any]:
     """Rows ``[W_j; -W_j]`` (upper bounds of layer ``j``'s output and of its negation) pushed
     back through every hidden layer, stopping before the first affine layer.
 
     Returns ``(lam, bias)``: layer ``j``'s output is bounded by ``lam z_1 + bias``
     row-wise in the first layer's pre-activation ``z_1 = W_0 z + b_0``
-    (``crown._backward`` without its last multiplication by ``W_0``).
+    (:func:`milpreach.bounds.crown.backward` with ``keep_first``).
     """
-    W = net.weights[j]
-    lam: Any = np.concatenate([W, -W])
-    bias: Any = kind(_dm(np.concatenate([net.biases[j], -net.biases[j]])))
-    numeric = True
-    for i in range(j - 1, -1, -1):
-        lam, t = _relax_rows(lam, relax[i], numeric)
-        bias = bias + t
-        if i > 0:
-            bias = bias + ca.mtimes(lam, _dm(net.biases[i]))
-            lam = ca.mtimes(lam, _dm(net.weights[i]))
-        numeric = False
-    return lam, bias
+    W, b = net.weights[j], net.biases[j]
+    rows, bias = dm(np.concatenate([W, -W])), dm(np.concatenate([b, -b]))
+    return backward(net.weights, net.biases, relax, rows, bias, j - 1, CASADI, keep_first=True)
 
 
 def _backward(net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]], kind: Any) -> SXBounds:
@@ -149,18 +115,11 @@ def _backward(net: ReLUNetwork, j: int, relax: list[tuple[Any, Any, Any]], kind:
     """
     m = net.weights[j].shape[0]
     if j == 0:  # an affine network: its own linear bounds, exactly
-        W, b = _dm(net.weights[0]), _dm(net.biases[0])
+        W, b = dm(net.weights[0]), dm(net.biases[0])
         return SXBounds(kind(W), kind(b), kind(W), kind(b))
-    lam, bias = _backward_to_first(net, j, relax, kind)
-    bias = bias + ca.mtimes(lam, _dm(net.biases[0]))
-    lam = ca.mtimes(lam, _dm(net.weights[0]))
+    lam, bias = _backward_to_first(net, j, relax)
+    lam, bias = affine_back(lam, bias, net.weights[0], net.biases[0], CASADI)
     return SXBounds(-lam[m:, :], -bias[m:], lam[:m, :], bias[:m])
-
-
-def _concretize(A: Any, b: Any, c: Any, r: Any, upper: bool) -> Any:
-    mid = ca.mtimes(A, c) + b
-    spread = ca.mtimes(ca.fabs(A), r)
-    return mid + spread if upper else mid - spread
 
 
 def _preactivation_box(
@@ -169,30 +128,18 @@ def _preactivation_box(
     r"""CROWN bounds of hidden layer ``j``'s pre-activation over the input box.
 
     Equal to concretizing :func:`_backward` (:math:`A c \pm |A| r + b` with
-    :math:`A = \Lambda W_0`, :math:`b = eta + \Lambda b_0`), but arranged as
-    :math:`\Lambda (W_0 c + b_0) + eta \pm |\Lambda W_0| r` so the center term is a
+    :math:`A = \Lambda W_0`, :math:`b = \beta + \Lambda b_0`), but arranged as
+    :math:`\Lambda (W_0 c + b_0) + \beta \pm |\Lambda W_0| r` so the center term is a
     matrix-vector product and :math:`\Lambda W_0` is formed only for the input columns
     whose radius is not a structural zero (the state columns of the first step).
     """
-    W = net.weights[j]
-    m = W.shape[0]
+    m = net.weights[j].shape[0]
     cols = [k for k in range(net.n_in) if not radius[k].is_zero()]
-    W0c = _dm(net.weights[0][:, cols])
-    if j == 1:
-        # One relaxation between layer 0 and j, and its sign split is known: apply the
-        # slopes to the vectors (z_1 and the needed columns of W_0) instead of to [W; -W].
-        rows = np.concatenate([W, -W])
-        su, tu, sl = relax[0]
-        pos, neg = _dm(np.maximum(rows, 0.0)), _dm(np.minimum(rows, 0.0))
-        bias = _dm(np.concatenate([net.biases[j], -net.biases[j]]))
-        mid = ca.mtimes(pos, tu + su * z1) + ca.mtimes(neg, sl * z1) + bias
-        A = ca.mtimes(pos, ca.mtimes(ca.diag(su), W0c)) + ca.mtimes(neg, ca.mtimes(ca.diag(sl), W0c))
-    else:
-        lam, bias = _backward_to_first(net, j, relax, _kind(z1, radius))
-        mid = ca.mtimes(lam, z1) + bias
-        A = ca.mtimes(lam, W0c)
-    spread = ca.mtimes(ca.fabs(A), radius[cols]) if cols else _kind(z1, radius).zeros(2 * m, 1)
-    val = mid + spread
+    lam, bias = _backward_to_first(net, j, relax)
+    val = CASADI.rowdot(lam, z1) + bias
+    if cols:
+        A = CASADI.mul_const(lam, net.weights[0][:, cols])
+        val = val + CASADI.rowdot(CASADI.abs(A), radius[cols])
     return -val[m:], val[:m]
 
 
@@ -204,7 +151,7 @@ def crown_sx(net: ReLUNetwork, center: Any, radius: Any) -> SXBounds:
     :func:`milpreach.bounds.crown.crown_preactivations`.
     """
     relax: list[tuple[Any, Any, Any]] = []
-    W0, b0 = _dm(net.weights[0]), _dm(net.biases[0])
+    W0, b0 = dm(net.weights[0]), dm(net.biases[0])
     z1 = ca.mtimes(W0, center) + b0
     for j in range(net.n_layers - 1):
         if j == 0:
@@ -212,7 +159,7 @@ def crown_sx(net: ReLUNetwork, center: Any, radius: Any) -> SXBounds:
             lo, hi = z1 - rad, z1 + rad
         else:
             lo, hi = _preactivation_box(net, j, relax, z1, radius)
-        relax.append(relu_relaxation_sx(lo, hi))
+        relax.append(relu_relaxation(lo, hi, CASADI))
     return _backward(net, net.n_layers - 1, relax, _kind(center, radius))
 
 
@@ -226,23 +173,8 @@ def step_bounds_sx(dyn: NNDM, center: Any, radius: Any) -> SXBounds:
     nx, dt = dyn.state_dim, dyn.dt
     eye = np.zeros((nx, dyn.net.n_in))
     eye[:, :nx] = np.eye(nx)
-    E = _dm(eye)
+    E = dm(eye)
     return SXBounds(E + dt * f.lower_A, dt * f.lower_b, E + dt * f.upper_A, dt * f.upper_b)
-
-
-def _substitute(stacked: list[Any], nx: int) -> Any:
-    """Theorem 1 on stacked one-step bounds ``[[A_up, b_up], [A_lo, b_lo]]`` (``reach._substitute``).
-
-    Returns ``[[W_up, b_up], [-W_lo, -b_lo]]`` with columns ``[x_0 | u_0 .. u_{k-1} | 1]``.
-    """
-    last = stacked[-1]
-    M = ca.vertcat(last[:nx, :], -last[nx:, :])
-    for S in reversed(stacked[:-1]):
-        Mx = M[:, :nx]
-        new = ca.mtimes(ca.horzcat(ca.fmax(Mx, 0.0), ca.fmin(Mx, 0.0)), S)
-        ncol = M.shape[1]
-        M = ca.horzcat(new[:, :-1], M[:, nx : ncol - 1], M[:, ncol - 1] + new[:, -1])
-    return M
 
 
 def recursion_boxes_sx(dyn: NNDM, x: Any, us: list[Any], eps: FloatArray) -> list[tuple[Any, Any]]:
@@ -271,7 +203,7 @@ def recursion_boxes_sx(dyn: NNDM, x: Any, us: list[Any], eps: FloatArray) -> lis
     :func:`milpreach.bounds.reach.reach` with ``method="recursion"`` does.
     """
     nx = dyn.state_dim
-    e = _dm(eps)
+    e = dm(eps)
     kind = _kind(x, *us)
     c_state, r_state = x, kind.zeros(nx, 1)
     centers: list[Any] = [x]
@@ -286,12 +218,12 @@ def recursion_boxes_sx(dyn: NNDM, x: Any, us: list[Any], eps: FloatArray) -> lis
         stacked.append(ca.vertcat(ca.horzcat(S.upper_A, S.upper_b), ca.horzcat(S.lower_A, S.lower_b)))
         centers.append(c_u)
         radii.append(r_u)
-        M = _substitute(stacked, nx)
+        M = substitute_steps(stacked, nx, CASADI)
         c, r = ca.vertcat(*centers), ca.vertcat(*radii)
         W_up, b_up = M[:nx, :-1], M[:nx, -1]
         W_lo, b_lo = -M[nx:, :-1], -M[nx:, -1]
-        lo = _concretize(W_lo, b_lo, c, r, upper=False)
-        hi = _concretize(W_up, b_up, c, r, upper=True)
+        lo = concretize(W_lo, b_lo, c, r, False, CASADI)
+        hi = concretize(W_up, b_up, c, r, True, CASADI)
         # As LinearBounds.box(): rounding can leave lo a hair above hi for exact bounds.
         lo, hi = ca.fmin(lo, hi), ca.fmax(lo, hi)
         boxes.append((lo, hi))
