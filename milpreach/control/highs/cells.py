@@ -63,7 +63,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
-from milpreach.bounds.crown import crown_preactivations
+from milpreach.bounds.crown import concretize, crown_preactivations
+from milpreach.bounds.recursion import substitute
 from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.milp.status import SolveStatus
@@ -440,7 +441,8 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
     ll = Rlo.copy()
     Lu = np.zeros((B, nx, d))
     lu = Rlo.copy()
-    eye = np.eye(nx)
+    eye = np.zeros((nx, nx + nu))
+    eye[:, :nx] = np.eye(nx)
     pres: list[list[tuple[FloatArray, FloatArray]]] = []
     slo_all, shi_all, lins_all = [], [], []
     for i in range(N):
@@ -449,39 +451,29 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
         zhi = np.concatenate([Rhi, shi_c[:, i]], axis=1)
         pre, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(net.net, zlo, zhi)
         pres.append(pre)
-        P = eye + dt * A_lo[:, :, :nx]
-        Qm = eye + dt * A_up[:, :, :nx]
-        Pu = dt * A_lo[:, :, nx:]
-        Qu = dt * A_up[:, :, nx:]
-        Pp, Pn = np.maximum(P, 0.0), np.minimum(P, 0.0)
-        Qp, Qn = np.maximum(Qm, 0.0), np.minimum(Qm, 0.0)
-        if i == 0:
-            # x_0 is a point: the linear bounds of x_0 are 0 u + x_0
-            nLl, nLu = np.zeros((B, nx, d)), np.zeros((B, nx, d))
-        else:
-            nLl = Pp @ Ll + Pn @ Lu
-            nLu = Qp @ Lu + Qn @ Ll
-        nll = _einsum_mv(Pp, ll) + _einsum_mv(Pn, lu) + dt * b_lo
-        nlu = _einsum_mv(Qp, lu) + _einsum_mv(Qn, ll) + dt * b_up
-        nLl[:, :, cols] += Pu
-        nLu[:, :, cols] += Qu
-        Ll, ll, Lu, lu = nLl, nll, nLu, nlu
-        rec_lo = _einsum_mv(Ll, c) - _einsum_mv(np.abs(Ll), r) + ll
-        rec_hi = _einsum_mv(Lu, c) + _einsum_mv(np.abs(Lu), r) + lu
+        # the one-step bounds of x_{i+1} in (x_i, u_i), as recursion.step_bounds
+        S_lo, s_lo = eye + dt * A_lo, dt * b_lo
+        S_up, s_up = eye + dt * A_up, dt * b_up
+        # Theorem 1 forwards: the one-step rows [upper; -lower] on x_i take the bounds of
+        # x_i in the cell's controls, stacked [[Lu, lu], [Ll, ll]]
+        rows = np.concatenate([S_up[:, :, :nx], -S_lo[:, :, :nx]], axis=1)
+        known = np.concatenate(
+            [np.concatenate([Lu, lu[:, :, None]], axis=2), np.concatenate([Ll, ll[:, :, None]], axis=2)], axis=1
+        )
+        new = substitute(rows, known, nx)
+        Lu, lu = new[:, :nx, :d], new[:, :nx, d] + s_up
+        Ll, ll = -new[:, nx:, :d], s_lo - new[:, nx:, d]
+        Ll[:, :, cols] += S_lo[:, :, nx:]
+        Lu[:, :, cols] += S_up[:, :, nx:]
+        rec_lo = concretize(Ll, ll, c, r, upper=False)
+        rec_hi = concretize(Lu, lu, c, r, upper=True)
         if i == 0:
             # from a point the one-step concretization is the recursion's box itself
             Rlo, Rhi = rec_lo, rec_hi
         else:
-            xc, xr = (Rlo + Rhi) / 2.0, (Rhi - Rlo) / 2.0
-            uc, ur = c[:, cols], r[:, cols]
-            ps_lo = (
-                _einsum_mv(P, xc) - _einsum_mv(np.abs(P), xr) + _einsum_mv(Pu, uc) - _einsum_mv(np.abs(Pu), ur)
-            ) + dt * b_lo
-            ps_hi = (
-                _einsum_mv(Qm, xc) + _einsum_mv(np.abs(Qm), xr) + _einsum_mv(Qu, uc) + _einsum_mv(np.abs(Qu), ur)
-            ) + dt * b_up
-            Rlo = np.maximum(rec_lo, ps_lo)
-            Rhi = np.minimum(rec_hi, ps_hi)
+            zc, zr = (zlo + zhi) / 2.0, (zhi - zlo) / 2.0
+            Rlo = np.maximum(rec_lo, concretize(S_lo, s_lo, zc, zr, upper=False))
+            Rhi = np.minimum(rec_hi, concretize(S_up, s_up, zc, zr, upper=True))
         # two sound boxes of one set cannot be disjoint; rounding can cross them
         Rlo, Rhi = np.minimum(Rlo, Rhi), np.maximum(Rlo, Rhi)
         slo_all.append(Rlo)
