@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from milpreach.bounds.crown import Relaxation, crown_preactivations, relu_relaxation
+from milpreach.bounds.crown import Relaxation, crown_preactivations, relu_back, relu_relaxation
 from milpreach.bounds.linear import LinearBounds
 from milpreach.bounds.recursion import ReachResult, _reach_per_step, _reach_recursion
 from milpreach.core.errors import ShapeError, ValidationError
@@ -140,12 +140,14 @@ def _backward(
     pre-activation node ``("z", i, l)`` to its ReLU relaxation. Returns the coefficients
     of every input node, each ``(batch, m, dim)``, and the biases ``(batch, m)``.
 
-    The lower and the upper bound travel stacked in one array ``(2, batch, m, dim)``
-    (index 0 lower, 1 upper) so that each affine edge is a single matrix product.
+    The lower and the upper bound travel stacked in one array ``(2, batch, m, dim)`` as
+    upper bounds (index 0 of the negation, 1 of the node itself), so that each affine edge
+    is a single matrix product and each ReLU one :func:`~milpreach.bounds.crown.relu_back`.
     """
     graph = plan.graph
     m = graph.dim(target)
-    lam: _Coeffs = {target: np.broadcast_to(np.eye(m), (2, batch, m, m))}
+    eye = np.eye(m)
+    lam: _Coeffs = {target: np.broadcast_to(np.stack([-eye, eye])[:, None], (2, batch, m, m))}
     bias = np.zeros((2, batch, m))
     out: _Coeffs = {}
     for node in reversed(graph.order[: plan.position[target] + 1]):
@@ -163,27 +165,14 @@ def _backward(
                 _accumulate(lam, p, L @ W)
         else:
             z = plan.relu_input[node]
-            su, tu, sl = relax[z]
-            # Slope for a positive / a negative coefficient: the upper bound (index 1) takes
-            # the upper line where its coefficient is >= 0 and the lower line elsewhere; the
-            # lower bound (index 0) the other way round.
-            s_pos = np.stack([sl, su])[:, :, None, :]
-            s_neg = np.stack([su, sl])[:, :, None, :]
-            pos = np.maximum(L, 0.0)
-            # the upper line's intercept enters where that line is used: the negative part of
-            # the lower bound's coefficient, the positive part of the upper bound's
-            bias = bias + np.stack([np.einsum("bmd,bd->bm", L[0] - pos[0], tu), np.einsum("bmd,bd->bm", pos[1], tu)])
-            # pos * s_pos + neg * s_neg == L * s_neg + pos * (s_pos - s_neg), in place
-            new = L * s_neg
-            pos *= s_pos - s_neg
-            new += pos
+            new, bias = relu_back(L, bias, relax[z])
             _accumulate(lam, z, new)
     A_lo: _Coeffs = {}
     A_up: _Coeffs = {}
     for p in graph.inputs:
         C = out[p] if p in out else np.zeros((2, batch, m, graph.dim(p)))
-        A_lo[p], A_up[p] = C[0], C[1]
-    return A_lo, bias[0], A_up, bias[1]
+        A_lo[p], A_up[p] = -C[0], C[1]
+    return A_lo, -bias[0], A_up, bias[1]
 
 
 def _concretize(
