@@ -62,9 +62,9 @@ def relu_back(lam: Any, bias: Any, relax: Relaxation, ops: ArrayOps = NUMPY) -> 
     from above in :math:`z`. Lower bounds travel as upper bounds of their negation.
     """
     su, tu, sl = relax
-    pos = lam > 0.0
-    bias = bias + ops.rowdot(ops.where(pos, lam, 0.0), tu)
-    return lam * ops.select_cols(pos, su, sl), bias
+    # lam diag(sl) + lam^+ diag(su - sl): the positive part switches to the upper slope
+    pos = ops.pos(lam)
+    return ops.scale_cols(lam, sl) + ops.scale_cols(pos, su - sl), bias + ops.rowdot(pos, tu)
 
 
 def affine_back(lam: Any, bias: Any, W: FloatArray, b: FloatArray, ops: ArrayOps = NUMPY) -> tuple[Any, Any]:
@@ -139,40 +139,36 @@ def _backward(
 
     ``relax[i]`` is the relaxation of hidden layer ``i`` (< j); the shapes are
     ``(batch, m, n_in)`` and ``(batch, m)``. A lower bound of ``g`` is minus an upper
-    bound of ``-g``: one upper pass starts from :math:`\Lambda = [W_j; -W_j]`, the same
-    for every box, so its first step back through hidden layer :math:`i = j - 1`
-    (slopes ``su``/``sl``, intercept ``tu`` per box) is, with :math:`\Lambda^\pm` its
-    positive and negative parts,
+    bound of ``-g``: one upper pass (:func:`backward`) starts from
+    :math:`\Lambda = [W_j; -W_j]`, the same for every box. When the layer is wider than
+    the input, its first step back through hidden layer :math:`i = j - 1` (:func:`relu_back`
+    then :func:`affine_back` with :math:`\Lambda^\pm` known) is taken re-associated,
 
     .. math:: \Lambda^+ \operatorname{diag}(s_u) W_i + \Lambda^- \operatorname{diag}(s_l) W_i
               = [\Lambda^+\ \Lambda^-] \begin{bmatrix} \operatorname{diag}(s_u) W_i \\
                 \operatorname{diag}(s_l) W_i \end{bmatrix},
 
-    one matrix product for the whole batch (and likewise the bias), without
-    ``(batch, 2m, n)`` temporaries; the later steps (signs that depend on the box) take
-    the general step, with every weight product over the flattened batch (2.4x faster
-    than a per-box pass on 33 boxes of the shipped DubinsCar model).
+    one matrix product for the whole batch (and likewise the bias), without the
+    ``(batch, 2m, n)`` coefficients; the later steps, whose signs depend on the box, are
+    :func:`backward`'s, every weight product over the flattened batch.
     """
     m = net.W[j].shape[0]
     if j == 0:  # no hidden layer before j: the bounds are the layer itself
         lam = np.broadcast_to(net.lam0[j], (batch, 2 * m, net.lam0[j].shape[1]))
         bias = np.broadcast_to(net.bias0[j], (batch, 2 * m))
         return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
-    su, tu, sl = relax[j - 1]
     Wi, bi = net.W[j - 1], net.b[j - 1]
     n, n_in = Wi.shape
-    split = net.lam0_split[j]
     if m > n_in:
         # the scaled weights (2n, batch, n_in) are smaller than the coefficients (batch, 2m, n)
+        su, tu, sl = relax[j - 1]
         Y = np.concatenate([su.T[:, :, None] * Wi[:, None, :], sl.T[:, :, None] * Wi[:, None, :]])
-        lam = (split @ Y.reshape(2 * n, batch * n_in)).reshape(2 * m, batch, n_in).transpose(1, 0, 2)
-        bias = (split @ np.concatenate([(tu + su * bi).T, (sl * bi).T])).T + net.bias0[j]
+        lam = (net.lam0_split[j] @ Y.reshape(2 * n, batch * n_in)).reshape(2 * m, batch, n_in).transpose(1, 0, 2)
+        bias = (net.lam0_split[j] @ np.concatenate([(tu + su * bi).T, (sl * bi).T])).T + net.bias0[j]
+        lam, bias = backward(net.W, net.b, relax, lam, bias, j - 2)
     else:
         # few outputs (the last layer): the coefficients themselves are small
-        lam = net.lam0[j] * np.where(net.lam0[j] > 0.0, su[:, None, :], sl[:, None, :])
-        bias = tu @ split[:, :n].T + (lam.reshape(batch * 2 * m, n) @ bi).reshape(batch, 2 * m) + net.bias0[j]
-        lam = (lam.reshape(batch * 2 * m, n) @ Wi).reshape(batch, 2 * m, n_in)
-    lam, bias = backward(net.W, net.b, relax, lam, bias, j - 2)
+        lam, bias = backward(net.W, net.b, relax, net.lam0[j], net.bias0[j], j - 1)
     return -lam[:, m:], -bias[:, m:], lam[:, :m], bias[:, :m]
 
 
