@@ -30,6 +30,10 @@ class ArrayOps:
     wherever it accepts its own values (constants of the network).
     """
 
+    def asarray(self, a: FloatArray) -> Any:
+        """A numpy constant as this implementation's value."""
+        raise NotImplementedError
+
     def where(self, cond: Any, a: Any, b: Any) -> Any:
         """``a`` where ``cond`` holds, else ``b``, elementwise (``a``, ``b`` may be floats)."""
         raise NotImplementedError
@@ -105,6 +109,10 @@ class ArrayOps:
 
 class NumpyOps(ArrayOps):
     """:class:`ArrayOps` on batched numpy arrays (the leading axes are the batch)."""
+
+    @staticmethod
+    def asarray(a: FloatArray) -> Any:
+        return a
 
     where = staticmethod(np.where)
     logical_and = staticmethod(np.logical_and)

@@ -26,6 +26,7 @@ __all__ = [
     "ReachResult",
     "control_boxes",
     "recursion_bounds",
+    "skip_connection",
     "stack_boxes",
     "step_bounds",
     "substitute",
@@ -141,14 +142,23 @@ def step_bounds(dyn: NNDM, state: Box, control: Box) -> LinearBounds:
     dom = Box.product(state, control)
     lo, hi = _batched(dom)
     _, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(dyn.net, lo, hi)
-    nx, dt = dyn.state_dim, dyn.dt
-    eye = np.zeros((nx, dyn.net.n_in))
-    eye[:, :nx] = np.eye(nx)
-    A_lo, A_up = eye + dt * A_lo, eye + dt * A_up
-    b_lo, b_up = dt * b_lo, dt * b_up
+    A_lo, b_lo, A_up, b_up = skip_connection(A_lo, b_lo, A_up, b_up, dyn.state_dim, dyn.dt)
     if not dom.is_batch:
         A_lo, b_lo, A_up, b_up = A_lo[0], b_lo[0], A_up[0], b_up[0]
     return LinearBounds._trusted(A_lo, b_lo, A_up, b_up, dom)
+
+
+def skip_connection(
+    A_lo: Any, b_lo: Any, A_up: Any, b_up: Any, nx: int, dt: float, ops: ArrayOps = NUMPY
+) -> tuple[Any, Any, Any, Any]:
+    r"""Bounds of :math:`x^+ = x + dt\, f(x, u)` from bounds ``A z + b`` of :math:`f` in :math:`z = (x, u)`.
+
+    :math:`A^+ = [I\;0] + dt\, A`, :math:`b^+ = dt\, b`: the state enters exactly.
+    """
+    eye = np.zeros((nx, A_lo.shape[-1]))
+    eye[:, :nx] = np.eye(nx)
+    E = ops.asarray(eye)
+    return E + dt * A_lo, dt * b_lo, E + dt * A_up, dt * b_up
 
 
 def _constant_bounds(box: Box, domain: Box) -> LinearBounds:

@@ -64,7 +64,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from milpreach.bounds.crown import concretize, crown_preactivations
-from milpreach.bounds.recursion import substitute
+from milpreach.bounds.recursion import skip_connection, substitute
 from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.milp.status import SolveStatus
@@ -441,8 +441,6 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
     ll = Rlo.copy()
     Lu = np.zeros((B, nx, d))
     lu = Rlo.copy()
-    eye = np.zeros((nx, nx + nu))
-    eye[:, :nx] = np.eye(nx)
     pres: list[list[tuple[FloatArray, FloatArray]]] = []
     slo_all, shi_all, lins_all = [], [], []
     for i in range(N):
@@ -452,8 +450,7 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
         pre, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(net.net, zlo, zhi)
         pres.append(pre)
         # the one-step bounds of x_{i+1} in (x_i, u_i), as recursion.step_bounds
-        S_lo, s_lo = eye + dt * A_lo, dt * b_lo
-        S_up, s_up = eye + dt * A_up, dt * b_up
+        S_lo, s_lo, S_up, s_up = skip_connection(A_lo, b_lo, A_up, b_up, nx, dt)
         # Theorem 1 forwards: the one-step rows [upper; -lower] on x_i take the bounds of
         # x_i in the cell's controls, stacked [[Lu, lu], [Ll, ll]]
         rows = np.concatenate([S_up[:, :, :nx], -S_lo[:, :, :nx]], axis=1)

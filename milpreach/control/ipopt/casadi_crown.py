@@ -1,16 +1,14 @@
 """The paper's reachable sets as CasADi expressions of the nominal controls.
 
-CROWN (``bounds/crown.py``), the one-step bound (``bounds/reach.step_bounds``) and the
-recursion of Theorem 1 + Corollary 1 (``bounds/reach.recursion_bounds``), rebuilt with
-CasADi symbols so IPOPT differentiates the reachable sets ``R_i(x_k, û)`` (Problem 3).
-
-The math is the numpy math line for line; neuron stability becomes ``if_else`` so one
-expression graph serves every point, and ``tests/test_casadi_crown.py`` checks that the
-CasADi boxes equal ``reach(..., method="recursion")`` to 1e-9. The builders (``*_sx``)
-take ``SX`` or ``MX`` expressions and return the same kind: ``SX`` is a graph of scalar
-operations, ``MX`` one of matrix operations (205 nodes instead of 29 530 for the
-pendulum's one-step boxes). :func:`reach_function` builds ``MX`` by default: measured on
-the shipped models at N = 1 and 3, it evaluates 4-6x and builds 3-11x faster.
+CROWN, the one-step bound and the recursion of Theorem 1 + Corollary 1, built by the
+formulas of ``bounds/`` (:mod:`milpreach.bounds.crown`, :mod:`milpreach.bounds.recursion`)
+with the CasADi operations of :mod:`milpreach.control.ipopt.casadi_ops`, so IPOPT
+differentiates the reachable sets ``R_i(x_k, û)`` (Problem 3). This module only adapts:
+it makes the symbols, calls those formulas and arranges the results. Neuron stability is
+an ``if_else``, so one expression graph serves every point. The builders (``*_sx``) take
+``SX`` or ``MX`` expressions and return the same kind: ``SX`` is a graph of scalar
+operations, ``MX`` one of matrix operations (far fewer nodes); :func:`reach_function`
+builds ``MX`` by default.
 """
 
 from __future__ import annotations
@@ -23,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from milpreach.bounds.crown import affine_back, backward, concretize, relu_relaxation
-from milpreach.bounds.recursion import substitute_steps
+from milpreach.bounds.recursion import skip_connection, substitute_steps
 from milpreach.control.ipopt.casadi_ops import CASADI, dm
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.network import ReLUNetwork
@@ -170,11 +168,7 @@ def step_bounds_sx(dyn: NNDM, center: Any, radius: Any) -> SXBounds:
     exact: :math:`A = [I\;0] + dt\,A_f`, :math:`b = dt\,b_f`.
     """
     f = crown_sx(dyn.net, center, radius)
-    nx, dt = dyn.state_dim, dyn.dt
-    eye = np.zeros((nx, dyn.net.n_in))
-    eye[:, :nx] = np.eye(nx)
-    E = dm(eye)
-    return SXBounds(E + dt * f.lower_A, dt * f.lower_b, E + dt * f.upper_A, dt * f.upper_b)
+    return SXBounds(*skip_connection(f.lower_A, f.lower_b, f.upper_A, f.upper_b, dyn.state_dim, dyn.dt, CASADI))
 
 
 def recursion_boxes_sx(dyn: NNDM, x: Any, us: list[Any], eps: FloatArray) -> list[tuple[Any, Any]]:
@@ -256,8 +250,8 @@ def reach_function(dyn: NNDM, horizon: int, eps: ArrayLike, symbolic: str = "MX"
         Perturbation radius per control (baked into the function).
     symbolic : {"MX", "SX"}
         The expression graph: matrix operations (``"MX"``, default) or scalar ones
-        (``"SX"``). Both give the same boxes (to rounding); MX is the faster one (module
-        docstring). An MX function called on SX symbols is inlined as SX.
+        (``"SX"``). Both give the same boxes (to rounding); MX evaluates and builds
+        faster. An MX function called on SX symbols is inlined as SX.
 
     Returns
     -------

@@ -38,6 +38,10 @@ class CasadiOps(ArrayOps):
     """
 
     @staticmethod
+    def asarray(a: FloatArray) -> Any:
+        return dm(a)
+
+    @staticmethod
     def where(cond: Any, a: Any, b: Any) -> Any:
         if _is_numeric(cond) and _is_numeric(a) and _is_numeric(b):
             return ca.if_else(dm(cond), dm(a), dm(b))
