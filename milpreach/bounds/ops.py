@@ -54,24 +54,12 @@ class ArrayOps:
         """``|a|``, elementwise."""
         raise NotImplementedError
 
-    def minimum(self, a: Any, b: Any) -> Any:
-        """Elementwise minimum."""
-        raise NotImplementedError
-
-    def maximum(self, a: Any, b: Any) -> Any:
-        """Elementwise maximum."""
-        raise NotImplementedError
-
     def scale_cols(self, M: Any, v: Any) -> Any:
         r"""``M diag(v)``: column ``k`` of ``M`` times ``v_k``."""
         raise NotImplementedError
 
     def rowdot(self, M: Any, v: Any) -> Any:
         """``M v``, a vector with one entry per row of ``M``."""
-        raise NotImplementedError
-
-    def select_cols(self, cond: Any, a: Any, b: Any) -> Any:
-        """The matrix of ``cond``'s shape holding ``a_k`` where ``cond[:, k]`` holds, else ``b_k``."""
         raise NotImplementedError
 
     def mul_const(self, M: Any, W: FloatArray) -> Any:
@@ -102,10 +90,6 @@ class ArrayOps:
         """Rows ``start:stop`` of ``M``."""
         raise NotImplementedError
 
-    def vrows(self, v: Any, start: int, stop: int | None = None) -> Any:
-        """Entries ``start:stop`` of the vector ``v``."""
-        raise NotImplementedError
-
 
 class NumpyOps(ArrayOps):
     """:class:`ArrayOps` on batched numpy arrays (the leading axes are the batch)."""
@@ -114,11 +98,17 @@ class NumpyOps(ArrayOps):
     def asarray(a: FloatArray) -> Any:
         return a
 
-    where = staticmethod(np.where)
-    logical_and = staticmethod(np.logical_and)
-    abs = staticmethod(np.abs)
-    minimum = staticmethod(np.minimum)
-    maximum = staticmethod(np.maximum)
+    @staticmethod
+    def where(cond: Any, a: Any, b: Any) -> Any:
+        return np.where(cond, a, b)
+
+    @staticmethod
+    def logical_and(a: Any, b: Any) -> Any:
+        return np.logical_and(a, b)
+
+    @staticmethod
+    def abs(a: Any) -> Any:
+        return np.abs(a)
 
     @staticmethod
     def pos(a: Any) -> Any:
@@ -131,10 +121,6 @@ class NumpyOps(ArrayOps):
     @staticmethod
     def scale_cols(M: Any, v: Any) -> Any:
         return M * v[..., None, :]
-
-    @staticmethod
-    def select_cols(cond: Any, a: Any, b: Any) -> Any:
-        return np.where(cond, a[..., None, :], b[..., None, :])
 
     @staticmethod
     def rowdot(M: Any, v: Any) -> Any:
@@ -152,7 +138,9 @@ class NumpyOps(ArrayOps):
     def dot_const(M: Any, w: FloatArray) -> Any:
         return (M.reshape(-1, M.shape[-1]) @ w).reshape(M.shape[:-1])
 
-    matmul = staticmethod(np.matmul)
+    @staticmethod
+    def matmul(M: Any, S: Any) -> Any:
+        return M @ S
 
     @staticmethod
     def hcat(parts: Sequence[Any]) -> Any:
@@ -169,10 +157,6 @@ class NumpyOps(ArrayOps):
     @staticmethod
     def rows(M: Any, start: int, stop: int | None = None) -> Any:
         return M[..., start:stop, :]
-
-    @staticmethod
-    def vrows(v: Any, start: int, stop: int | None = None) -> Any:
-        return v[..., start:stop]
 
 
 #: The numpy operations, the default ``ops`` of every bound formula.

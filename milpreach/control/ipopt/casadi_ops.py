@@ -26,10 +26,6 @@ def dm(a: Any) -> Any:
     return a
 
 
-def _is_numeric(a: Any) -> bool:
-    return isinstance(a, np.ndarray | ca.DM | float | int)
-
-
 class CasadiOps(ArrayOps):
     """:class:`~milpreach.bounds.ops.ArrayOps` on CasADi expressions.
 
@@ -43,8 +39,6 @@ class CasadiOps(ArrayOps):
 
     @staticmethod
     def where(cond: Any, a: Any, b: Any) -> Any:
-        if _is_numeric(cond) and _is_numeric(a) and _is_numeric(b):
-            return ca.if_else(dm(cond), dm(a), dm(b))
         return ca.if_else(dm(cond), a, b)
 
     @staticmethod
@@ -64,22 +58,8 @@ class CasadiOps(ArrayOps):
         return ca.fabs(dm(a))
 
     @staticmethod
-    def minimum(a: Any, b: Any) -> Any:
-        return ca.fmin(dm(a), dm(b))
-
-    @staticmethod
-    def maximum(a: Any, b: Any) -> Any:
-        return ca.fmax(dm(a), dm(b))
-
-    @staticmethod
     def scale_cols(M: Any, v: Any) -> Any:
         return ca.mtimes(dm(M), ca.diag(v))
-
-    @staticmethod
-    def select_cols(cond: Any, a: Any, b: Any) -> Any:
-        cond = dm(cond)
-        rows = cond.shape[0]
-        return ca.if_else(cond, ca.repmat(a.T, rows, 1), ca.repmat(b.T, rows, 1))
 
     @staticmethod
     def rowdot(M: Any, v: Any) -> Any:
@@ -112,10 +92,6 @@ class CasadiOps(ArrayOps):
     @staticmethod
     def rows(M: Any, start: int, stop: int | None = None) -> Any:
         return dm(M)[start:stop, :]
-
-    @staticmethod
-    def vrows(v: Any, start: int, stop: int | None = None) -> Any:
-        return dm(v)[start:stop]
 
 
 #: The CasADi operations (``ops=CASADI`` in the formulas of ``bounds/``).
