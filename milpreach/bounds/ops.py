@@ -30,6 +30,9 @@ class ArrayOps:
     wherever it accepts its own values (constants of the network).
     """
 
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
     def asarray(self, a: FloatArray) -> Any:
         """A numpy constant as this implementation's value."""
         raise NotImplementedError
