@@ -26,8 +26,8 @@ from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box, HPolytope
 from milpreach.encoders import encode
 from milpreach.milp.status import SolveStatus
-from milpreach.solvers.highs import solve_miqp_oa
 from milpreach.solvers.qp import SmallQP, certified_lower_bound
+from milpreach.solvers.quadratic import solve_miqp_oa
 from milpreach.systems import dubins_car, pendulum
 
 DT = 0.1

@@ -22,7 +22,7 @@ from milpreach.milp.status import from_cvxpy, from_highs, from_scip, from_scipy
 from milpreach.solvers import HighsSolver, SolveStatus, solve_milp, solve_miqp, solve_miqp_oa, solve_qp
 from milpreach.solvers._optional import has_pyscipopt
 from milpreach.solvers.backends import BACKENDS, solve, solve_cvxpy, solve_scip, solve_scipy
-from milpreach.solvers.highs import factor_quadratic
+from milpreach.solvers.quadratic import factor_quadratic
 
 INF = math.inf
 HAS_SCIP = has_pyscipopt()

@@ -25,7 +25,7 @@ from milpreach.encoders.encoding import Encoding
 from milpreach.milp.model import MILPModel
 from milpreach.solvers._optional import has_pyscipopt
 from milpreach.solvers.backends import solve_scip
-from milpreach.solvers.highs import solve_miqp_oa
+from milpreach.solvers.quadratic import solve_miqp_oa
 
 __all__ = ["SoundnessReport", "SoundnessRow", "check_soundness"]
 
@@ -621,7 +621,7 @@ def check_miqp(
     model : MILPModel
         A convex MIQP (``P`` PSD).
     result : MILPResult, optional
-        A ``milpreach.solvers.highs.solve_miqp_oa`` result; solved here when None.
+        A ``milpreach.solvers.quadratic.solve_miqp_oa`` result; solved here when None.
     tol, rel_tol : float
         The OA gap must satisfy :math:`U - D \le \max(\text{tol}, \text{rel\_tol}|U|)`.
     agree_tol : float

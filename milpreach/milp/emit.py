@@ -32,7 +32,7 @@ def scipy_milp_arguments(model: MILPModel) -> dict[str, Any]:
     if model.is_quadratic:
         raise ValidationError(
             "scipy.optimize.milp takes linear objectives only; this model has a quadratic part `P`. "
-            "Use milpreach.solvers.highs.solve_miqp or the SCIP backend."
+            "Use milpreach.solvers.quadratic.solve_miqp or the SCIP backend."
         )
     constraints = [LinearConstraint(model.A, model.row_lower, model.row_upper)] if model.n_rows else []
     return {

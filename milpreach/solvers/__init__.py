@@ -4,7 +4,8 @@ scipy.optimize.milp, cvxpy and optional SCIP, all returning one :class:`MILPResu
 
 from milpreach.milp.result import MILPResult
 from milpreach.milp.status import SolveStatus
-from milpreach.solvers.highs import HighsSolver, solve_milp, solve_miqp, solve_miqp_oa, solve_qp
+from milpreach.solvers.highs import HighsSolver, solve_milp
+from milpreach.solvers.quadratic import solve_miqp, solve_miqp_oa, solve_qp
 
 __all__ = [
     "HighsSolver",

@@ -253,7 +253,8 @@ def solve_scip(
 
 
 def _solve_highs(model: MILPModel, **kw: Any) -> MILPResult:
-    from milpreach.solvers.highs import solve_milp, solve_miqp
+    from milpreach.solvers.highs import solve_milp
+    from milpreach.solvers.quadratic import solve_miqp
 
     return solve_miqp(model, **kw) if model.is_quadratic else solve_milp(model, **kw)
 
