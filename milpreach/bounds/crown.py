@@ -173,7 +173,7 @@ def _backward(
 
 
 # Batches are bounded in chunks: (chunk, 2m, n) temporaries that stay in cache are several
-# times faster than one pass over the whole batch (measured in benchmarks/).
+# times faster than one pass over the whole batch (benchmarks/, scaling section).
 _CHUNK = 128
 
 

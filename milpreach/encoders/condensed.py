@@ -361,7 +361,7 @@ def _ideal_rows(
     n = pre_A.shape[1]
     support = pre_A != 0.0
     sizes = support.sum(axis=1)
-    # Past this many rows the LPs slow down more than the cuts save (measured on random NNDMs).
+    # Past this many rows the LPs slow down more than the cuts save (on random NNDMs).
     budget = _IDEAL_BUDGET_BASE + _IDEAL_BUDGET_PER_NEURON * pre_A.shape[0]
     chosen = []
     for k, s in enumerate(sizes.tolist()):

@@ -63,8 +63,7 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
     "print_level": 0,
     "sb": "yes",
     # IPOPT's gradient-based scaling evaluates the Jacobian once more per solve only to
-    # find that no gradient exceeds 100 on the shipped models (then it scales by 1):
-    # measured 7-8% of a reach step
+    # find that no gradient exceeds 100 on the shipped models (then it scales by 1)
     "nlp_scaling_method": "none",
     # the re-check is at 1e-7; leave IPOPT's own feasibility far below it
     "constr_viol_tol": 1e-9,
@@ -121,8 +120,8 @@ class _BufferedFunction:
     """A CasADi ``Function`` evaluated through its ``FunctionBuffer`` on preallocated arrays.
 
     Every input and the named outputs live in float64 arrays the buffer points at, so a
-    call converts nothing: a keyword call of the reach NLP spent 0.1-0.15 ms a step turning
-    numpy arrays into ``DM`` and back (measured, shipped pendulum, N = 1). Write the inputs
+    call converts nothing (a keyword call converts numpy arrays into ``DM`` and back on
+    every call, a noticeable part of a small step). Write the inputs
     into ``inputs[name]`` in place, call, read ``outputs[name]`` (flat, column-major).
     Errors inside CasADi raise ``RuntimeError`` as a keyword call does. Not picklable
     (the buffer holds raw pointers): owners drop it when pickled and rebuild it.
@@ -173,9 +172,8 @@ class IpoptStep(TemplateStep):
         (``"limited-memory"``), whose every iteration also costs more. ``"exact"``: CasADi's
         full Hessian (slow on the reach sets).
     max_iter : int
-        IPOPT iteration limit (default 50). Converging steps take 1-15 iterations; one
-        stalled at a ReLU kink runs into the limit (reach, N = 1: 0.5 ms an iteration on a
-        random 3-state model with three hidden layers of 24) and is finished by the polish.
+        IPOPT iteration limit (default 50). Converging steps take a few iterations; one
+        stalled at a ReLU kink runs into the limit and is finished by the polish.
     warm_start : bool
         Start from the previous solution shifted by one step, with the previous
         multipliers (IPOPT ``warm_start_init_point``, ``mu_init = 1e-9``: the barrier
@@ -269,15 +267,13 @@ class IpoptStep(TemplateStep):
         cost += ca.bilin(Qf, e, e)
         g = self._constraints(x, us, xs, q)
         # No multipliers of the parameters: CasADi would compute them after every solve by
-        # one more reverse sweep of the whole graph (measured 0.35 ms on a 30k-node graph;
-        # the pendulum's reach NLP has 30k).
+        # one more reverse sweep of the whole graph.
         opts: dict[str, Any] = {"print_time": False, "calc_lam_p": False}
         ipopt_opts = {**_IPOPT_DEFAULTS, "max_iter": self.max_iter}
         if warm_start:
             # Restart from the previous primal-dual point, close to the bounds it ended at,
-            # with the barrier at its final value (measured, shipped models, N = 1: mean
-            # 1.1 iterations per step on the pendulum, 1.3 on the car, against 2.2 and 3.1
-            # with L-BFGS and mu_init = 1e-3; cold first steps 1-7 iterations).
+            # with the barrier at its final value: a step whose active set does not change
+            # converges in about one iteration.
             ipopt_opts.update(_IPOPT_WARM)
         if hessian == "limited-memory":
             ipopt_opts["hessian_approximation"] = "limited-memory"
@@ -539,7 +535,7 @@ class ReachIpopt(IpoptStep):
         self._reach_call: _BufferedFunction | None = None  # the re-check's, made on first use
         # Inlined (always_inline): the Jacobian of a call node re-evaluates the boxes inside
         # its derivative function; inlined, one graph computes them once for g and its
-        # Jacobian (measured: nlp_jac_g 0.5x on the pendulum, 0.6-0.7x on the car)
+        # Jacobian
         lower, upper = self._reach_fn.call([x, ca.vertcat(*us)], True, False)
         rows = []
         for P, i in self.blocks:
