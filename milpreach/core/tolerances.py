@@ -30,6 +30,14 @@ INTEGRALITY = 1e-9
 #: IPOPT meets its constraints to about 1e-9 of their scale.
 STATE_CONSTRAINT = 1e-9
 
+#: Default tolerance of an IPOPT step's numpy re-check of its constraints (``check_tol``);
+#: IPOPT's own constraint tolerance is held at :data:`STATE_CONSTRAINT`, far below it.
+IPOPT_RECHECK = 1e-7
+
+#: Relative difference (times ``1 + scale``) within which two implementations of the same
+#: bound (CasADi's and numpy's CROWN) count as agreeing.
+BACKENDS_AGREE = 1e-9
+
 #: Relative margin (times the scale of the bounds) within which a sampled trajectory counts
 #: as inside a relaxed box (the soundness checks).
 SOUNDNESS = 1e-9

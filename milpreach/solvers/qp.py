@@ -186,7 +186,7 @@ def _finish(
     polished = _polish(H, g, lo, hi, A, b, u)
     if polished is not None:
         pu, plam = polished
-        if pu @ H @ pu + g @ pu <= u @ H @ u + g @ u + 1e-12 * (1.0 + abs(float(u @ H @ u + g @ u))):
+        if pu @ H @ pu + g @ pu <= u @ H @ u + g @ u + tol.ROUNDING * (1.0 + abs(float(u @ H @ u + g @ u))):
             best_u = pu
         lower = max(lower, certified_lower_bound(H, g, c, lo, hi, A, bc, pu, plam))
     value = float(best_u @ H @ best_u + g @ best_u + c)
@@ -532,10 +532,10 @@ def _solve_2d_batch(
     axi, axj, ayi, ayj, hi_, hj_ = ax[:, i], ax[:, j], ay[:, i], ay[:, j], rhs[:, i], rhs[:, j]
     det = axi * ayj - ayi * axj
     row_max = np.maximum(np.abs(ax), np.abs(ay))
-    dd = np.where(np.abs(det) > 1e-12 * row_max[:, i] * row_max[:, j], det, np.nan)
+    dd = np.where(np.abs(det) > tol.ROUNDING * row_max[:, i] * row_max[:, j], det, np.nan)
     Ux = np.concatenate([c0x[:, None], lx, (hi_ * ayj - hj_ * ayi) / dd], axis=1)  # (P, K)
     Uy = np.concatenate([c0y[:, None], ly, (axi * hj_ - axj * hi_) / dd], axis=1)
-    slack_tol = 1e-12 * (1.0 + np.abs(rhs))
+    slack_tol = tol.ROUNDING * (1.0 + np.abs(rhs))
     slack = Ux[:, :, None] * ax[:, None, :] + Uy[:, :, None] * ay[:, None, :] - rhs[:, None, :]
     feasible = np.all(slack <= slack_tol[:, None, :], axis=2)
     empty = (status == _SOLVED) & ~feasible.any(axis=1)
@@ -552,7 +552,8 @@ def _solve_2d_batch(
     uy = np.minimum(np.maximum(Uy[rP, pick], lo[1]), hi[1])
     # multipliers of the rows active at u, from 2 H u + g + rows_act' lam = 0
     Hux, Huy = h00 * ux + h01 * uy, h01 * ux + h11 * uy
-    act = (ax * ux[:, None] + ay * uy[:, None] - rhs >= -1e-9 * (1.0 + np.abs(rhs))) & (status == _SOLVED)[:, None]
+    on_row = ax * ux[:, None] + ay * uy[:, None] - rhs >= -tol.MULTIPLIER * (1.0 + np.abs(rhs))
+    act = on_row & (status == _SOLVED)[:, None]
     n_act = act.sum(axis=1)
     rx, ry = -(2.0 * Hux + g0), -(2.0 * Huy + g1)
     lam_all = np.zeros((P, M))
@@ -570,7 +571,7 @@ def _solve_2d_batch(
         r_x, r_y = rx[two], ry[two]
         d2 = a_x * e_y - a_y * e_x
         big = np.maximum(np.maximum(np.abs(a_x), np.abs(a_y)), np.maximum(np.abs(e_x), np.abs(e_y)))
-        ok2 = np.abs(d2) > 1e-12 * big * big
+        ok2 = np.abs(d2) > tol.ROUNDING * big * big
         d2 = np.where(ok2, d2, 1.0)
         lam_all[two, f2] = np.where(ok2, (r_x * e_y - r_y * e_x) / d2, 0.0)
         lam_all[two, last] = np.where(ok2, (a_x * r_y - a_y * r_x) / d2, 0.0)
@@ -580,7 +581,7 @@ def _solve_2d_batch(
         sol, *_ = np.linalg.lstsq(np.stack([ax[p, idx], ay[p, idx]]), np.array([rx[p], ry[p]]), rcond=None)
         lam_all[p, idx] = sol
     scale = 1.0 + np.where(act, np.abs(lam_all), 0.0).max(axis=1)
-    negative = np.any(act & (lam_all < -1e-7 * scale[:, None]), axis=1)
+    negative = np.any(act & (lam_all < -tol.ACTIVE_ROW * scale[:, None]), axis=1)
     status[(status == _SOLVED) & negative] = _FALLBACK
     lam = np.maximum(lam_all[:, :m], 0.0)
     value = ux * Hux + uy * Huy + g0 * ux + g1 * uy + c
@@ -641,7 +642,7 @@ def _farkas_2d_batch(rows: FloatArray, rhs: FloatArray) -> Any:
     nonneg = (m0 >= 0.0) & (m1 >= 0.0) & (m2 >= 0.0) & ((m0 > 0.0) | (m1 > 0.0) | (m2 > 0.0))
     h0, h1, h2 = rhs[:, trip[:, 0]], rhs[:, trip[:, 1]], rhs[:, trip[:, 2]]
     scale = np.abs(m0) * (1.0 + np.abs(h0)) + np.abs(m1) * (1.0 + np.abs(h1)) + np.abs(m2) * (1.0 + np.abs(h2))
-    return np.any(nonneg & (m0 * h0 + m1 * h1 + m2 * h2 < -1e-9 * scale), axis=1)
+    return np.any(nonneg & (m0 * h0 + m1 * h1 + m2 * h2 < -tol.MULTIPLIER * scale), axis=1)
 
 
 def _daqp() -> Any:

@@ -40,6 +40,7 @@ from milpreach.control.results import StepResult, StepStatus
 from milpreach.control.scp import ReachRows, reach_at, scp_reach
 from milpreach.control.step import Candidate, Check, PreparedStep, TemplateStep, nominal_rollout
 from milpreach.control.tube.step import TubeStep
+from milpreach.core import tolerances as tol
 from milpreach.core.errors import ValidationError
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, check_positive_float, check_positive_int
@@ -66,7 +67,7 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
     # find that no gradient exceeds 100 on the shipped models (then it scales by 1)
     "nlp_scaling_method": "none",
     # the re-check is at 1e-7; leave IPOPT's own feasibility far below it
-    "constr_viol_tol": 1e-9,
+    "constr_viol_tol": tol.STATE_CONSTRAINT,
     "tol": 1e-8,
 }
 
@@ -207,7 +208,7 @@ class IpoptStep(TemplateStep):
         hessian: str = "objective",
         max_iter: int = 50,
         warm_start: bool = True,
-        check_tol: float = 1e-7,
+        check_tol: float = tol.IPOPT_RECHECK,
         polish: bool = True,
         ipopt: dict[str, Any] | None = None,
         **unknown: Any,
@@ -620,7 +621,7 @@ class ReachIpopt(IpoptStep):
             c_lo, c_hi = casadi
             gap = float(max(np.abs(c_lo - lo).max(), np.abs(c_hi - hi).max()))
             scale = 1.0 + float(max(np.abs(lo).max(), np.abs(hi).max()))
-            info = {"casadi_numpy_gap": gap, "casadi_matches_numpy": gap <= 1e-9 * scale}
+            info = {"casadi_numpy_gap": gap, "casadi_matches_numpy": gap <= tol.BACKENDS_AGREE * scale}
         return Check(worst, tuple(boxes), info)
 
 
