@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike
 
 from milpreach.bounds.crown import crown_preactivations
 from milpreach.bounds.ibp import ibp_preactivations
-from milpreach.bounds.linear import LinearBounds
+from milpreach.bounds.linear import LinearBounds, concretize
 from milpreach.bounds.ops import NUMPY, ArrayOps
 from milpreach.core.errors import ShapeError, ValidationError
 from milpreach.core.nndm import NNDM
@@ -266,13 +266,14 @@ def _split(M: FloatArray, nx: int) -> tuple[FloatArray, FloatArray, FloatArray, 
 
 
 def _reach_recursion(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
+    if not x0.is_batch and not any(U.is_batch for U in controls):
+        return _reach_recursion_single(dyn, x0, controls)
     boxes: list[Box] = []
     steps: list[LinearBounds] = []
     stacked: list[FloatArray] = []
     bounds: list[LinearBounds] = []
     R = x0
     nx = dyn.state_dim
-    single = not x0.is_batch and not any(U.is_batch for U in controls)
     dom = x0
     for U in controls:
         S = step_bounds(dyn, R, U)
@@ -280,11 +281,90 @@ def _reach_recursion(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
         stacked.append(_stacked(S))
         W_lo, b_lo, W_up, b_up = _split(substitute_steps(stacked, nx), nx)
         dom = Box.product(dom, U)  # (x_0, u_0, .., u_k)
-        if single:
-            W_lo, b_lo, W_up, b_up = W_lo[0], b_lo[0], W_up[0], b_up[0]
         lb = LinearBounds._trusted(W_lo, b_lo, W_up, b_up, dom)
         R = lb.box()
         bounds.append(lb)
+        boxes.append(R)
+    return ReachResult("recursion", tuple(boxes), tuple(bounds), step_bounds=tuple(steps))
+
+
+def _recursion_chain(
+    dyn: NNDM, x_lo: FloatArray, x_hi: FloatArray, u_lo: FloatArray, u_hi: FloatArray
+) -> list[tuple[FloatArray, ...]]:
+    r"""Theorem 1 + Corollary 1 on one (unbatched) box, trusted, on bare arrays.
+
+    The arithmetic of :func:`step_bounds`, :func:`substitute_steps` and
+    :meth:`LinearBounds.box` in the same order on the same operands (so the same floats),
+    without the objects: ``x_lo, x_hi`` ``(n_x,)``, ``u_lo, u_hi`` ``(N, n_u)``. The bounds
+    of ``x_k`` need every one-step bound before it substituted backwards, and the signs
+    split at every substitution, so each ``k`` redoes its chain: reusing ``x_{k-1}``'s
+    coefficients (substituting forwards) gives other, looser bounds.
+
+    Returns
+    -------
+    list of tuple
+        Per step ``k = 1..N``: ``(S_lo, s_lo, S_up, s_up, W_lo, b_lo, W_up, b_up, lo, hi)``,
+        the one-step bounds of ``x_k`` in ``(x_{k-1}, u_{k-1})``, the bounds of ``x_k`` in
+        ``(x_0, u_0, .., u_{k-1})`` and its box.
+    """
+    net, nx, dt = dyn.net, dyn.state_dim, dyn.dt
+    nu = u_lo.shape[1]
+    n_in = nx + nu
+    split = np.empty((2 * nx, 2 * nx))
+    eye = np.zeros((nx, n_in))
+    eye[:, :nx] = np.eye(nx)
+    out: list[tuple[FloatArray, ...]] = []
+    stacked: list[FloatArray] = []
+    r_lo, r_hi = x_lo, x_hi
+    d_lo, d_hi = x_lo, x_hi
+    for k in range(u_lo.shape[0]):
+        lo1 = np.concatenate([r_lo, u_lo[k]])
+        hi1 = np.concatenate([r_hi, u_hi[k]])
+        _, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(net, lo1[None], hi1[None])
+        S_lo, s_lo, S_up, s_up = eye + dt * A_lo[0], dt * b_lo[0], eye + dt * A_up[0], dt * b_up[0]
+        S = np.concatenate(
+            [np.concatenate([S_up, s_up[:, None]], axis=1), np.concatenate([S_lo, s_lo[:, None]], axis=1)]
+        )
+        stacked.append(S)
+        # substitute_steps' running matrix [x_j | u_j .. u_k | 1], kept in place: each
+        # substitution (the same product of the same operands as substitute()) writes
+        # u_{j-1}'s block and carries x_{j-1}'s block and the bias on
+        M = np.empty((2 * nx, nx + (k + 1) * nu + 1))
+        last = np.concatenate([S[:nx], -S[nx:]])
+        M[:, nx + k * nu : -1] = last[:, nx:-1]
+        coef, bias = last[:, :nx], last[:, -1]
+        for j in range(k, 0, -1):
+            np.maximum(coef, 0.0, out=split[:, :nx])
+            np.minimum(coef, 0.0, out=split[:, nx:])
+            new = split @ stacked[j - 1]
+            M[:, nx + (j - 1) * nu : nx + j * nu] = new[:, nx:-1]
+            coef, bias = new[:, :nx], bias + new[:, -1]
+        M[:, :nx], M[:, -1] = coef, bias
+        W_lo, c_lo, W_up, c_up = -M[nx:, :-1], -M[nx:, -1], M[:nx, :-1], M[:nx, -1]
+        d_lo, d_hi = np.concatenate([d_lo, u_lo[k]]), np.concatenate([d_hi, u_hi[k]])
+        c, r = (d_lo + d_hi) / 2.0, (d_hi - d_lo) / 2.0
+        lo = concretize(W_lo, c_lo, c, r, upper=False)
+        hi = concretize(W_up, c_up, c, r, upper=True)
+        r_lo, r_hi = np.minimum(lo, hi), np.maximum(lo, hi)
+        out.append((S_lo, s_lo, S_up, s_up, W_lo, c_lo, W_up, c_up, r_lo, r_hi))
+    return out
+
+
+def _reach_recursion_single(dyn: NNDM, x0: Box, controls: list[Box]) -> ReachResult:
+    """:func:`_reach_recursion` on one box: :func:`_recursion_chain`, wrapped."""
+    u_lo = np.stack([U.lower for U in controls])
+    u_hi = np.stack([U.upper for U in controls])
+    chain = _recursion_chain(dyn, x0.lower, x0.upper, u_lo, u_hi)
+    boxes: list[Box] = []
+    steps: list[LinearBounds] = []
+    bounds: list[LinearBounds] = []
+    R = x0
+    dom = x0
+    for U, (S_lo, s_lo, S_up, s_up, W_lo, b_lo, W_up, b_up, lo, hi) in zip(controls, chain, strict=True):
+        steps.append(LinearBounds._trusted(S_lo, s_lo, S_up, s_up, Box.product(R, U)))
+        dom = Box.product(dom, U)
+        bounds.append(LinearBounds._trusted(W_lo, b_lo, W_up, b_up, dom))
+        R = Box._trusted(lo, hi)
         boxes.append(R)
     return ReachResult("recursion", tuple(boxes), tuple(bounds), step_bounds=tuple(steps))
 
