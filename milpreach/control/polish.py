@@ -56,15 +56,14 @@ def piece_cost(prob: RobustTracking, piece: AffinePiece, refs: FloatArray) -> tu
     """``(H, g, c)`` with the step objective ``û' H û + g' û + c`` on ``piece`` (H symmetric PSD)."""
     N, nu = prob.horizon, prob.control_dim
     n = N * nu
-    H = np.kron(np.eye(N), prob.R)
-    g = np.zeros(n)
-    c = 0.0
-    for i in range(N + 1):
-        M = prob.Qf if i == N else prob.Q
-        F, e = piece.F[i], piece.f[i] - refs[i]
-        H += F.T @ M @ F
-        g += 2.0 * F.T @ M @ e
-        c += float(e @ M @ e)
+    # sum_i F_i' M_i F_i as one product of the stacked F_i and M_i F_i (M_i = Q, at N Qf)
+    F, e = piece.F, piece.f - refs
+    MF = np.concatenate([prob.Q @ F[:N], (prob.Qf @ F[N])[None]]).reshape(-1, n)
+    Me = np.concatenate([e[:N] @ prob.Q.T, (prob.Qf @ e[N])[None]]).reshape(-1)
+    Fs = F.reshape(-1, n)
+    H = np.kron(np.eye(N), prob.R) + Fs.T @ MF
+    g = 2.0 * (Me @ Fs)
+    c = float(e.reshape(-1) @ Me)
     return (H + H.T) / 2.0, g, c
 
 

@@ -210,38 +210,46 @@ class NNDM:
         F = np.zeros((N + 1, nx, n))
         f = np.zeros((N + 1, nx))
         f[0] = x
-        rows_A: list[FloatArray] = []
-        rows_b: list[FloatArray] = []
+        # per hidden layer and step, the pre-activation [A | a] (z = A û + a) before the mask;
+        # the faces' signs are applied once at the end
+        pre: list[FloatArray] = []
         pattern: list[NDArray[np.bool_]] = []
         start = 0
         value = np.asarray(x, dtype=np.float64)
         flat = u.reshape(-1)
         eye = np.eye(nu)
+        last = net.n_layers - 1
         for i in range(N):
-            Az = np.zeros((nx + nu, n))
-            Az[:nx] = F[i]
-            Az[nx:, i * nu : (i + 1) * nu] = eye
-            w = np.zeros(nu) if shift is None else shift[i]
-            az = np.concatenate([f[i], w])
-            z = np.concatenate([value, u[i] + w])
+            # [A | a] of the network input (x_i, u_i + w_i) in û
+            Y = np.zeros((nx + nu, n + 1))
+            Y[:nx, :n] = F[i]
+            Y[:nx, n] = f[i]
+            Y[nx:, i * nu : (i + 1) * nu] = eye
+            if shift is not None:
+                Y[nx:, n] = shift[i]
+            z = np.concatenate([value, u[i] + (0.0 if shift is None else shift[i])])
             for j, (W, bias) in enumerate(zip(net.weights, net.biases, strict=True)):
-                Az, az, z = W @ Az, W @ az + bias, W @ z + bias
-                if j == net.n_layers - 1:
+                Y = W @ Y
+                Y[:, n] += bias
+                z = W @ z + bias
+                if j == last:
                     break
                 width = W.shape[0]
                 on = (z > 0.0) if active is None else active[start : start + width]
                 start += width
-                sign = np.where(on, -1.0, 1.0)
-                rows_A.append(sign[:, None] * Az)
-                rows_b.append(-sign * az)
+                pre.append(Y)
                 pattern.append(on)
-                Az, az, z = Az * on[:, None], az * on, z * on
-            F[i + 1] = F[i] + dt * Az
-            f[i + 1] = f[i] + dt * az
+                Y, z = Y * on[:, None], z * on
+            F[i + 1] = F[i] + dt * Y[:, :n]
+            f[i + 1] = f[i] + dt * Y[:, n]
             value = f[i + 1] + F[i + 1] @ flat
-        if not rows_A:  # an affine network: one region, no faces
+        if not pre:  # an affine network: one region, no faces
             return AffineRegion(F, f, np.zeros((0, n)), np.zeros(0), np.zeros(0, dtype=bool))
-        return AffineRegion(F, f, np.concatenate(rows_A), np.concatenate(rows_b), np.concatenate(pattern))
+        rows = np.concatenate(pre)
+        on_all = np.concatenate(pattern)
+        # inactive: z <= 0; active: -z <= 0
+        rows[on_all] *= -1.0
+        return AffineRegion(F, f, rows[:, :n], -rows[:, n], on_all)
 
     def _controls(self, name: str, value: Any) -> FloatArray:
         arr = as_float_array(name, value)
