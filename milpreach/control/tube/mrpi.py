@@ -6,20 +6,16 @@ invariant set ``Z`` of the error dynamics ``e+ = (A + B K) e + w``; both are bui
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
-import sys
-import threading
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from threadpoolctl import ThreadpoolController
 
 from milpreach.core import tolerances as tol
+from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ShapeError, SolverError, ValidationError
 from milpreach.core.sets import Box, Zonotope
 from milpreach.core.validation import FloatArray, as_matrix, check_positive_float, check_positive_int, readonly
@@ -34,49 +30,6 @@ __all__ = [
     "mrpi_outer",
     "spectral_radius",
 ]
-
-
-# Packages that load their own BLAS; the libraries are listed again once one more is imported.
-_BLAS_PACKAGES = ("numpy", "scipy.linalg", "casadi")
-_blas_lock = threading.Lock()
-_blas_controller: tuple[frozenset[str], ThreadpoolController] | None = None
-_blas_depth = 0
-_blas_limit: Any = None
-
-
-def _controller() -> ThreadpoolController:
-    """threadpoolctl's view of the BLAS libraries loaded, rebuilt when a BLAS-carrying package was imported since."""
-    global _blas_controller
-    import scipy.linalg  # noqa: F401 - loads SciPy's OpenBLAS, which solve_discrete_are uses
-
-    present = frozenset(name for name in _BLAS_PACKAGES if name in sys.modules)
-    if _blas_controller is None or _blas_controller[0] != present:
-        _blas_controller = (present, ThreadpoolController())
-    return _blas_controller[1]
-
-
-@contextlib.contextmanager
-def blas_single_threaded() -> Iterator[None]:
-    """Run the block with every loaded BLAS limited to one thread (threadpoolctl), then restore the counts.
-
-    The tube's matrices are 2x2 to 5x5, where BLAS threads only cost: woken threads keep
-    spinning through the solve that follows. The results are the same numbers: only the
-    thread count changes. Nested and concurrent uses share one limit; the last one out
-    restores the counts.
-    """
-    global _blas_depth, _blas_limit
-    with _blas_lock:
-        if _blas_depth == 0:
-            _blas_limit = _controller().limit(limits=1, user_api="blas")
-        _blas_depth += 1
-    try:
-        yield
-    finally:
-        with _blas_lock:
-            _blas_depth -= 1
-            if _blas_depth == 0:
-                _blas_limit.restore_original_limits()
-                _blas_limit = None
 
 
 # ====================================================================== LQR
