@@ -18,6 +18,7 @@ from milpreach.bounds.reach import REACH_METHODS
 from milpreach.bounds.recursion import ReachResult
 from milpreach.control.polish import affine_piece, piece_cost
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
+from milpreach.core import tolerances as tol
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray
 from milpreach.solvers.qp import dense_qp
@@ -351,14 +352,14 @@ def _cost_step(
         # the model step crossed kinks of the rollout: later model steps stay nearer
         reach = float(np.max(np.abs(d)))
         rho = max(0.5 * reach, xtol)
-    elif not np.any(slack <= 1e-9 * (1.0 + norms * float(np.max(np.abs(cur.flat))))):
+    elif not np.any(slack <= tol.MULTIPLIER * (1.0 + norms * float(np.max(np.abs(cur.flat))))):
         # no step on this region's model and no region face through the point: stationary
         return None, rho
     else:
         reach = float(np.max(d_hi - d_lo))
     # on the region (or across a pressed face) the cost model is exact; only the faces a
     # step within the trust region can reach are rows
-    near = np.flatnonzero(slack <= reach * norms + 1e-12)
+    near = np.flatnonzero(slack <= reach * norms + tol.ROUNDING)
     active = piece.active
     flipped: set[int] = set()
     for _ in range(max_flips + 1):
@@ -374,7 +375,7 @@ def _cost_step(
                 return trial, rho
         faces = lam[jac.shape[0] :]
         j = int(np.argmax(faces)) if faces.size else -1
-        if j < 0 or faces[j] <= 1e-9 * (1.0 + float(np.abs(grad).max())) or near[j] in flipped:
+        if j < 0 or faces[j] <= tol.MULTIPLIER * (1.0 + float(np.abs(grad).max())) or near[j] in flipped:
             # no face pressed, or pressed from both sides: a minimum at the kink
             return None, rho
         flipped.add(int(near[j]))
