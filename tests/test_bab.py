@@ -168,6 +168,47 @@ def test_a_limited_run_never_claims_optimal_with_an_open_gap() -> None:
         assert t.upper_bound - t.lower_bound <= TOL * max(1, abs(truth))
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_stop_at_decides_the_side_of_the_threshold(seed: int) -> None:
+    """Thresholds on both sides of the optimum: the search stops with the side proven, bounds valid."""
+    rng = np.random.default_rng(40 + seed)
+    net = random_network(rng, [3, 12, 12, 2], scale=1.5)
+    box = Box.linf(np.zeros(3), 0.8)
+    c = np.array([1.0, -1.0])
+    top = _milp_max(net, box, c)
+    bottom = -_milp_max(net, box, -c)
+    for delta in (0.05, -0.05):
+        r = maximize(net, box, c, stop_at=top + delta)
+        assert r.lower_bound - 1e-9 <= top <= r.upper_bound + 1e-9
+        if delta > 0:  # not reachable: the certified bound is below the threshold
+            assert r.status in (SolveStatus.OBJECTIVE_BOUND, SolveStatus.OPTIMAL)
+            assert r.upper_bound < top + delta
+        else:  # reachable: an incumbent at or above it, re-simulated
+            assert r.status in (SolveStatus.OBJECTIVE_TARGET, SolveStatus.OPTIMAL)
+            assert r.value >= top + delta
+            assert r.value == pytest.approx(float(c @ net.forward(r.x)), abs=1e-12)
+        m = minimize(net, box, c, stop_at=bottom - delta)
+        assert m.lower_bound - 1e-9 <= bottom <= m.upper_bound + 1e-9
+        if delta > 0:
+            assert m.status in (SolveStatus.OBJECTIVE_BOUND, SolveStatus.OPTIMAL)
+            assert m.lower_bound > bottom - delta
+        else:
+            assert m.status in (SolveStatus.OBJECTIVE_TARGET, SolveStatus.OPTIMAL)
+            assert m.value <= bottom - delta
+
+
+def test_stop_at_needs_fewer_nodes_than_closing_the_gap() -> None:
+    rng = np.random.default_rng(7)
+    net = random_network(rng, [4, 20, 20, 20, 1], scale=1.5)
+    box = Box.linf(np.zeros(4), 0.6)
+    full = maximize(net, box, [1.0])
+    assert full.status is SolveStatus.OPTIMAL
+    far = maximize(net, box, [1.0], stop_at=full.value + 0.2 * max(1.0, abs(full.value)))
+    assert far.status in (SolveStatus.OBJECTIVE_BOUND, SolveStatus.OPTIMAL) and far.nodes <= full.nodes
+    near = maximize(net, box, [1.0], stop_at=full.value - 0.2 * max(1.0, abs(full.value)))
+    assert near.status in (SolveStatus.OBJECTIVE_TARGET, SolveStatus.OPTIMAL) and near.nodes <= full.nodes
+
+
 def test_an_executor_gives_the_same_optimum() -> None:
     rng = np.random.default_rng(8)
     net = random_network(rng, [3, 12, 12, 1], scale=1.4)
@@ -208,6 +249,8 @@ def test_the_result_is_frozen() -> None:
         ({"node_limit": 0}, ValidationError, "`node_limit` must be an integer >= 1; got 0."),
         ({"split": "x"}, ValidationError, "`split` must be one of auto, input, relu; got 'x'."),
         ({"branching": "x"}, ValidationError, "`branching` must be one of babsr, width; got 'x'."),
+        ({"stop_at": float("nan")}, ValidationError, "`stop_at` must be a finite number or None; got nan."),
+        ({"stop_at": "x"}, ValidationError, "`stop_at` must be a finite number or None; got 'x'."),
         ({"executor": 3}, TypeError, "`executor` must be a concurrent.futures.Executor or None; got int."),
         ({"input_box": Box([0.0], [1.0])}, ShapeError, "`input_box` has dimension 1; expected 2 to match"),
     ],

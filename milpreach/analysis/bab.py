@@ -85,7 +85,10 @@ class BabResult:
         The optimum's enclosure (one of them is ``value``).
     status : SolveStatus
         ``OPTIMAL`` only when the gap closed (within ``gap_abs`` or ``gap_rel``);
-        ``TIME_LIMIT`` or ``NODE_LIMIT`` otherwise, with both bounds still valid.
+        ``TIME_LIMIT`` or ``NODE_LIMIT`` otherwise, with both bounds still valid;
+        ``OBJECTIVE_TARGET`` / ``OBJECTIVE_BOUND`` when ``stop_at`` was decided (by the
+        incumbent / by the certified bound) before the gap closed; ``UNKNOWN`` when leaf
+        LPs failed and left a node's CROWN bound open.
     gap : float
         ``|upper_bound - lower_bound| / max(1, |value|)``.
     nodes : int
@@ -485,7 +488,8 @@ def _check_args(
     executor: Any,
     split: Any,
     branching: Any,
-) -> tuple[Box, FloatArray, float, float | None, float, float, int | None]:
+    stop_at: Any,
+) -> tuple[Box, FloatArray, float, float | None, float, float, int | None, float | None]:
     check_domain(net, input_box, "input_box")
     if input_box.lower.ndim != 1:
         raise ShapeError(f"`input_box` must be a single box (n_in,); got a batch of shape {input_box.lower.shape}.")
@@ -512,7 +516,15 @@ def _check_args(
         raise ValidationError(f"`split` must be one of {', '.join(SPLITS)}; got {split!r}.")
     if branching not in BRANCHING_RULES:
         raise ValidationError(f"`branching` must be one of {', '.join(BRANCHING_RULES)}; got {branching!r}.")
-    return input_box, readonly(cv), dv, tl, ga, gr, nl
+    st = None
+    if stop_at is not None:
+        try:
+            st = float(stop_at)
+        except (TypeError, ValueError):
+            raise ValidationError(f"`stop_at` must be a finite number or None; got {stop_at!r}.") from None
+        if not math.isfinite(st):
+            raise ValidationError(f"`stop_at` must be a finite number or None; got {stop_at!r}.")
+    return input_box, readonly(cv), dv, tl, ga, gr, nl, st
 
 
 def maximize(
@@ -528,6 +540,7 @@ def maximize(
     executor: Executor | None = None,
     split: str = "auto",
     branching: str = "babsr",
+    stop_at: float | None = None,
 ) -> BabResult:
     r"""The maximum of :math:`c^\top f(x) + d` over ``input_box``, by branch and bound on ReLU splits.
 
@@ -568,6 +581,11 @@ def maximize(
         to 1000x fewer nodes than ReLU splits), ``"relu"`` beyond.
     branching : {"babsr", "width"}
         The neuron a ReLU split fixes; see :data:`BRANCHING_RULES`.
+    stop_at : float, optional
+        Decide only which side of ``stop_at`` the maximum lies on: stop as soon as an
+        incumbent reaches ``value >= stop_at`` (status ``OBJECTIVE_TARGET``) or the
+        certified ``upper_bound`` falls below it (``OBJECTIVE_BOUND``); nodes whose bound is
+        below ``stop_at`` are dropped without closing their gap. Both bounds stay valid.
 
     Returns
     -------
@@ -580,10 +598,10 @@ def maximize(
     JMLR 21, 2020; Wang et al., "Beta-CROWN: Efficient Bound Propagation with Per-neuron
     Split Constraints for Neural Network Robustness Verification", NeurIPS 2021.
     """
-    box, cv, dv, tl, ga, gr, nl = _check_args(
-        net, input_box, c, d, time_limit, gap_abs, gap_rel, node_limit, executor, split, branching
+    box, cv, dv, tl, ga, gr, nl, st = _check_args(
+        net, input_box, c, d, time_limit, gap_abs, gap_rel, node_limit, executor, split, branching, stop_at
     )
-    return _search(net, box, cv, dv, tl, ga, gr, nl, executor, _input_split(net, split), branching, "max")
+    return _search(net, box, cv, dv, tl, ga, gr, nl, executor, _input_split(net, split), branching, "max", st)
 
 
 def minimize(
@@ -599,16 +617,20 @@ def minimize(
     executor: Executor | None = None,
     split: str = "auto",
     branching: str = "babsr",
+    stop_at: float | None = None,
 ) -> BabResult:
     r"""The minimum of :math:`c^\top f(x) + d` over ``input_box``: :func:`maximize` of its negation.
 
     Parameters and returns as :func:`maximize`; the result has ``sense="min"``,
-    ``upper_bound == value`` and a certified ``lower_bound``.
+    ``upper_bound == value`` and a certified ``lower_bound``. With ``stop_at``, the search
+    stops once ``value <= stop_at`` (``OBJECTIVE_TARGET``) or ``lower_bound > stop_at``
+    (``OBJECTIVE_BOUND``).
     """
-    box, cv, dv, tl, ga, gr, nl = _check_args(
-        net, input_box, c, d, time_limit, gap_abs, gap_rel, node_limit, executor, split, branching
+    box, cv, dv, tl, ga, gr, nl, st = _check_args(
+        net, input_box, c, d, time_limit, gap_abs, gap_rel, node_limit, executor, split, branching, stop_at
     )
-    return _search(net, box, -cv, -dv, tl, ga, gr, nl, executor, _input_split(net, split), branching, "min")
+    tau = None if st is None else -st
+    return _search(net, box, -cv, -dv, tl, ga, gr, nl, executor, _input_split(net, split), branching, "min", tau)
 
 
 def _input_split(net: ReLUNetwork, split: str) -> bool:
@@ -628,8 +650,13 @@ def _search(
     input_split: bool,
     rule: str,
     sense: Literal["max", "min"],
+    stop_at: float | None = None,
 ) -> BabResult:
+    """Best-first search maximising ``g``; ``stop_at`` is in the internal (max) sense."""
     t0 = time.perf_counter()
+    # an incumbent at or above `target` ends the search; a node bounded below `floor` is dropped
+    target = math.inf if stop_at is None else stop_at
+    floor = -math.inf if stop_at is None else stop_at
     prep = _Prep(net, c, d)
     prep.input_split = input_split
     xlo, xhi = np.array(box.lower), np.array(box.upper)
@@ -649,6 +676,9 @@ def _search(
         return max(gap_abs, gap_rel * max(1.0, abs(inc)))
 
     info: dict[str, Any] = {"leaf_lps": 0, "lp_failures": 0, "max_depth": 0}
+    if inc >= target:  # an attack already decided it: no bounding at all
+        info["open_bound"] = math.inf if sense == "max" else -math.inf
+        return _result(net, c, d, inc_x, math.inf, SolveStatus.OBJECTIVE_TARGET, 0, t0, sense, info)
     if prep.H == 0:  # an affine network: the maximum is at the vertex the signs of w_L pick
         inc_x = np.where(prep.wL >= 0.0, xhi, xlo)
         return _result(net, c, d, inc_x, -math.inf, SolveStatus.OPTIMAL, 1, t0, sense, info)
@@ -689,7 +719,7 @@ def _search(
         nonlocal pruned_max, stuck
         offer(batch.xstar)
         info["max_depth"] = max(info["max_depth"], int(batch.depth.max(initial=0)))
-        live = batch.ub > inc + tol()
+        live = (batch.ub > inc + tol()) & (batch.ub >= floor)
         dropped = batch.ub[~live]
         if dropped.size:
             pruned_max = max(pruned_max, float(dropped.max()))
@@ -719,6 +749,9 @@ def _search(
     while heap:
         if -heap[0][0] - inc <= tol() and stuck - inc <= tol():
             break
+        if inc >= target:
+            status = SolveStatus.OBJECTIVE_TARGET
+            break
         elapsed = time.perf_counter() - t0
         if time_limit is not None and elapsed + last_batch_s > time_limit:
             status = SolveStatus.TIME_LIMIT
@@ -733,7 +766,7 @@ def _search(
             negub, _, cid, r = heapq.heappop(heap)
             chunk = chunks[cid]
             chunk[1] -= 1
-            if -negub <= inc + tol():
+            if -negub <= inc + tol() or -negub < floor:
                 pruned_max = max(pruned_max, -negub)
             else:
                 picks.setdefault(cid, (chunk[0], []))[1].append(r)
@@ -753,6 +786,12 @@ def _search(
     open_bound = max((-e[0] for e in heap), default=-math.inf)
     info["open_bound"] = open_bound if sense == "max" else -open_bound
     dropped = max(open_bound, pruned_max, stuck)
+    if status is SolveStatus.OPTIMAL and stuck - inc > tol():
+        status = SolveStatus.UNKNOWN  # leaf LPs failed: their nodes keep an open CROWN bound
+    elif status is SolveStatus.OPTIMAL and stop_at is not None and max(open_bound, pruned_max) - inc > tol():
+        status = SolveStatus.OBJECTIVE_BOUND  # nodes were dropped below stop_at, their gaps open
+    elif status is SolveStatus.OBJECTIVE_TARGET and max(dropped, inc) - inc <= tol():
+        status = SolveStatus.OPTIMAL
     return _result(net, c, d, np.clip(inc_x, xlo, xhi), dropped, status, nodes_done, t0, sense, info)
 
 
