@@ -745,7 +745,7 @@ def _search(
 
     file(root)
     status = SolveStatus.OPTIMAL
-    last_batch_s = 0.0
+    per_parent_s = 0.0  # the last batch's seconds per parent: the next batch is sized to fit
     while heap:
         if -heap[0][0] - inc <= tol() and stuck - inc <= tol():
             break
@@ -753,13 +753,18 @@ def _search(
             status = SolveStatus.OBJECTIVE_TARGET
             break
         elapsed = time.perf_counter() - t0
-        if time_limit is not None and elapsed + last_batch_s > time_limit:
-            status = SolveStatus.TIME_LIMIT
-            break
         if node_limit is not None and nodes_done >= node_limit:
             status = SolveStatus.NODE_LIMIT
             break
         budget = _BATCH if node_limit is None else max(1, min(_BATCH, (node_limit - nodes_done) // 2))
+        if time_limit is not None:
+            # a batch's cost grows with its size (a small one overestimates the cost per parent)
+            left = time_limit - elapsed
+            fits = budget if per_parent_s <= 0.0 else int(left / per_parent_s)
+            if left <= 0.0 or fits < 1:
+                status = SolveStatus.TIME_LIMIT
+                break
+            budget = min(budget, fits)
         picks: dict[int, tuple[_Nodes, list[int]]] = {}
         n_picked = 0
         while heap and n_picked < budget:
@@ -781,7 +786,7 @@ def _search(
         bounded = _bound_batch(prep, children, start, _NODE_ITERS, rule, executor)
         nodes_done += bounded.lo.shape[0]
         file(bounded)
-        last_batch_s = time.perf_counter() - tb
+        per_parent_s = (time.perf_counter() - tb) / parents.lo.shape[0]
         picks.clear()
     open_bound = max((-e[0] for e in heap), default=-math.inf)
     info["open_bound"] = open_bound if sense == "max" else -open_bound

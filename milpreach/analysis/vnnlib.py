@@ -1,7 +1,8 @@
 r"""VNN-LIB properties: parse the competition's subset and decide it for a ReLU network.
 
 A ``.vnnlib`` file asserts the *unsafe* region: input boxes and linear output constraints.
-:func:`verify_property` proves it empty (CROWN, then the exact MILP) or finds an input in it.
+:func:`verify_property` proves it empty (CROWN, then an exact branch and bound or MILP) or
+finds an input in it.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from milpreach.analysis.bab import minimize
 from milpreach.bounds.crown import crown
 from milpreach.core.errors import ShapeError, UnsupportedSpecError, ValidationError
 from milpreach.core.network import ReLUNetwork
@@ -23,12 +25,16 @@ from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.encoders.network import encode_network
 from milpreach.milp.model import MILPModel
+from milpreach.milp.status import SolveStatus
 from milpreach.solvers.highs import HighsSolver
 
 __all__ = ["PropertyResult", "VnnlibProperty", "parse_vnnlib", "verify_property"]
 
 #: Verdicts of :class:`PropertyResult`, and the VNN-COMP result words they are written as.
 VERDICTS = {"holds": "unsat", "violated": "sat", "unknown": "unknown"}
+
+#: Exact engines of :func:`verify_property` for the cases CROWN leaves open.
+METHODS = ("bab", "milp")
 
 _VAR = re.compile(r"^([XY])_(\d+)$")
 _MAX_DISJUNCTS = 10_000
@@ -317,8 +323,8 @@ class PropertyResult:
     time : float
         Wall-clock seconds.
     method : str
-        What decided it: ``"sampling"``, ``"attack"``, ``"crown"``, ``"milp"``, or
-        ``"timeout"`` / ``"limit"`` for unknown.
+        What decided it: ``"sampling"``, ``"attack"``, ``"crown"``, ``"bab"`` or
+        ``"milp"`` (the exact engine), or ``"timeout"`` / ``"limit"`` for unknown.
     cases : int
         Cases (disjuncts) in the property.
     timed_out : bool
@@ -383,21 +389,140 @@ def _search(
     return None
 
 
-def _crown_refutes(net: ReLUNetwork, prop: VnnlibProperty, k: int) -> bool:
-    """Whether CROWN shows some constraint of case ``k`` positive over its whole box."""
+def _residual_bounds(net: ReLUNetwork, prop: VnnlibProperty, k: int) -> tuple[FloatArray, FloatArray]:
+    """CROWN lower and upper bounds of each residual ``G_k [x; f(x)] - h_k`` over case ``k``'s box."""
     n, G, h, box = prop.n_inputs, prop.G[k], prop.h[k], prop.boxes[k]
     if G.shape[0] == 0:
-        return False
+        return np.zeros(0), np.zeros(0)
     Gx, Gy = G[:, :n], G[:, n:]
     spec = ReLUNetwork([*net.weights[:-1], Gy @ net.weights[-1]], [*net.biases[:-1], Gy @ net.biases[-1]])
     lb = crown(spec, box)
     A = lb.lower_A + Gx
-    low = A @ box.center - np.abs(A) @ box.radius + lb.lower_b
-    return bool(np.any(low > h))
+    low = A @ box.center - np.abs(A) @ box.radius + lb.lower_b - h
+    A = lb.upper_A + Gx
+    high = A @ box.center + np.abs(A) @ box.radius + lb.upper_b - h
+    return low, high
+
+
+def _residual_network(
+    net: ReLUNetwork, Gx: FloatArray, Gy: FloatArray, h: FloatArray, box: Box, lower: FloatArray
+) -> ReLUNetwork:
+    r"""A ReLU network with one output, equal on ``box`` to the largest residual of ``G [x; f(x)] <= h``.
+
+    .. math::
+        r(x) = \max_i \; (G_x)_i x + (G_y)_i f(x) - h_i .
+
+    The inputs ride through the hidden layers of ``net`` in identity channels
+    :math:`\mathrm{relu}(x - x_{lo}) = x - x_{lo}` (stable on the box); the residuals are
+    folded into the layer after the last hidden one; then each ReLU layer of a max-tree
+    halves their number with :math:`\max(p, q) = \mathrm{relu}(p - q) + \mathrm{relu}(q - L_q) + L_q`,
+    where :math:`L_q \le q` on the box (from ``lower``), so the pass-through neuron is stable.
+    ``ceil(log2 m)`` ReLU layers for ``m`` residuals; one residual is a linear output.
+
+    Parameters
+    ----------
+    net : ReLUNetwork
+    Gx : ndarray, shape ``(m, n_in)``
+    Gy : ndarray, shape ``(m, n_out)``
+    h : ndarray, shape ``(m,)``
+    box : Box
+        The input box ``(n_in,)`` on which the equality holds.
+    lower : ndarray, shape ``(m,)``
+        Sound lower bounds of the residuals on ``box`` (e.g. CROWN's).
+    """
+    n = net.n_in
+    weights = [np.asarray(w) for w in net.weights[:-1]]
+    biases = [np.asarray(b) for b in net.biases[:-1]]
+    WL, bL = np.asarray(net.weights[-1]), np.asarray(net.biases[-1])
+    xlo = np.asarray(box.lower)
+    if not weights:  # an affine network: the residuals are affine in x
+        R, r = Gy @ WL + Gx, Gy @ bL - h
+    elif np.any(Gx):
+        for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+            rows, cols = w.shape
+            if i == 0:
+                weights[i] = np.vstack([w, np.eye(n)])
+                biases[i] = np.concatenate([b, -xlo])
+            else:
+                weights[i] = np.block([[w, np.zeros((rows, n))], [np.zeros((n, cols - n)), np.eye(n)]])
+                biases[i] = np.concatenate([b, np.zeros(n)])
+        R, r = np.hstack([Gy @ WL, Gx]), Gy @ bL + Gx @ xlo - h
+    else:
+        R, r = Gy @ WL, Gy @ bL - h
+    # a margin below CROWN's bound keeps the pass-through neurons active despite rounding
+    low = np.asarray(lower, dtype=np.float64) - 1e-6 * (1.0 + np.abs(lower))
+    while R.shape[0] > 1:
+        m = R.shape[0]
+        pairs = m // 2
+        # pre-activations: p - q and q - L_q of each pair, then the odd one out
+        T_rows, t, S_cols, new_low = [], [], [], []
+        for j in range(pairs):
+            p, q = 2 * j, 2 * j + 1
+            d = np.zeros(m)
+            d[p], d[q] = 1.0, -1.0
+            T_rows += [d, np.eye(m)[q]]
+            t += [0.0, -low[q]]
+            S_cols.append(low[q])
+            new_low.append(max(low[p], low[q]))
+        if m % 2:
+            T_rows.append(np.eye(m)[m - 1])
+            t.append(-low[m - 1])
+            S_cols.append(low[m - 1])
+            new_low.append(low[m - 1])
+        T = np.array(T_rows)
+        weights.append(T @ R)
+        biases.append(T @ r + np.array(t))
+        width = T.shape[0]
+        S = np.zeros((len(S_cols), width))
+        for j in range(pairs):
+            S[j, 2 * j] = S[j, 2 * j + 1] = 1.0
+        if m % 2:
+            S[pairs, width - 1] = 1.0
+        R, r, low = S, np.array(S_cols), np.array(new_low)
+    return ReLUNetwork([*weights, R], [*biases, r])
+
+
+def _found(
+    net: ReLUNetwork, prop: VnnlibProperty, k: int, x: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """``(x, net.forward(x))`` when ``x`` (clipped to the box) is in case ``k`` up to ``1e-6`` relative."""
+    box, h = prop.boxes[k], prop.h[k]
+    x = np.clip(x, box.lower, box.upper)
+    y = net.forward(x)
+    if prop.violation(k, x, y)[0] <= 1e-6 * (1.0 + float(np.abs(h).max(initial=0.0))):
+        return x, y
+    return None
+
+
+def _bab_case(
+    net: ReLUNetwork, prop: VnnlibProperty, k: int, remaining: float | None, bounds: tuple[FloatArray, FloatArray]
+) -> tuple[str, tuple[FloatArray, FloatArray] | None]:
+    """min over the box of the largest residual by :func:`~milpreach.analysis.bab.minimize`, stopped at 0.
+
+    ``bounds`` are the residuals' CROWN bounds (:func:`_residual_bounds`).
+    """
+    n, G, h, box = prop.n_inputs, prop.G[k], prop.h[k], prop.boxes[k]
+    if G.shape[0] == 0:  # no constraint: the whole box is unsafe
+        return "found", _found(net, prop, k, np.array(box.center))
+    low, high = bounds
+    # a residual below another's lower bound is never the largest; one <= 0 everywhere
+    # never decides the sign of the largest (while another one is kept)
+    keep = (high >= low.max()) & (high > 0)
+    if not keep.any():
+        keep = high == high.max()
+    rows = np.flatnonzero(keep)
+    aug = _residual_network(net, G[rows, :n], G[rows, n:], h[rows], box, low[rows])
+    res = minimize(aug, box, [1.0], time_limit=remaining, stop_at=0.0)
+    if res.lower_bound > 0:
+        return "refuted", None
+    cex = _found(net, prop, k, np.array(res.x))
+    if cex is not None:
+        return "found", cex
+    return ("timeout" if res.status is SolveStatus.TIME_LIMIT else "open"), None
 
 
 def _milp_case(
-    net: ReLUNetwork, prop: VnnlibProperty, k: int, remaining: float | None
+    net: ReLUNetwork, prop: VnnlibProperty, k: int, remaining: float | None, bounds: tuple[FloatArray, FloatArray]
 ) -> tuple[str, tuple[FloatArray, FloatArray] | None]:
     """min t s.t. G [x; y] - t <= h over the exact encoding: t > 0 proven refutes the case."""
     G, h = prop.G[k], prop.h[k]
@@ -425,26 +550,36 @@ def _milp_case(
     if res.dual_bound > 0:
         return "refuted", None
     if res.x is not None and res.objective is not None and res.objective <= 0:
-        box = prop.boxes[k]
-        x = np.clip(enc.inputs(res.x[:nc]), box.lower, box.upper)
-        y = net.forward(x)
-        if prop.violation(k, x, y)[0] <= 1e-6 * (1.0 + float(np.abs(h).max(initial=0.0))):
-            return "found", (x, y)
-    return "open", None
+        cex = _found(net, prop, k, enc.inputs(res.x[:nc]))
+        if cex is not None:
+            return "found", cex
+    return ("timeout" if res.status is SolveStatus.TIME_LIMIT else "open"), None
 
 
 def verify_property(
-    net: ReLUNetwork, spec: str | PathLike[str] | VnnlibProperty, timeout: float | None = None, *, seed: int = 0
+    net: ReLUNetwork,
+    spec: str | PathLike[str] | VnnlibProperty,
+    timeout: float | None = None,
+    *,
+    seed: int = 0,
+    method: str = "bab",
 ) -> PropertyResult:
-    """Decide a VNN-LIB property for ``net``: does any input of its boxes reach the unsafe outputs?
+    r"""Decide a VNN-LIB property for ``net``: does any input of its boxes reach the unsafe outputs?
 
     In order: corner and random sampling and a short projected-gradient attack (a
     counterexample ends it); CROWN on every case (each of the case's constraints lower
     bounded over its box with the constraint folded into the last layer: a positive
-    bound refutes the case); then, for each case CROWN left open, the exact big-M MILP
-    (:func:`~milpreach.encoders.network.encode_network`) solved by HiGHS minimizing the
-    largest constraint residual ``t``: a proven ``t > 0`` refutes the case, a solution
-    with ``t <= 0`` is a counterexample.
+    bound refutes the case); then, for each case CROWN left open, an exact search for the
+    minimum over the box of the largest constraint residual
+    :math:`r(x) = \max_i (G_x)_i x + (G_y)_i f(x) - h_i`: a certified :math:`\min r > 0`
+    refutes the case, a point with :math:`r \le 0` is a counterexample.
+
+    ``method="bab"`` (the default) runs :func:`~milpreach.analysis.bab.minimize` with
+    ``stop_at=0`` on a network whose one output is :math:`r` (the residuals folded into
+    the last layer, the inputs carried in identity channels, a max-tree of ReLU layers
+    for several constraints; residuals CROWN shows never to be the largest, or never
+    positive, are left out). ``method="milp"`` solves the big-M MILP
+    (:func:`~milpreach.encoders.network.encode_network`) with HiGHS minimizing :math:`r`.
 
     Parameters
     ----------
@@ -452,27 +587,34 @@ def verify_property(
     spec : str, path-like or VnnlibProperty
         A ``.vnnlib`` path, its text, or a parsed property (:func:`parse_vnnlib`).
     timeout : float, optional
-        Seconds for the whole decision (HiGHS gets what is left); ``"unknown"`` when it
-        runs out.
+        Seconds for the whole decision (the exact engine gets what is left); ``"unknown"``
+        when it runs out.
     seed : int
         Seed of the sampling.
+    method : {"bab", "milp"}
+        The exact engine for the cases CROWN leaves open.
 
     Returns
     -------
     PropertyResult
-        A counterexample is re-simulated with ``net.forward`` and satisfies every
-        asserted constraint of its case (up to ``1e-6`` relative when found by the MILP).
+        ``method`` names what decided it. A counterexample is re-simulated with
+        ``net.forward`` and satisfies every asserted constraint of its case (up to ``1e-6``
+        relative when found by the exact engine).
 
     Raises
     ------
     ShapeError
         When the property's ``X``/``Y`` counts differ from the network's inputs/outputs.
+    ValidationError
+        For a ``timeout`` that is not a number > 0, or an unknown ``method``.
     """
     t0 = time.perf_counter()
     if not isinstance(net, ReLUNetwork):
         raise TypeError(f"`net` must be a ReLUNetwork; got {type(net).__name__}.")
     if timeout is not None and not (isinstance(timeout, (int, float)) and timeout > 0):
         raise ValidationError(f"`timeout` must be a number > 0 or None; got {timeout!r}.")
+    if method not in METHODS:
+        raise ValidationError(f"`method` must be one of {', '.join(METHODS)}; got {method!r}.")
     prop = spec if isinstance(spec, VnnlibProperty) else parse_vnnlib(spec)
     if (prop.n_inputs, prop.n_outputs) != (net.n_in, net.n_out):
         raise ShapeError(
@@ -482,25 +624,29 @@ def verify_property(
     deadline = np.inf if timeout is None else t0 + float(timeout)
     n_cases = len(prop.boxes)
 
-    def done(verdict: str, method: str, cex: Any = None, timed_out: bool = False) -> PropertyResult:
-        return PropertyResult(verdict, cex, time.perf_counter() - t0, method, n_cases, timed_out)
+    def done(verdict: str, how: str, cex: Any = None, timed_out: bool = False) -> PropertyResult:
+        return PropertyResult(verdict, cex, time.perf_counter() - t0, how, n_cases, timed_out)
 
     found = _search(net, prop, np.random.default_rng(seed), deadline)
     if found is not None:
         return done("violated", found[1], found[0])
-    open_cases = [k for k in range(n_cases) if not _crown_refutes(net, prop, k)]
+    # CROWN refutes a case when it shows one of its constraints violated on the whole box
+    bounds = {k: _residual_bounds(net, prop, k) for k in range(n_cases)}
+    open_cases = [k for k in range(n_cases) if not np.any(bounds[k][0] > 0)]
     if not open_cases:
         return done("holds", "crown")
+    exact = _bab_case if method == "bab" else _milp_case
     unresolved = False
     for k in open_cases:
         remaining = None if timeout is None else deadline - time.perf_counter()
         if remaining is not None and remaining <= 0:
             return done("unknown", "timeout", timed_out=True)
-        outcome, cex = _milp_case(net, prop, k, remaining)
+        outcome, cex = exact(net, prop, k, remaining, bounds[k])
         if outcome == "found":
-            return done("violated", "milp", cex)
+            return done("violated", method, cex)
+        if outcome == "timeout":  # the engine stopped at its last step that fit: no time for the rest
+            return done("unknown", "timeout", timed_out=True)
         unresolved |= outcome == "open"
     if unresolved:
-        timed_out = timeout is not None and time.perf_counter() >= deadline - 1e-3
-        return done("unknown", "timeout" if timed_out else "limit", timed_out=timed_out)
-    return done("holds", "milp")
+        return done("unknown", "limit")
+    return done("holds", method)
