@@ -444,7 +444,7 @@ def _residual_network(
                 weights[i] = np.vstack([w, np.eye(n)])
                 biases[i] = np.concatenate([b, -xlo])
             else:
-                weights[i] = np.block([[w, np.zeros((rows, n))], [np.zeros((n, cols - n)), np.eye(n)]])
+                weights[i] = np.block([[w, np.zeros((rows, n))], [np.zeros((n, cols)), np.eye(n)]])
                 biases[i] = np.concatenate([b, np.zeros(n)])
         R, r = np.hstack([Gy @ WL, Gx]), Gy @ bL + Gx @ xlo - h
     else:
