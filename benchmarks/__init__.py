@@ -32,6 +32,7 @@ SECTIONS: dict[str, tuple[str, str]] = {
     "reach_step": ("benchmarks.reach_step", "Reach step scaling"),
     "qp": ("benchmarks.qp", "Small dense QPs: hand-written paths vs DAQP, HiGHS, Clarabel"),
     "bab": ("benchmarks.bab", "Branch and bound on plain networks"),
+    "vnnlib": ("benchmarks.vnnlib", "VNN-LIB properties: bab vs MILP"),
 }
 
 

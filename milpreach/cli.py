@@ -135,7 +135,7 @@ def _cmd_vnnlib(args: argparse.Namespace) -> int:
     from milpreach.analysis.vnnlib import verify_property
 
     net = _load_network(args.net, "NET must be")
-    result = verify_property(net, Path(args.prop), timeout=args.timeout)
+    result = verify_property(net, Path(args.prop), timeout=args.timeout, method=args.method)
     print(f"{result.verdict} ({result.vnncomp}) by {result.method} in {result.time:.3f} s")
     if result.counterexample is not None:
         x, y = result.counterexample
@@ -212,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("net", help="a .onnx, .nnet or .npz network file")
     p.add_argument("prop", help="a .vnnlib property file (it asserts the unsafe region)")
     p.add_argument("--timeout", type=float, default=None, help="seconds (default: none); unknown/timeout after it")
+    p.add_argument(
+        "--method", choices=("bab", "milp"), default="bab", help="exact engine after CROWN (default: bab)"
+    )
     p.add_argument("--out", default=None, help="write the VNN-COMP result file (unsat | sat + counterexample | ...)")
     p.set_defaults(func=_cmd_vnnlib)
 

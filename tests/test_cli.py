@@ -51,6 +51,8 @@ def test_vnnlib_writes_the_competition_result(tmp_path, capsys):
     assert main(["vnnlib", str(tmp_path / "abs.nnet"), str(tmp_path / "safe.vnnlib"), "--out", str(out)]) == 0
     assert out.read_text() == "unsat\n"
     assert "holds (unsat)" in capsys.readouterr().out
+    safe = str(tmp_path / "safe.vnnlib")
+    assert main(["vnnlib", str(tmp_path / "abs.nnet"), safe, "--method", "milp"]) == 0
     code = main(
         ["vnnlib", str(tmp_path / "abs.nnet"), str(tmp_path / "unsafe.vnnlib"), "--out", str(out), "--timeout", "10"]
     )

@@ -75,13 +75,16 @@ print(result.result_text())
 
 # --8<-- [start:tighter]
 # A property that holds: the margin never exceeds what the exact MILP says it can reach.
+# CROWN cannot show it; the branch and bound (or, on request, the MILP) decides.
 enc = mr.encode_network(net, mr.Box([-1.0, -1.0], [1.0, 1.0]))
 best = enc.to_highs().solve(enc.output_objective([-1.0, 1.0]), sense="max")
 print(f"largest Y_1 - Y_0 on the box: {best.objective:.4f}")
 with open("margin_safe.vnnlib", "w") as f:
     f.write(declare + box + f"(assert (>= (- Y_1 Y_0) {best.objective + 0.01}))\n")
-safe = mr.verify_property(net, "margin_safe.vnnlib", timeout=60)
-print(safe.verdict, f"({safe.vnncomp}) by {safe.method}")
+safe = mr.verify_property(net, "margin_safe.vnnlib", timeout=60)  # method="bab", the default
+print(safe.verdict, f"({safe.vnncomp}) by {safe.method} in {safe.time:.3f} s")
+milp = mr.verify_property(net, "margin_safe.vnnlib", timeout=60, method="milp")
+print(milp.verdict, f"({milp.vnncomp}) by {milp.method} in {milp.time:.3f} s")
 # --8<-- [end:tighter]
 
 # --8<-- [start:plot]
