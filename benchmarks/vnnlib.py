@@ -8,6 +8,8 @@ optimum so that CROWN cannot decide and both verdicts occur.
 from __future__ import annotations
 
 import itertools
+import time
+from typing import Any
 
 import numpy as np
 
@@ -15,7 +17,14 @@ from benchmarks._config import Config
 from benchmarks._report import Section, Table
 from benchmarks._timing import timed_once
 from milpreach.analysis.bab import minimize
-from milpreach.analysis.vnnlib import VnnlibProperty, _residual_network, verify_property
+from milpreach.analysis.vnnlib import (
+    VnnlibProperty,
+    _bab_case,
+    _milp_case,
+    _residual_bounds,
+    _residual_network,
+    verify_property,
+)
 from milpreach.bounds.crown import crown_preactivations
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.sets import Box
@@ -82,6 +91,20 @@ def acas_properties(mode: str) -> tuple[ReLUNetwork, Box, list[tuple[str, str, V
     return net, box, out
 
 
+def _exact_alone(engine: Any, net: ReLUNetwork, prop: VnnlibProperty, limit: float) -> tuple[str, Any]:
+    """The exact engine on each case CROWN leaves open, as ``verify_property`` calls it, until one is found."""
+    start = time.perf_counter()
+    outcome: tuple[str, Any] = ("open", None)
+    for k in range(len(prop.boxes)):
+        bounds = _residual_bounds(net, prop, k)
+        if np.any(bounds[0] > 0):
+            continue
+        outcome = engine(net, prop, k, limit - (time.perf_counter() - start), bounds)
+        if outcome[0] in ("found", "timeout"):
+            return outcome
+    return outcome
+
+
 def run(cfg: Config) -> Section:
     """Time ``verify_property`` (sampling, attack, CROWN, then the exact engine) with each engine, once."""
     limit = {"full": 120.0, "quick": 60.0}.get(cfg.mode, 10.0)
@@ -93,6 +116,13 @@ def run(cfg: Config) -> Section:
         t_bab, rb = timed_once(lambda prop=prop: verify_property(net, prop, timeout=limit, method="bab"))
         t_milp, rm = timed_once(lambda prop=prop: verify_property(net, prop, timeout=limit, method="milp"))
         decided = rm.verdict != "unknown"
+        alone: list[float | None] = [None, None]
+        if side == "violated":  # sampling decides these; time the exact engines without it
+            for i, engine in enumerate((_bab_case, _milp_case)):
+                t_e, (outcome, _) = timed_once(
+                    lambda prop=prop, engine=engine: _exact_alone(engine, net, prop, limit)
+                )
+                alone[i] = t_e if outcome == "found" else None
         rows.append(
             (
                 kind,
@@ -104,6 +134,8 @@ def run(cfg: Config) -> Section:
                 rm.method,
                 t_milp,
                 t_milp / t_bab if decided else None,
+                alone[0],
+                alone[1],
                 rb.verdict == side and rm.verdict in (side, "unknown"),
             )
         )
@@ -120,6 +152,8 @@ def run(cfg: Config) -> Section:
             "MILP decided by",
             "MILP s",
             "MILP / bab",
+            "bab alone s",
+            "MILP alone s",
             "bab right",
         ),
         tuple(rows),
@@ -129,5 +163,7 @@ def run(cfg: Config) -> Section:
         "(a MILP run at it is unknown and gives no ratio); one run each, sampling and attack first as always",
         "network: Gaussian weights 1/sqrt(fan_in), biases std 0.5, default_rng(0) (benchmarks/vnnlib.py:_net), "
         "box [-0.15, 0.15]^5; 'or' is Y_0 >= max Y_0 + 1e-3 on the box or 'Y_0 maximal' on X_0 in [0, 0.15]",
+        "'alone': on the violated properties (which sampling decides), the exact engine by itself on each open "
+        "case in turn, until one finds the counterexample (empty when it did not within the timeout)",
     )
     return Section("vnnlib", "VNN-LIB properties: bab vs MILP", tables=(table,), notes=notes)
