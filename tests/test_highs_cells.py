@@ -10,7 +10,7 @@ import pytest
 import scipy.sparse as sp
 from conftest import seeded_nndm
 
-from milpreach.control.highs.cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell
+from milpreach.control.highs.cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell, _cell_bounds, _net_of
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.milp.status import SolveStatus
@@ -566,3 +566,162 @@ def test_an_unknown_qp_backend_names_the_choices() -> None:
         ValidationError, match=re.escape("`qp` must be one of ['highs', 'clarabel', 'daqp']; got 'osqp'.")
     ):
         SmallQP("osqp")
+
+
+# ====================================================================== Theorem 1 backwards
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_backward_substitution_is_sound_and_inside_the_forward_one(seed: int) -> None:
+    # From N = 3 on the two substitutions differ; the backward one picks each one-step
+    # bound by the sign of the row's own accumulated coefficient, so it is never looser.
+    dyn = random_nndm(seed)
+    net = _net_of(dyn)
+    rng = np.random.default_rng(seed)
+    B, N, nu = 4, 5, 2
+    x = rng.normal(size=2) * 0.3
+    lo = rng.uniform(-1.5, 0.5, (B, N, nu))
+    hi = lo + rng.uniform(0.0, 1.0, (B, N, nu))
+    shift = rng.normal(size=(N, nu)) * 0.1
+    back = _cell_bounds(net, x, lo, hi, shift, backward=True)
+    fwd = _cell_bounds(net, x, lo, hi, shift, backward=False)
+    tighter = 0.0
+    for k in range(B):
+        U = rng.uniform(lo[k], hi[k], (2000, N, nu))
+        xs = dyn.rollout(x, U + shift)[:, 1:]
+        assert np.all(xs >= back[k].slo - 1e-9) and np.all(xs <= back[k].shi + 1e-9)
+        Ll, ll, Lu, lu = back[k].stacked
+        flat = U.reshape(2000, -1)
+        assert np.all(np.einsum("nxd,sd->snx", Ll, flat) + ll <= xs + 1e-9)
+        assert np.all(np.einsum("nxd,sd->snx", Lu, flat) + lu >= xs - 1e-9)
+        assert np.all(back[k].slo >= fwd[k].slo - 1e-9) and np.all(back[k].shi <= fwd[k].shi + 1e-9)
+        # up to two steps they are one substitution
+        np.testing.assert_allclose(back[k].slo[:2], fwd[k].slo[:2], atol=1e-12)
+        tighter += float(np.sum(fwd[k].shi - fwd[k].slo) - np.sum(back[k].shi - back[k].slo))
+    assert tighter > 0.0
+
+
+def test_backward_and_forward_substitution_find_the_same_optimum_on_a_random_net() -> None:
+    problem = problem_of(0, N=3, hidden=(4,))
+    back = CellSearch(problem, CellOptions()).run()
+    fwd = CellSearch(problem, CellOptions(substitution="forward")).run()
+    assert back.status is SolveStatus.OPTIMAL and fwd.status is SolveStatus.OPTIMAL
+    assert back.upper == pytest.approx(fwd.upper, rel=1e-7, abs=1e-7)
+
+
+def _pendulum_problem(x: np.ndarray, k: int, N: int) -> CellProblem:
+    import milpreach.systems as systems
+
+    pend = systems.pendulum()
+    X = pend.X
+    rows = tuple(
+        StateRows(np.vstack([np.eye(2), -np.eye(2)]), np.concatenate([X.upper, -X.lower]), i) for i in range(1, N + 1)
+    )
+    return CellProblem(
+        pend.dyn,
+        np.asarray(x, dtype=float),
+        pend.reference(k, x, horizon=N),
+        np.asarray(pend.Q),
+        np.asarray(pend.Qf),
+        np.asarray(pend.R),
+        np.tile(pend.U.lower, (N, 1)),
+        np.tile(pend.U.upper, (N, 1)),
+        nominal_rows=rows,
+    )
+
+
+def test_backward_substitution_keeps_the_optima_of_recorded_pendulum_steps_with_fewer_cells() -> None:
+    # states of the closed loop from x0 = [0.5, 0] (the issue's Pendulum run), N = 3
+    nodes = {"backward": 0, "forward": 0}
+    for k, x in enumerate([[0.5, 0.0], [0.52, 0.36], [0.57, 0.71]]):
+        problem = _pendulum_problem(np.array(x), k, 3)
+        res = {s: CellSearch(problem, CellOptions(substitution=s)).run() for s in nodes}
+        assert all(r.status is SolveStatus.OPTIMAL for r in res.values())
+        assert res["backward"].upper == pytest.approx(res["forward"].upper, rel=1e-7, abs=1e-9)
+        for s, r in res.items():
+            nodes[s] += r.nodes
+    assert nodes["backward"] <= nodes["forward"]
+
+
+def test_an_unknown_substitution_names_the_choices() -> None:
+    with pytest.raises(ValidationError, match=re.escape("`substitution` must be 'backward' or 'forward'; got 'up'.")):
+        CellOptions(substitution="up")
+
+
+def _brute_force_optimum(problem: CellProblem) -> float:
+    """The step optimum by enumerating every activation pattern of every neuron of every step (one QP each).
+
+    Independent of the cell search: the pattern's affine rollout is built here, and each
+    pattern's region (every pre-activation's sign) is a constraint of its QP.
+    """
+    dyn, N = problem.dyn, problem.horizon
+    nx, nu = problem.x.size, problem.R.shape[0]
+    d = N * nu
+    Ws, bs = [np.asarray(w) for w in dyn.net.weights], [np.asarray(b) for b in dyn.net.biases]
+    n_neurons = [w.shape[0] for w in Ws[:-1]]
+    per_step = sum(n_neurons)
+    qp = SmallQP("clarabel")
+    best = math.inf
+    for bits in range(1 << (N * per_step)):
+        on = [(bits >> t) & 1 for t in range(N * per_step)]
+        F, f = np.zeros((nx, d)), problem.x.copy()  # x_i = F u + f
+        rows, rhs, states = [], [], []
+        t = 0
+        for i in range(N):
+            A = np.zeros((nx + nu, d))
+            A[:nx] = F
+            A[nx:, i * nu : (i + 1) * nu] = np.eye(nu)
+            a = np.concatenate([f, np.zeros(nu)])
+            for W, b, n in zip(Ws[:-1], bs[:-1], n_neurons, strict=True):
+                A, a = W @ A, W @ a + b
+                mask = np.array(on[t : t + n], dtype=float)
+                t += n
+                sign = np.where(mask > 0, -1.0, 1.0)  # on: pre >= 0; off: pre <= 0
+                rows.append(sign[:, None] * A)
+                rhs.append(-sign * a)
+                A, a = mask[:, None] * A, mask * a
+            F, f = F + dyn.dt * (Ws[-1] @ A), f + dyn.dt * (Ws[-1] @ a + bs[-1])
+            states.append((F, f))
+        for r in problem.nominal_rows:
+            Fi, fi = states[r.step - 1]
+            rows.append(r.H @ Fi)
+            rhs.append(r.h - r.H @ fi)
+        H = np.kron(np.eye(N), problem.R)
+        g, c = np.zeros(d), 0.0
+        e0 = problem.x - problem.refs[0]
+        c += float(e0 @ problem.Q @ e0)
+        for i, (Fi, fi) in enumerate(states):
+            W = problem.Qf if i == N - 1 else problem.Q
+            e = fi - problem.refs[i + 1]
+            H = H + Fi.T @ W @ Fi
+            g = g + 2.0 * Fi.T @ W @ e
+            c += float(e @ W @ e)
+        out = qp.solve(
+            H, g, c, problem.lower.reshape(-1), problem.upper.reshape(-1), np.concatenate(rows), np.concatenate(rhs)
+        )
+        if out.feasible and out.ok:
+            best = min(best, out.value)
+    return best
+
+
+@pytest.mark.parametrize("seed", [0, 1, 4])
+def test_the_search_optimum_is_the_brute_force_pattern_enumeration_at_n_2(seed: int) -> None:
+    # x+ = x + dt W2 relu(W1 relu(W0 [x; u] + b0) + b1) + dt b2, widths 3 -> 3 -> 2 -> 2:
+    # 5 neurons a step, 2^10 patterns over two steps, each a QP over its linear region
+    rng = np.random.default_rng(seed)
+    N = 2
+    rows = tuple(box_rows(1.5, i) for i in range(1, N + 1))
+    problem = CellProblem(
+        seeded_nndm(seed, 2, 1, (3, 2), 2.0, DT),
+        rng.uniform(-0.3, 0.3, 2),
+        rng.uniform(-1.0, 1.0, (N + 1, 2)),
+        np.eye(2),
+        2.0 * np.eye(2),
+        0.05 * np.eye(1),
+        np.full((N, 1), -3.0),
+        np.full((N, 1), 3.0),
+        nominal_rows=rows,
+    )
+    want = _brute_force_optimum(problem)
+    for substitution in ("backward", "forward"):
+        res = CellSearch(problem, CellOptions(substitution=substitution)).run()
+        assert res.status is SolveStatus.OPTIMAL
+        assert res.upper == pytest.approx(want, rel=1e-6, abs=1e-7)

@@ -65,6 +65,7 @@ import scipy.sparse as sp
 
 from milpreach.bounds.crown import concretize, crown_preactivations
 from milpreach.bounds.recursion import skip_connection, substitute
+from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.milp.status import SolveStatus
@@ -222,6 +223,11 @@ class CellOptions:
         searches. The adaptive rule processes the same cells as None on the first two
         and on the Pendulum, and took 15.9 s and 54.7 s (closed, 23 800 cells) on the
         other two.
+    substitution : {"backward", "forward"}
+        How Theorem 1 composes the one-step bounds into bounds of the states in the
+        cell's controls (:func:`_cell_bounds`): ``"backward"`` (the paper's, never looser)
+        or ``"forward"`` (the earlier rule, kept for comparison). They coincide up to
+        ``N = 2``.
     """
 
     max_patterns: int = 16
@@ -234,6 +240,11 @@ class CellOptions:
     batch: int = 8
     triangle_after: int | None = 8000
     triangle_adaptive: bool = True
+    substitution: str = "backward"
+
+    def __post_init__(self) -> None:
+        if self.substitution not in ("backward", "forward"):
+            raise ValidationError(f"`substitution` must be 'backward' or 'forward'; got {self.substitution!r}.")
 
 
 @dataclass(frozen=True)
@@ -415,17 +426,27 @@ def _einsum_mv(A: FloatArray, v: FloatArray) -> FloatArray:
     return np.einsum("bmn,bn->bm", A, v)
 
 
-def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift: FloatArray) -> list[_CopyBounds]:
+def _cell_bounds(
+    net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift: FloatArray, backward: bool = True
+) -> list[_CopyBounds]:
     r"""CROWN bounds of the copies with controls ``u + shift`` over a batch of cells ``[lo, hi]`` ``(B, N, n_u)``.
 
     ``shift`` is ``(N, n_u)`` or one shift per cell, ``(B, N, n_u)``.
 
     Per step, one CROWN pass over the box of ``(x_i, u_i + shift_i)`` gives every
     pre-activation bound and the one-step linear bounds of :math:`x_{i+1}` in
-    :math:`(x_i, u_i)`; they are substituted into the bounds of :math:`x_i` in the cell's
+    :math:`(x_i, u_i)`; they are substituted into bounds of :math:`x_{i+1}` in the cell's
     controls (the paper's Theorem 1), and the state box is the intersection of that
     recursion and the one-step concretization (both sound). The linear bounds returned
     are in the *unshifted* controls ``u``.
+
+    ``backward`` (the default) substitutes as the paper does, from :math:`x_{i+1}` back
+    through :math:`x_i, \dots, x_1` (:func:`_substitute_back`, ``i`` products per step,
+    :math:`O(N^2)` per cell): each row picks the upper or lower one-step bound by the
+    sign of its own accumulated coefficient, so its bounds are never looser than the
+    forward substitution's (``backward=False``: the one-step rows rewritten through the
+    bounds of :math:`x_i` already formed, ``N`` products), and on the Pendulum at
+    ``N = 5`` much tighter on the last steps.
     """
     B, N, nu = lo.shape
     nx, dt = net.nx, net.dt
@@ -443,6 +464,7 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
     lu = Rlo.copy()
     pres: list[list[tuple[FloatArray, FloatArray]]] = []
     slo_all, shi_all, lins_all = [], [], []
+    steps: list[FloatArray] = []  # [[S_up, s_up], [S_lo, s_lo]] of each step, (B, 2 n_x, n_x + n_u + 1)
     for i in range(N):
         cols = slice(i * nu, (i + 1) * nu)
         zlo = np.concatenate([Rlo, slo_c[:, i]], axis=1)
@@ -451,17 +473,29 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
         pres.append(pre)
         # the one-step bounds of x_{i+1} in (x_i, u_i), as recursion.step_bounds
         S_lo, s_lo, S_up, s_up = skip_connection(A_lo, b_lo, A_up, b_up, nx, dt)
-        # Theorem 1 forwards: the one-step rows [upper; -lower] on x_i take the bounds of
-        # x_i in the cell's controls, stacked [[Lu, lu], [Ll, ll]]
-        rows = np.concatenate([S_up[:, :, :nx], -S_lo[:, :, :nx]], axis=1)
-        known = np.concatenate(
-            [np.concatenate([Lu, lu[:, :, None]], axis=2), np.concatenate([Ll, ll[:, :, None]], axis=2)], axis=1
-        )
-        new = substitute(rows, known, nx)
-        Lu, lu = new[:, :nx, :d], new[:, :nx, d] + s_up
-        Ll, ll = -new[:, nx:, :d], s_lo - new[:, nx:, d]
-        Ll[:, :, cols] += S_lo[:, :, nx:]
-        Lu[:, :, cols] += S_up[:, :, nx:]
+        if backward:
+            steps.append(
+                np.concatenate(
+                    [
+                        np.concatenate([S_up, s_up[:, :, None]], axis=2),
+                        np.concatenate([S_lo, s_lo[:, :, None]], axis=2),
+                    ],
+                    axis=1,
+                )
+            )
+            Lu, lu, Ll, ll = _substitute_back(steps, x, nx, nu, d)
+        else:
+            # Theorem 1 forwards: the one-step rows [upper; -lower] on x_i take the bounds of
+            # x_i in the cell's controls, stacked [[Lu, lu], [Ll, ll]]
+            rows = np.concatenate([S_up[:, :, :nx], -S_lo[:, :, :nx]], axis=1)
+            known = np.concatenate(
+                [np.concatenate([Lu, lu[:, :, None]], axis=2), np.concatenate([Ll, ll[:, :, None]], axis=2)], axis=1
+            )
+            new = substitute(rows, known, nx)
+            Lu, lu = new[:, :nx, :d], new[:, :nx, d] + s_up
+            Ll, ll = -new[:, nx:, :d], s_lo - new[:, nx:, d]
+            Ll[:, :, cols] += S_lo[:, :, nx:]
+            Lu[:, :, cols] += S_up[:, :, nx:]
         rec_lo = concretize(Ll, ll, c, r, upper=False)
         rec_hi = concretize(Lu, lu, c, r, upper=True)
         if i == 0:
@@ -484,6 +518,37 @@ def _cell_bounds(net: _Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift
     unstable = sum(np.count_nonzero((a < 0.0) & (bb > 0.0), axis=1) for step in pres for a, bb in step)
     batch = _BoundsBatch(pres, slo_s, shi_s, lins_all, stacked)  # type: ignore[arg-type]
     return [_CopyBounds(batch, k, n) for k, n in enumerate(unstable.tolist())]
+
+
+def _substitute_back(
+    steps: Sequence[FloatArray], x: FloatArray, nx: int, nu: int, d: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    r"""Theorem 1 backwards: linear bounds of :math:`x_k` (``k = len(steps)``) in the stacked controls ``(B, d)``.
+
+    ``steps[j]`` stacks ``[[S_up, s_up], [S_lo, s_lo]]`` of :math:`x_{j+1}` in
+    :math:`(x_j, u_j)`, ``(B, 2 n_x, n_x + n_u + 1)``. The rows ``[upper; -lower]`` of
+    :math:`x_k` are rewritten through :math:`x_{k-1}, \dots, x_1` by
+    :func:`~milpreach.bounds.recursion.substitute` (as
+    :func:`~milpreach.bounds.recursion.substitute_steps`), and :math:`x_0` is the point
+    ``x``. Returns ``(Lu, lu, Ll, ll)``: ``(B, n_x, d), (B, n_x)`` each, zero on the
+    controls of steps ``>= k``.
+    """
+    k = len(steps)
+    last = steps[-1]
+    B = last.shape[0]
+    # running rows: coefficients on x_j, on the controls, and the bias
+    M = np.concatenate([last[:, :nx], -last[:, nx:]], axis=1)
+    Mx = M[:, :, :nx]
+    U = np.zeros((B, 2 * nx, d))
+    U[:, :, (k - 1) * nu : k * nu] = M[:, :, nx : nx + nu]
+    bias = M[:, :, -1].copy()
+    for j in range(k - 2, -1, -1):
+        new = substitute(Mx, steps[j], nx)  # (B, 2 n_x, n_x + n_u + 1)
+        Mx = new[:, :, :nx]
+        U[:, :, j * nu : (j + 1) * nu] += new[:, :, nx : nx + nu]
+        bias += new[:, :, -1]
+    bias += Mx @ x
+    return U[:, :nx], bias[:, :nx], -U[:, nx:], -bias[:, nx:]
 
 
 # ====================================================================== activation patterns
@@ -742,6 +807,7 @@ class CellSearch:
             np.repeat(lo, S, axis=0),
             np.repeat(hi, S, axis=0),
             np.tile(np.stack(list(shifts)), (B, 1, 1)),
+            backward=self.o.substitution == "backward",
         )
         return [flat[k * S : (k + 1) * S] for k in range(B)]
 
