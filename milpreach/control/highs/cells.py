@@ -65,6 +65,7 @@ import scipy.sparse as sp
 
 from milpreach.bounds.crown import concretize, crown_preactivations
 from milpreach.bounds.recursion import skip_connection, substitute
+from milpreach.control.tube.mrpi import blas_single_threaded
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray, readonly
@@ -1299,7 +1300,18 @@ class CellSearch:
         quick : callable, optional
             ``u -> bool``: a cheap sufficient robustness test for the cell centres (a
             centre that fails it is simply not offered).
+
+        The search runs with BLAS limited to one thread
+        (:func:`~milpreach.control.tube.mrpi.blas_single_threaded`): its products are
+        batches of matrices of a few dozen rows, where OpenBLAS's threads only cost, and
+        on a loaded machine a lot (measured: CROWN of the Pendulum's network over 60
+        boxes, 16 ms with the default threads against 0.4 ms with one, on 2 busy cores).
+        The numbers are the same; only the thread count changes.
         """
+        with blas_single_threaded():
+            return self._run(certify, quick)
+
+    def _run(self, certify: Certifier | None, quick: Callable[[FloatArray], bool] | None) -> CellResult:
         t0 = time.perf_counter()
         o = self.o
         self._certify, self._quick = certify, quick
