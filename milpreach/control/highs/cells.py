@@ -1292,6 +1292,13 @@ class CellSearch:
     def run(self, certify: Certifier | None = None, quick: Callable[[FloatArray], bool] | None = None) -> CellResult:
         """Search until the gap closes (or a limit is hit).
 
+        The search runs with BLAS limited to one thread
+        (:func:`~milpreach.control.tube.mrpi.blas_single_threaded`): its products are
+        batches of matrices of a few dozen rows, where OpenBLAS's threads only cost, and
+        on a loaded machine a lot (measured: CROWN of the Pendulum's network over 60
+        boxes, 16 ms with the default threads against 0.4 ms with one, on 2 busy cores).
+        The numbers are the same; only the thread count changes.
+
         Parameters
         ----------
         certify : callable, optional
@@ -1300,13 +1307,6 @@ class CellSearch:
         quick : callable, optional
             ``u -> bool``: a cheap sufficient robustness test for the cell centres (a
             centre that fails it is simply not offered).
-
-        The search runs with BLAS limited to one thread
-        (:func:`~milpreach.control.tube.mrpi.blas_single_threaded`): its products are
-        batches of matrices of a few dozen rows, where OpenBLAS's threads only cost, and
-        on a loaded machine a lot (measured: CROWN of the Pendulum's network over 60
-        boxes, 16 ms with the default threads against 0.4 ms with one, on 2 busy cores).
-        The numbers are the same; only the thread count changes.
         """
         with blas_single_threaded():
             return self._run(certify, quick)
