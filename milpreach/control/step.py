@@ -19,6 +19,7 @@ import numpy as np
 from milpreach.control.mpc import StepContext, StepSolver, fallback_controls
 from milpreach.control.problem import RobustTracking
 from milpreach.control.results import StepResult, StepStatus
+from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import SolverError, ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box
@@ -152,6 +153,12 @@ class TemplateStep(StepSolver):
 
     # ------------------------------------------------------------------ the step
     def solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
+        # A step's products are of a few rows, where BLAS threads only cost (and, on a
+        # loaded machine, spin through the Python between products): one thread throughout.
+        with blas_single_threaded():
+            return self._solve(x, refs, context)
+
+    def _solve(self, x: FloatArray, refs: FloatArray, context: StepContext) -> StepResult:
         prep = self._prepare(x, refs, context)
         if prep.failed is not None:
             return self._fallback(x, refs, context, prep, StepStatus.FALLBACK, {"reason": prep.failed}, 0.0)

@@ -65,7 +65,7 @@ import scipy.sparse as sp
 
 from milpreach.bounds.crown import concretize, crown_preactivations
 from milpreach.bounds.recursion import skip_connection, substitute
-from milpreach.control.tube.mrpi import blas_single_threaded
+from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray, readonly
@@ -1293,7 +1293,7 @@ class CellSearch:
         """Search until the gap closes (or a limit is hit).
 
         The search runs with BLAS limited to one thread
-        (:func:`~milpreach.control.tube.mrpi.blas_single_threaded`): its products are
+        (:func:`~milpreach.core.blas.blas_single_threaded`): its products are
         batches of matrices of a few dozen rows, where OpenBLAS's threads only cost, and
         on a loaded machine a lot (measured: CROWN of the Pendulum's network over 60
         boxes, 16 ms with the default threads against 0.4 ms with one, on 2 busy cores).

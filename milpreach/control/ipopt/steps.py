@@ -41,7 +41,6 @@ from milpreach.control.scp import ReachRows, reach_at, scp_reach
 from milpreach.control.step import Candidate, Check, PreparedStep, TemplateStep, nominal_rollout
 from milpreach.control.tube.step import TubeStep
 from milpreach.core import tolerances as tol
-from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ValidationError
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray, check_positive_float, check_positive_int
@@ -560,17 +559,16 @@ class ReachIpopt(IpoptStep):
         N, nu = self.prob.horizon, self.prob.control_dim
         start = context.guess if (self.warm_start and context.guess is not None) else np.zeros((N, nu))
         t0 = time.perf_counter()
-        with blas_single_threaded():  # small dense products: threads only cost
-            out = scp_reach(
-                self.prob,
-                self._scp_rows,
-                prep.controls,
-                x,
-                refs,
-                start,
-                max_iter=self.max_iter,
-                feas_tol=self.check_tol / 10,
-            )
+        out = scp_reach(
+            self.prob,
+            self._scp_rows,
+            prep.controls,
+            x,
+            refs,
+            start,
+            max_iter=self.max_iter,
+            feas_tol=self.check_tol / 10,
+        )
         solve_time = time.perf_counter() - t0
         converged = out.status == "converged"
         return Candidate(

@@ -17,7 +17,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
-from milpreach.control.tube.mrpi import _check_symmetric, _dlqr_checked, _mrpi_checked, blas_single_threaded
+from milpreach.control.tube.mrpi import _check_symmetric, _dlqr_checked, _mrpi_checked
+from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ShapeError, SolverError, ValidationError
 from milpreach.core.sets import Box, HPolytope, Zonotope, shrunk_box
 from milpreach.core.validation import (
