@@ -205,25 +205,19 @@ class CellOptions:
     batch : int
         Cells taken from the queue at a time (best first); their children are bounded in
         one batched CROWN call (default 8; up to 4x as many while more than 8x as many
-        cells are queued: measured 0.6-0.75x the time of a fixed 8 on a 3-step search of
-        11 000 cells, the same cells either way).
+        cells are queued: larger batches amortize CROWN, and the cells are the same).
     triangle_after : int or None
         No cell is bounded by the triangle relaxation QP (:meth:`CellSearch._triangle_lb`:
-        every neuron of every live copy, 3-10 ms per cell where a cell otherwise takes
-        0.4-0.9 ms) within the first this many cells; None: never. Steps that close
-        within them (nearly all) never pay for it.
+        every neuron of every live copy, several times a cell's other work) within the
+        first this many cells; None: never. Steps that close within them (nearly all)
+        never pay for it.
     triangle_adaptive : bool
         True: after ``triangle_after`` cells, switch the triangle QP on only once the
         open cells stop decreasing (:meth:`CellSearch._watch_frontier`); False: on from
         ``triangle_after`` cells, whatever the search does (a fixed threshold). Either
         way it bounds only the cells too large for a leaf that CROWN's QP left open.
-        Fixed thresholds win or lose by 2-3x on models of the same shapes: measured
-        (CPU seconds of one step, 2000 against None) 11.4 against 4.2 and 10.0 against
-        2.9 on two 3-hidden-layer steps, 15 against 26 and 34 against not closed after
-        56 s (125 000 cells) on two others, 41-44 against 22-28 on three Pendulum N = 5
-        searches. The adaptive rule processes the same cells as None on the first two
-        and on the Pendulum, and took 15.9 s and 54.7 s (closed, 23 800 cells) on the
-        other two.
+        Fixed thresholds win or lose by 2-3x on models of the same shapes; the adaptive
+        rule follows the better one (benchmarks/README.md, "Design measurements").
     substitution : {"backward", "forward"}
         How Theorem 1 composes the one-step bounds into bounds of the states in the
         cell's controls (:func:`_cell_bounds`): ``"backward"`` (the paper's, never looser)
@@ -644,8 +638,7 @@ class _Cell:
 Certifier = Callable[[FloatArray], Certification]
 
 # A cell is bisected at most this many times in one round (2^5 = 32 children), and a round
-# of a small frontier aims at this many times `batch` children (measured at N = 1 against
-# 16: DubinsCar tube/exact/reach-linear 0.74-0.82x, naive 1.15x, Pendulum 0.93-1.24x).
+# of a small frontier aims at this many times `batch` children.
 _MAX_LEVELS = 5
 _SPLIT_TARGET = 4
 
@@ -1090,8 +1083,7 @@ class CellSearch:
         interval (Ehlers, ATVA 2017). With the cost, the live rows of every copy and ``G``
         this is one sparse convex QP whose minimum is at most the cell's: much tighter
         than CROWN's per-coordinate linear bounds on deep networks (their bounds of the
-        coordinates and of the steps cannot all be attained at once: measured 0.4-0.5
-        closer to the cells' sampled minima of a 3-step, 3-hidden-layer model). Every
+        coordinates and of the steps cannot all be attained at once). Every
         bound is finite (activations in their pre-activation bounds, states in their
         boxes), so the certified bound of :func:`sparse_qp_lower_bound` applies.
         """
@@ -1295,9 +1287,7 @@ class CellSearch:
         The search runs with BLAS limited to one thread
         (:func:`~milpreach.core.blas.blas_single_threaded`): its products are
         batches of matrices of a few dozen rows, where OpenBLAS's threads only cost, and
-        on a loaded machine a lot (measured: CROWN of the Pendulum's network over 60
-        boxes, 16 ms with the default threads against 0.4 ms with one, on 2 busy cores).
-        The numbers are the same; only the thread count changes.
+        on a loaded machine a lot. The numbers are the same; only the thread count changes.
 
         Parameters
         ----------
@@ -1505,14 +1495,9 @@ class CellSearch:
         many as at the last count, splitting under CROWN's bounds opens cells as fast as
         it closes them, and the triangle QP bounds every large cell that CROWN's QP leaves
         open for the rest of the search. A search that converges under CROWN's bounds
-        (its queue shrinking from its peak on) never pays for triangle QPs (3-10 ms each,
-        5-15 cells' time), which save their cost only where CROWN's bounds stay loose.
-
-        Measured, a queue of open cells against the cells processed: rising to a peak
-        (1 300-5 300 open cells at 2 500-6 000 cells) and then falling on the steps where
-        the triangle QP lost (the Pendulum at N = 5 and two 3-hidden-layer steps), flat
-        at 2 200-3 000 from 3 000 cells on, or rising by 0.75 per cell, on the two where
-        it won. Decided on counts alone, so a search is reproducible.
+        (its queue shrinking from its peak on) never pays for triangle QPs (each costs
+        several cells' time), which save their cost only where CROWN's bounds stay loose.
+        Decided on counts alone, so a search is reproducible.
         """
         after = self.o.triangle_after
         if self._tri_on or after is None or self.nodes < after:
@@ -1594,19 +1579,8 @@ class CellSearch:
         neurons of ``N - i`` steps, so that the first steps' controls are split first
         among equally wide ones and finer overall (at ``N = 5``, a first-step coordinate
         of a quarter of the root's width is split before a last-step one of half).
-        Measured against the plain widest coordinate (cells, CPU s): Pendulum N = 5, 3
-        steps, tube 33 300 -> 16 700 cells (14.5 -> 7.4 s), exact 34 800 -> 20 500
-        (14.4 -> 9.1 s); four N = 3 steps of two controls on (16, 16, 16) networks 1-5%
-        fewer cells (6 600-23 700 cells; 55.3 -> 49.4 s on the slowest); ``N = 1``
-        unchanged (one weight, the same cells). Weights ``(N - i)^0.75`` and ``N - i``
-        took 9-12% fewer cells than ``sqrt`` on two Pendulum N = 5 steps but 13-47% more on
-        two of those N = 3 steps; the last steps first took 34-130% more. Strong branching
-        on the children's cheap bounds (all 2d halves in one CROWN call, split where the
-        worse child's bound rises most) took 7% more cells and 11x the CPU on one N = 3
-        step (without the triangle QP it had not closed after 83 000 cells). Splitting
-        where u_j widens CROWN's linear state bounds most (``sum |L_j| w_j``, free from
-        the cell's own bounds): 11% fewer cells than ``sqrt`` on the Pendulum, 2.4x more
-        on that N = 3 step. Only widths above ``min_width`` compete.
+        Other rules measured worse (benchmarks/README.md, "Design measurements").
+        Only widths above ``min_width`` compete.
 
         None when the cell is narrower than ``min_width`` everywhere (it is not split).
         """
