@@ -401,14 +401,17 @@ def test_bab_and_the_milp_agree_on_a_smaller_network(kind: str, monkeypatch: pyt
 
 
 def test_a_bab_timeout_is_unknown_and_honored(monkeypatch: pytest.MonkeyPatch) -> None:
-    """5-100x6-5 on [-0.3, 0.3]^5 (about 500 unstable neurons): bab cannot decide in 2 s."""
+    """5-100x6-5 on [-0.3, 0.3]^5 (about 500 unstable neurons): bab cannot decide in 0.3 s.
+
+    (A fast machine decided it within 2 s; 0.3 s leaves a margin of more than 10x.)
+    """
     import milpreach.analysis.vnnlib as vnnlib
 
     monkeypatch.setattr(vnnlib, "_search", lambda *args: None)
     net = acas_net(1, 100, 6)
     box = Box.linf(np.zeros(5), 0.3)
     text = vnnlib_text([(box, *residual_rows("bound", 0.4))])  # max Y_0 is in [0.374, 0.469]
-    timeout = 2.0
+    timeout = 0.3
     res = verify_property(net, text, timeout=timeout)
     assert (res.verdict, res.method, res.timed_out, res.vnncomp) == ("unknown", "timeout", True, "timeout")
     assert res.counterexample is None
