@@ -10,7 +10,17 @@ import pytest
 import scipy.sparse as sp
 from conftest import seeded_nndm
 
-from milpreach.control.highs.cells import CellOptions, CellProblem, CellSearch, StateRows, _Cell, _cell_bounds, _net_of
+from milpreach.control.highs.cells import (
+    CellOptions,
+    CellProblem,
+    CellSearch,
+    StateRows,
+    _Cell,
+    _cell_bounds,
+    _linearized_lb,
+    _net_of,
+    _nominal_pres,
+)
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.milp.status import SolveStatus
@@ -633,7 +643,8 @@ def test_backward_substitution_keeps_the_optima_of_recorded_pendulum_steps_with_
     nodes = {"backward": 0, "forward": 0}
     for k, x in enumerate([[0.5, 0.0], [0.52, 0.36], [0.57, 0.71]]):
         problem = _pendulum_problem(np.array(x), k, 3)
-        res = {s: CellSearch(problem, CellOptions(substitution=s)).run() for s in nodes}
+        # (without the linearized bound, whose tangent pass does not use the substitution)
+        res = {s: CellSearch(problem, CellOptions(substitution=s, linearized=None)).run() for s in nodes}
         assert all(r.status is SolveStatus.OPTIMAL for r in res.values())
         assert res["backward"].upper == pytest.approx(res["forward"].upper, rel=1e-7, abs=1e-9)
         for s, r in res.items():
@@ -725,3 +736,106 @@ def test_the_search_optimum_is_the_brute_force_pattern_enumeration_at_n_2(seed: 
         res = CellSearch(problem, CellOptions(substitution=substitution)).run()
         assert res.status is SolveStatus.OPTIMAL
         assert res.upper == pytest.approx(want, rel=1e-6, abs=1e-7)
+
+
+# ====================================================================== the linearized bound
+def _batch_costs(problem: CellProblem, us: np.ndarray) -> np.ndarray:
+    """The step cost of each row of ``us`` ``(S, N n_u)``, from one batched rollout."""
+    N, nu = problem.lower.shape
+    U = us.reshape(-1, N, nu)
+    e = problem.dyn.rollout(problem.x, U) - problem.refs
+    Ws = [problem.Q] * N + [problem.Qf]
+    cost = sum(np.einsum("bi,ij,bj->b", e[:, i], Ws[i], e[:, i]) for i in range(N + 1))
+    return cost + np.einsum("bki,ij,bkj->b", U, problem.R, U)
+
+
+def _linearized_of(search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: int) -> tuple[float, np.ndarray]:
+    copies = search._bounds(lo[None], hi[None], search.shifts)[0]
+    p = search.p
+    r_diag = np.diag(search.Rb) if search.diag_R else np.full(search.d, max(search.lam_R, 0.0))
+    lb, u, _ = _linearized_lb(
+        search.net,
+        p.x,
+        p.refs,
+        search.weights,
+        search.c0,
+        r_diag,
+        lo[None],
+        hi[None],
+        _nominal_pres([copies[0]]),
+        p.dyn.rollout(p.x, ((lo + hi) / 2.0)[None]),
+        rounds,
+        0.5,
+    )
+    return float(lb[0]), u[0]
+
+
+@pytest.mark.parametrize(
+    ("seed", "hidden", "N", "diagonal"),
+    [(0, (8, 8), 2, True), (1, (6,), 3, False), (2, (5, 5, 5), 3, True), (3, (10, 6), 4, False), (4, (12,), 1, False)],
+)
+def test_the_linearized_bound_is_below_every_sampled_cost(
+    seed: int, hidden: tuple[int, ...], N: int, diagonal: bool
+) -> None:
+    # Soundness by sampling on random cells of random nets, without constraints (the bound
+    # ignores them), with full (non-diagonal) weights where ``diagonal`` is False: R then
+    # enters through its least eigenvalue. Every round's tangent gives a bound, so any
+    # number of rounds is sound; the minimizing controls lie in the cell.
+    rng = np.random.default_rng(seed)
+    nx, nu = 2, 2
+    if diagonal:
+        Q, Qf, R = np.diag(rng.uniform(0.5, 2.0, nx)), np.diag(rng.uniform(0.5, 3.0, nx)), 0.05 * np.eye(nu)
+    else:
+        M = rng.normal(size=(nx, nx))
+        S = rng.normal(size=(nu, nu))
+        Q, Qf, R = M @ M.T + 0.1 * np.eye(nx), 2.0 * np.eye(nx), 0.05 * (S @ S.T) + 0.01 * np.eye(nu)
+    problem = CellProblem(
+        seeded_nndm(seed, nx, nu, hidden, 2.0, DT),
+        rng.uniform(-0.3, 0.3, nx),
+        rng.uniform(-1.2, 1.2, (N + 1, nx)),
+        Q,
+        Qf,
+        R,
+        np.full((N, nu), -2.0),
+        np.full((N, nu), 2.0),
+    )
+    search = CellSearch(problem, CellOptions(qp="clarabel"))
+    for _ in range(6):
+        c = rng.uniform(-1.5, 1.5, (N, nu))
+        r = rng.uniform(0.05, 1.0, (N, nu))
+        lo, hi = np.maximum(c - r, -2.0), np.minimum(c + r, 2.0)
+        us = rng.uniform(lo.reshape(-1), hi.reshape(-1), (3000, N * nu))
+        sampled = _batch_costs(problem, us).min()
+        previous = -math.inf
+        for rounds in (0, 1, 4, 12):
+            lb, u = _linearized_of(search, lo, hi, rounds)
+            assert lb <= sampled + 1e-9 * (1.0 + abs(sampled))
+            # the best of more rounds is never below the best of fewer
+            assert lb >= previous - 1e-12
+            previous = lb
+            assert np.all(u >= lo.reshape(-1) - 1e-12) and np.all(u <= hi.reshape(-1) + 1e-12)
+
+
+def test_the_linearized_bound_is_the_cost_on_a_cell_without_unstable_neurons() -> None:
+    # A tiny cell: every neuron stable, CROWN exact, so the tangent at the relaxed (= true)
+    # trajectory leaves only the quadratic remainder, which vanishes with the cell's width
+    problem = problem_of(3, N=2)
+    search = CellSearch(problem, CellOptions(qp="clarabel"))
+    u0 = np.array([[0.31, -0.42], [0.17, 0.55]])
+    for width in (1e-3, 1e-5):
+        lo, hi = u0 - width, u0 + width
+        copies = search._bounds(lo[None], hi[None], search.shifts)[0]
+        assert copies[0].unstable == 0
+        lb, _ = _linearized_of(search, lo, hi, 8)
+        cost = problem.cost(u0.reshape(-1))
+        assert cost - 50.0 * width <= lb <= cost + 1e-12
+
+
+@pytest.mark.parametrize("seed", [0, 2, 5])
+def test_searches_with_and_without_the_linearized_bound_find_the_same_optimum(seed: int) -> None:
+    problem = problem_of(seed, N=2)
+    on = CellSearch(problem, CellOptions(qp="clarabel")).run()
+    off = CellSearch(problem, CellOptions(qp="clarabel", linearized=None)).run()
+    assert on.status is off.status is SolveStatus.OPTIMAL
+    assert on.upper == pytest.approx(off.upper, rel=1e-7, abs=1e-9)
+    assert on.nodes <= off.nodes

@@ -21,6 +21,11 @@ module splits the box into cells:
   (:meth:`CellSearch._separable_lb`), else as a convex QP; every bound is certified by
   weak duality or convexity (:func:`~milpreach.solvers.qp.certified_lower_bound`),
   so no solver tolerance can make it unsound;
+- a second bound linearizes the cost at a trajectory (a convex cost lies above its
+  tangent) and bounds the tangent, one linear function of the whole trajectory, by a
+  single CROWN pass from :math:`x_N` back to :math:`x_0` (:func:`_linearized_lb`); its
+  tangent points move towards the relaxation's minimizer for a few rounds, warm-started
+  from the parent cell's;
 - a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
   neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
   exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated;
@@ -63,7 +68,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import scipy.sparse as sp
 
-from milpreach.bounds.crown import concretize, crown_preactivations
+from milpreach.bounds.crown import concretize, crown_preactivations, relu_relaxation
 from milpreach.bounds.recursion import skip_connection, substitute
 from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ValidationError
@@ -223,6 +228,11 @@ class CellOptions:
         cell's controls (:func:`_cell_bounds`): ``"backward"`` (the paper's, never looser)
         or ``"forward"`` (the earlier rule, kept for comparison). They coincide up to
         ``N = 2``.
+    linearized : int or None
+        Rounds of the linearized bound (:func:`_linearized_lb`: the cost's tangent at a
+        trajectory, bounded by one CROWN pass through the whole horizon) on every new cell
+        that is not a leaf: this many from the centre's rollout, a third as many (at least
+        one) from the parent's last tangent. None: off.
     """
 
     max_patterns: int = 16
@@ -236,6 +246,7 @@ class CellOptions:
     triangle_after: int | None = 8000
     triangle_adaptive: bool = True
     substitution: str = "backward"
+    linearized: int | None = 8
 
     def __post_init__(self) -> None:
         if self.substitution not in ("backward", "forward"):
@@ -546,6 +557,147 @@ def _substitute_back(
     return U[:, :nx], bias[:, :nx], -U[:, nx:], -bias[:, nx:]
 
 
+def _nominal_pres(noms: Sequence[_CopyBounds]) -> list[list[tuple[FloatArray, FloatArray]]]:
+    """The pre-activation bounds ``[step][layer] -> (lo, hi)``, each ``(B, n_l)``, of copies of one batch or several."""
+    batch = noms[0].batch
+    if all(c.batch is batch for c in noms):
+        ks = np.array([c.k for c in noms])
+        return [[(lo[ks], hi[ks]) for lo, hi in step] for step in batch.pres]
+    per = [c.pre for c in noms]
+    return [
+        [(np.stack([q[i][j][0] for q in per]), np.stack([q[i][j][1] for q in per])) for j in range(len(per[0][i]))]
+        for i in range(len(per[0]))
+    ]
+
+
+def _linearized_lb(
+    net: _Net,
+    x: FloatArray,
+    refs: FloatArray,
+    weights: Sequence[FloatArray],
+    c0: float,
+    r_diag: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    pres: list[list[tuple[FloatArray, FloatArray]]],
+    y0: FloatArray,
+    iterations: int,
+    damping: float,
+    stop_at: float = math.inf,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""Cost bounds of a batch of cells from one CROWN pass of the linearized cost through the whole horizon.
+
+    A convex stage cost lies above its tangent at any point :math:`y^0_i`:
+    :math:`q_i(y) \ge q_i(y^0_i) + g_i^\top (y - y^0_i)`, :math:`g_i = \nabla q_i(y^0_i)`.
+    The linear function :math:`\sum_i g_i^\top x_i` of the whole trajectory is bounded
+    below on the cell by one backward CROWN pass from :math:`x_N` to :math:`x_0`, through
+    every step's network with the cell's per-step relaxations (``pres``): a single row
+    whose relaxation choices follow its own signs, where the coordinate bounds of the
+    relaxation QP (:meth:`CellSearch._relaxation_lb`) choose per state coordinate and lose
+    the cancellations between coordinates and steps. With ``R`` diagonal (else its least
+    eigenvalue, :math:`u^\top R u \ge \lambda |u|^2`) the control cost and the pass's
+    linear term in :math:`u` separate: the bound is closed form.
+
+    The bound holds for every tangent point; the best one is the projection of the
+    relaxation's minimizer (the relaxed trajectory :math:`\tilde x` of the pass at its
+    minimizing controls), so the tangent points move ``damping`` of the way to
+    :math:`\tilde x` for ``iterations`` rounds — a fixed-point ascent on the dual of the
+    convex QP over CROWN's relaxation — and the best bound of all rounds is kept.
+
+    Parameters
+    ----------
+    weights : sequence of ndarray
+        The stage weights of :math:`x_1, \dots, x_N` (``Q``, ..., ``Q_f``).
+    c0 : float
+        The constant stage cost of :math:`x_0`.
+    r_diag : ndarray, shape ``(N n_u,)``
+        The diagonal of ``R``'s block diagonal (or its least eigenvalue repeated).
+    lo, hi : ndarray, shape ``(B, N, n_u)``
+    pres : list of list of (ndarray, ndarray)
+        ``[step][layer] -> (lo, hi)`` of the nominal copies, ``(B, n_l)``.
+    y0 : ndarray, shape ``(B, N + 1, n_x)``
+        The first tangent points (``y0[:, 0]`` is ignored).
+    stop_at : float
+        No more rounds once every bound reaches this value (the incumbent's cut).
+
+    Returns
+    -------
+    lb : ndarray, shape ``(B,)``
+    u : ndarray, shape ``(B, N n_u)``
+        The minimizing controls of the best round (points of the cells).
+    y : ndarray, shape ``(B, N + 1, n_x)``
+        The last tangent points (to warm-start the cells' children).
+    """
+    B, N, nu = lo.shape
+    nx, dt, L = net.nx, net.dt, net.hidden
+    # per step and layer: (upper slope - lower slope, upper intercept, lower slope), (B, n_l)
+    relax = []
+    for step in pres:
+        relax.append([(su - sl, tu, sl) for su, tu, sl in (relu_relaxation(a, b) for a, b in step)])
+    WT = [w.T for w in net.W]
+    lo_f, hi_f = lo.reshape(B, -1), hi.reshape(B, -1)
+    r = np.broadcast_to(r_diag, (B, N * nu))
+    ref = refs[1:]
+    sym = [w + w.T for w in weights]
+    best = np.full(B, -np.inf)
+    best_u = (lo_f + hi_f) / 2.0
+    y = np.array(y0, dtype=np.float64)
+    y[:, 0] = x
+    signs: list[list[FloatArray]] = [[None] * L for _ in range(N)]  # type: ignore[list-item]
+    A = np.empty((B, N * nu))
+    for _ in range(iterations + 1):
+        e = y[:, 1:] - ref  # (B, N, n_x)
+        g = np.stack([e[:, i] @ sym[i] for i in range(N)], axis=1)
+        # sum_i q_i(y_i) - g_i y_i, the tangents' constant terms
+        const = c0 + np.einsum("bij,bij->b", e, g) / 2.0 - np.einsum("bij,bij->b", g, y[:, 1:])
+        # an upper bound of -sum_i g_i x_i, one row per cell carried from x_N back to x_0
+        lam = -g[:, N - 1]
+        bias = np.zeros(B)
+        for i in range(N - 1, -1, -1):
+            # x_{i+1} = x_i + dt f(x_i, u_i): the row on x_{i+1} passes to x_i unchanged and,
+            # scaled by dt, back through the network to (x_i, u_i) -- relu_back and
+            # affine_back of bounds.crown, written out for one row per cell
+            c = dt * lam
+            bias = bias + c @ net.b[L]
+            c = c @ net.W[L]
+            for layer in range(L - 1, -1, -1):
+                dslope, tu, sl = relax[i][layer]
+                pos = c > 0.0
+                signs[i][layer] = pos
+                cp = np.where(pos, c, 0.0)
+                bias = bias + np.einsum("bn,bn->b", cp, tu)
+                c = c * sl + cp * dslope
+                bias = bias + c @ net.b[layer]
+                c = c @ net.W[layer]
+            A[:, i * nu : (i + 1) * nu] = c[:, nx:]
+            lam = lam + c[:, :nx]
+            if i > 0:
+                lam = lam - g[:, i - 1]
+        total = bias + lam @ x
+        # sum_i g_i x_i >= -A u - total on the cell: minimize r u^2 - A u per coordinate
+        with np.errstate(divide="ignore", invalid="ignore"):
+            free = np.where(r > 0.0, A / (2.0 * r), np.where(A > 0.0, hi_f, lo_f))
+        u = np.clip(free, lo_f, hi_f)
+        lb = const + np.einsum("bd,bd->b", r * u - A, u) - total
+        better = lb > best
+        best = np.where(better, lb, best)
+        best_u = np.where(better[:, None], u, best_u)
+        if best.min() >= stop_at:
+            break
+        # the relaxed trajectory at u: each relaxed neuron on the line its sign chose
+        us = u.reshape(B, N, nu)
+        xt = y.copy()
+        for i in range(N):
+            h = np.concatenate([xt[:, i], us[:, i]], axis=1)
+            for layer in range(L):
+                z = h @ WT[layer] + net.b[layer]
+                dslope, tu, sl = relax[i][layer]
+                h = sl * z + np.where(signs[i][layer], dslope * z + tu, 0.0)
+            xt[:, i + 1] = xt[:, i] + dt * (h @ WT[L] + net.b[L])
+        y = (1.0 - damping) * y + damping * xt
+    return best, best_u, y
+
+
 # ====================================================================== activation patterns
 @dataclass
 class _Patterns:
@@ -621,7 +773,7 @@ def _region_at(dyn: NNDM, x: FloatArray, shift: FloatArray, u: FloatArray) -> _P
 
 # ====================================================================== the search
 class _Cell:
-    __slots__ = ("copies", "hi", "lb", "live", "lo", "relaxed", "splits", "triangle")
+    __slots__ = ("copies", "hi", "lb", "live", "lo", "relaxed", "splits", "tangent", "triangle")
 
     def __init__(self, lo: FloatArray, hi: FloatArray, lb: float, copies: list[_CopyBounds], splits: int = 0) -> None:
         self.lo = lo
@@ -631,6 +783,8 @@ class _Cell:
         self.relaxed = -1  # number of copies the relaxation QP bound was computed with
         self.triangle = -1  # the same for the triangle relaxation QP
         self.splits = splits
+        # the tangent points of the linearized bound (_linearized_lb), for the children's first round
+        self.tangent: FloatArray | None = None
         # (number of copies, live copy indices, their live rows), see CellSearch._live_copies
         self.live: tuple[int, list[int], list[list[StateRows]]] | None = None
 
@@ -641,6 +795,10 @@ Certifier = Callable[[FloatArray], Certification]
 # of a small frontier aims at this many times `batch` children.
 _MAX_LEVELS = 5
 _SPLIT_TARGET = 4
+
+# Each round of the linearized bound (_linearized_lb) moves the tangent points this much of
+# the way to the relaxed trajectory.
+_TANGENT_DAMPING = 0.5
 
 # The adaptive triangle rule (CellSearch._watch_frontier) compares the open cells every
 # _FRONTIER_WINDOW cells processed.
@@ -824,6 +982,38 @@ class CellSearch:
         else:
             lb += self.lam_R * (du**2).sum(axis=1)
         return lb
+
+    def _linearized_lbs(
+        self, lo: FloatArray, hi: FloatArray, noms: Sequence[_CopyBounds], tangents: FloatArray | None
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """:func:`_linearized_lb` of cells ``(B, N, n_u)``.
+
+        The first tangents are ``tangents`` (the parents' last ones) when given, else the
+        rollouts of the cells' centres.
+        """
+        p = self.p
+        if tangents is None:
+            y0 = p.dyn.rollout(p.x, (lo + hi) / 2.0)
+            rounds = self.o.linearized
+        else:
+            y0 = tangents
+            rounds = max(1, self.o.linearized // 3)
+        r_diag = np.diag(self.Rb) if self.diag_R else np.full(self.d, max(self.lam_R, 0.0))
+        return _linearized_lb(
+            self.net,
+            p.x,
+            p.refs,
+            self.weights,
+            self.c0,
+            r_diag,
+            lo,
+            hi,
+            _nominal_pres(noms),
+            y0,
+            rounds,
+            _TANGENT_DAMPING,
+            self.upper - self.gap_tol(),
+        )
 
     def _coordinate_rows(self) -> tuple[FloatArray, FloatArray] | None:
         """The nominal rows as intervals ``(N, n_x)`` per coordinate, or None.
@@ -1559,7 +1749,10 @@ class CellSearch:
         lo_all = np.concatenate(los).reshape(-1, self.N, self.nu)
         hi_all = np.concatenate(his).reshape(-1, self.N, self.nu)
         lbs = np.array([c.lb for c in parents])
-        for k, child in self._new_cells(lo_all, hi_all, lbs):
+        tangents = None
+        if all(c.tangent is not None for c in parents):
+            tangents = np.stack([c.tangent for c in parents])
+        for k, child in self._new_cells(lo_all, hi_all, lbs, tangents=tangents):
             child.splits = parents[k].splits + levels
             heapq.heappush(heap, (child.lb, next(counter), child))
             self._offer_centre(lo_all[k], hi_all[k], certify, quick)
@@ -1605,6 +1798,7 @@ class CellSearch:
         hi_all: FloatArray,
         lbs: FloatArray,
         bounds: list[list[_CopyBounds]] | None = None,
+        tangents: FloatArray | None = None,
     ) -> list[tuple[int, _Cell]]:
         """Bound a batch of cells ``(B, N, n_u)`` whose bounds are at least ``lbs`` ``(B,)``: the unpruned ones.
 
@@ -1622,6 +1816,17 @@ class CellSearch:
         if self._coordinate_box is not None and alive:
             sep, inside = self._separable_lb(lo_all, hi_all, [b[0] for b in bounds])
             lb_all = np.maximum(lb_all, sep)
+        # leaves are solved exactly anyway (their QPs give the argmin, not only the bound)
+        leaf = int(math.log2(self.o.max_patterns))
+        open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf]
+        tangent = None
+        if open_ and self.o.linearized is not None:
+            warm = None if tangents is None else tangents[open_]
+            noms = [bounds[k][0] for k in open_]
+            lin, points, tangent = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, warm)
+            lb_all[open_] = np.maximum(lb_all[open_], lin)
+            self._try_points(points)
+            tangent = dict(zip(open_, tangent, strict=True))
         out = []
         for k in alive:
             if lb_all[k] >= cut:
@@ -1629,6 +1834,8 @@ class CellSearch:
             copies = bounds[k]
             lb = float(lb_all[k])
             child = _Cell(lo_all[k], hi_all[k], lb, copies)
+            if tangent is not None:
+                child.tangent = tangent.get(k)
             if inside is not None and inside[k] and self._qp_adds_nothing():
                 child.relaxed = len(copies)
             out.append((k, child))
