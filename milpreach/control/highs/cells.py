@@ -598,11 +598,14 @@ def _linearized_lb(
     eigenvalue, :math:`u^\top R u \ge \lambda |u|^2`) the control cost and the pass's
     linear term in :math:`u` separate: the bound is closed form.
 
-    The bound holds for every tangent point; the best one is the projection of the
-    relaxation's minimizer (the relaxed trajectory :math:`\tilde x` of the pass at its
-    minimizing controls), so the tangent points move ``damping`` of the way to
-    :math:`\tilde x` for ``iterations`` rounds — a fixed-point ascent on the dual of the
-    convex QP over CROWN's relaxation — and the best bound of all rounds is kept.
+    The bound holds for every tangent point and every lower slope in ``[0, 1]`` of the
+    unstable neurons. Each round then moves both towards the relaxation's minimizer (the
+    relaxed trajectory :math:`\tilde x` of the pass at its minimizing controls, and its
+    pre-activations :math:`\tilde z`): the tangent points ``damping`` of the way to
+    :math:`\tilde x`, the lower slopes to the line tight at :math:`\tilde z` (1 where
+    :math:`\tilde z > 0`, else 0) — a fixed-point ascent on the dual of the convex QP over
+    the triangle relaxation of every neuron (whose optimal slopes are the α-CROWN ones) —
+    and the best bound of all rounds is kept.
 
     Parameters
     ----------
@@ -632,8 +635,10 @@ def _linearized_lb(
     nx, dt, L = net.nx, net.dt, net.hidden
     # per step and layer: (upper slope - lower slope, upper intercept, lower slope), (B, n_l)
     relax = []
+    unstable = []
     for step in pres:
         relax.append([(su - sl, tu, sl) for su, tu, sl in (relu_relaxation(a, b) for a, b in step)])
+        unstable.append([(a < 0.0) & (b > 0.0) for a, b in step])
     WT = [w.T for w in net.W]
     lo_f, hi_f = lo.reshape(B, -1), hi.reshape(B, -1)
     r = np.broadcast_to(r_diag, (B, N * nu))
@@ -693,6 +698,11 @@ def _linearized_lb(
                 z = h @ WT[layer] + net.b[layer]
                 dslope, tu, sl = relax[i][layer]
                 h = sl * z + np.where(signs[i][layer], dslope * z + tu, 0.0)
+                # the next round's lower line of each unstable neuron: the one that is tight
+                # at the relaxed point (slope 1 where z > 0, else 0); any slope in [0, 1]
+                # keeps the bound sound, and this one is the best response to the point
+                new_sl = np.where(unstable[i][layer], z > 0.0, sl)
+                relax[i][layer] = (dslope + sl - new_sl, tu, new_sl)
             xt[:, i + 1] = xt[:, i] + dt * (h @ WT[L] + net.b[L])
         y = (1.0 - damping) * y + damping * xt
     return best, best_u, y
@@ -799,6 +809,9 @@ _SPLIT_TARGET = 4
 # Each round of the linearized bound (_linearized_lb) moves the tangent points this much of
 # the way to the relaxed trajectory.
 _TANGENT_DAMPING = 0.5
+
+# At most this many triangle QPs per cell processed (a triangle QP costs 5-20 cells' time).
+_TRIANGLE_SHARE = 0.1
 
 # The adaptive triangle rule (CellSearch._watch_frontier) compares the open cells every
 # _FRONTIER_WINDOW cells processed.
@@ -1641,12 +1654,15 @@ class CellSearch:
                 raised = bound > cell.lb
                 cell.lb = max(cell.lb, bound)
             after = o.triangle_after
-            # the triangle QP only where CROWN's QP left the cell open (it costs 5-20 of them)
+            # the triangle QP only where CROWN's QP left the cell open (it costs 5-20 of
+            # them), and at most one for every _TRIANGLE_SHARE^-1 cells processed: where
+            # splitting closes the cells faster, the QPs cannot take over the search
             if (
                 self._tri_on
                 and cell.triangle < n
                 and after is not None
                 and self.nodes > after
+                and self.info.get("triangle_qps", 0) < _TRIANGLE_SHARE * self.nodes
                 and cell.lb < self.upper - self.gap_tol()
             ):
                 cell.triangle = n
