@@ -7,7 +7,7 @@ import itertools
 import math
 import re
 import sys
-from dataclasses import FrozenInstanceError, dataclass
+from dataclasses import FrozenInstanceError, dataclass, replace
 
 import highspy
 import numpy as np
@@ -526,6 +526,21 @@ def test_miqp_oa_limits_and_infeasible() -> None:
     infeasible = BANK[4].model.with_objective([0.0, 0.0], P=np.eye(2))
     out = solve_miqp_oa(infeasible)
     assert out.status is SolveStatus.INFEASIBLE and out.x is None and out.dual_bound == INF
+
+
+def test_miqp_oa_without_an_incumbent_is_never_optimal(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Regression: a master stopped by its time limit before any incumbent (upper = inf) passed the
+    gap test ``inf - D <= rel_tol * inf`` and came back OPTIMAL with no point (an N = 3 Pendulum step)."""
+    model = BANK[7].model
+    stopped = solve_milp(model.with_objective(model.c), node_limit=1)
+
+    def no_point(self: HighsSolver, **_: object) -> object:
+        return replace(stopped, status=SolveStatus.TIME_LIMIT, x=None, objective=None, dual_bound=-1.0)
+
+    monkeypatch.setattr(HighsSolver, "solve", no_point)
+    res = solve_miqp_oa(model, time_limit=10.0)
+    assert res.status is SolveStatus.TIME_LIMIT and res.x is None and res.objective is None
+    assert res.dual_bound == -1.0 and res.basis == "dual_bound"
 
 
 def test_miqp_with_unbounded_columns_widens_its_cuts() -> None:

@@ -327,7 +327,8 @@ def solve_miqp_oa(
                     n_cuts += cut_at(qp.x, None)
         uppers.append(upper)
         lowers.append(lower)
-        if upper - lower <= max(tol, rel_tol * abs(upper)):
+        # without an incumbent the relative tolerance is inf * rel_tol: nothing is closed
+        if math.isfinite(upper) and upper - lower <= max(tol, rel_tol * abs(upper)):
             status, message = SolveStatus.OPTIMAL, "upper and lower bounds met"
             break
         if res.status is not SolveStatus.OPTIMAL or res.x is None:
