@@ -33,6 +33,7 @@ SECTIONS: dict[str, tuple[str, str]] = {
     "qp": ("benchmarks.qp", "Small dense QPs: hand-written paths vs DAQP, HiGHS, Clarabel"),
     "bab": ("benchmarks.bab", "Branch and bound on plain networks"),
     "vnnlib": ("benchmarks.vnnlib", "VNN-LIB properties: bab vs MILP"),
+    "step_peers": ("benchmarks.step_peers", "MPC step: cell search vs MIQP solvers"),
 }
 
 
