@@ -321,7 +321,7 @@ def run(cfg: Config) -> Section:
     """Per case: the cell search, then each peer; median of repeats, every run time-limited."""
     cases = peer_cases(cfg.mode)
     repeats = {"full": 3, "quick": 1}.get(cfg.mode, 1)
-    limit = {"full": 30.0, "quick": 5.0}.get(cfg.mode, 2.0)
+    limit = {"full": 30.0, "quick": 5.0}.get(cfg.mode, 5.0)
     budget = 10.0  # seconds of repeats per (case, solver): a solve of several seconds runs once
     solvers: dict[str, Callable[[MILPModel], Outcome]] = {"highs-oa": lambda m: _highs(m, limit)}
     skips = []

@@ -131,3 +131,21 @@ def test_interleaved_times_every_callable_the_same_number_of_repeats() -> None:
     assert [t.repeats for t in out.values()] == [3, 3]
     assert calls == {"a": 6, "b": 6}
     assert all(np.isfinite(t.median) and t.min <= t.median <= t.max for t in out.values())
+
+
+@pytest.mark.slow
+def test_tiny_step_peers_section_agrees_with_the_cell_search(tmp_path: Path) -> None:
+    from benchmarks.step_peers import run
+
+    section = run(Config.preset("tiny", out_dir=tmp_path))
+    (table,) = section.tables
+    rows = [dict(zip(table.columns, row, strict=True)) for row in table.rows]
+    assert rows[0]["solver"] == "cells" and rows[0]["status"] == "optimal"
+    assert {r["solver"] for r in rows} >= {"cells", "highs-oa"}
+    for r in rows[1:]:
+        if r["status"] == "skipped":  # Gurobi past its licence's size
+            continue
+        closed = r["status"] in ("optimal", "gap_limit")
+        # every closed peer agrees with the cell search and its controls re-simulate to its own states
+        assert r["agree"] is closed, r
+        assert not closed or r["rollout err"] <= 1e-6, r
