@@ -851,3 +851,22 @@ def test_searches_with_and_without_the_linearized_bound_find_the_same_optimum(se
     assert on.status is off.status is SolveStatus.OPTIMAL
     assert on.upper == pytest.approx(off.upper, rel=1e-7, abs=1e-9)
     assert on.nodes <= off.nodes
+
+
+def test_a_small_cell_is_a_leaf_with_more_patterns_than_a_large_one() -> None:
+    # 5 unstable neurons (32 patterns > max_patterns = 16): split while the cell is wide, a
+    # leaf once it is narrower than 1/64 of the root box in every coordinate
+    search = CellSearch(problem_of(0), CellOptions(qp="clarabel"))
+    root = _root_cell(search)
+    cell = _Cell(root.lo, root.hi, -math.inf, root.copies)
+    cell.copies = [type(cb)(cb.batch, cb.k, 5) for cb in root.copies[:1]]
+    assert search._n_patterns(cell) == 32
+    assert not search._is_leaf(cell)
+    mid = (root.lo + root.hi) / 2.0
+    width = (root.hi - root.lo) / 100.0
+    small = _Cell(mid - width / 2.0, mid + width / 2.0, -math.inf, cell.copies)
+    assert search._is_leaf(small)
+    # past 16 x max_patterns even a small cell is split
+    small.copies = [type(cb)(cb.batch, cb.k, 9) for cb in root.copies[:1]]
+    small.live = None
+    assert not search._is_leaf(small)

@@ -28,7 +28,9 @@ module splits the box into cells:
   from the parent cell's;
 - a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
   neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
-  exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated;
+  exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated; a small
+  cell takes more patterns (where kinks meet at the optimum, the cells around it keep
+  their few unstable neurons however small they get);
 - other cells are bisected along their widest coordinate relative to the root box, a
   width of step ``i``'s controls weighted by ``sqrt(N - i)`` (they drive the neurons of
   ``N - i`` steps), several times in one round while the frontier is small; cells whose
@@ -810,6 +812,11 @@ _SPLIT_TARGET = 4
 # the way to the relaxed trajectory.
 _TANGENT_DAMPING = 0.5
 
+# A cell narrower than _SMALL_CELL_WIDTH of the root box everywhere is a leaf with up to
+# _SMALL_CELL_PATTERNS times max_patterns activation patterns (CellSearch._is_leaf).
+_SMALL_CELL_WIDTH = 1.0 / 64.0
+_SMALL_CELL_PATTERNS = 16
+
 # At most this many triangle QPs per cell processed (a triangle QP costs 5-20 cells' time).
 _TRIANGLE_SHARE = 0.1
 
@@ -1540,12 +1547,16 @@ class CellSearch:
             if to_split:
                 self._split(to_split, heap, counter, certify, quick)
         open_lb = heap[0][0] if heap else math.inf
-        lower = min(open_lb, self.unresolved, self.upper)
+        # every cell dropped by its bound had it at least at the cut of its time, and the
+        # cut only decreases with the incumbent: the proven bound is the final cut, not the
+        # incumbent itself (cells within the gap tolerance of it were dropped unsolved)
+        cut = self.upper - self.gap_tol()
+        lower = min(open_lb, self.unresolved, cut)
         if status is SolveStatus.OPTIMAL:
             if self.best is None and not heap and self.unresolved == math.inf:
                 status, message = SolveStatus.INFEASIBLE, "every cell is infeasible"
                 lower = math.inf
-            elif self.upper - lower > self.gap_tol():
+            elif min(open_lb, self.unresolved) < cut:
                 status = SolveStatus.GAP_LIMIT
                 message = "some leaves could not be closed at the smallest cell width"
         u = None if self.best is None else self.best.reshape(self.N, self.nu)
@@ -1626,6 +1637,22 @@ class CellSearch:
             self._offer_centre(kid_lo[k], kid_hi[k], certify, quick)
         return root_unstable
 
+    def _is_leaf(self, cell: _Cell) -> bool:
+        """A cell is a leaf with at most ``max_patterns`` patterns, or ``_SMALL_CELL_PATTERNS`` times that once small.
+
+        Small means narrower than ``_SMALL_CELL_WIDTH`` of the root box in every
+        coordinate. Where several kinks meet at the optimum (a constrained optimum at a
+        vertex of the network's linear regions) the cells around it keep the same few
+        unstable neurons however often they are split; their bounds close only
+        when the pattern QPs solve them.
+        """
+        n = self._n_patterns(cell)
+        if n <= self.o.max_patterns:
+            return True
+        if n > _SMALL_CELL_PATTERNS * self.o.max_patterns:
+            return False
+        return float(((cell.hi - cell.lo).reshape(-1) / self.root_width).max()) <= _SMALL_CELL_WIDTH
+
     def _n_patterns(self, cell: _Cell) -> int:
         """Activation patterns of the unstable neurons of the copies that matter on ``cell`` (capped at ``2^62``)."""
         n_pat = 1
@@ -1643,7 +1670,7 @@ class CellSearch:
             cell.copies = cell.copies + new
             if self._infeasible(cell.lo, cell.hi, cell.copies):
                 return "drop"
-        if self._n_patterns(cell) > o.max_patterns:
+        if not self._is_leaf(cell):
             n = len(cell.copies)
             raised = False
             if cell.relaxed < n:
