@@ -1,10 +1,11 @@
 """Issue 4's external check, rebuilt: cross_validate and simulate on models unlike the shipped ones.
 
-The check runs ``simulate`` with ``reach``/``ipopt`` and ``exact``/``highs`` at horizons 1 and 3
+The check runs ``simulate`` with ``reach``/``ipopt`` and ``exact``/``highs`` at horizons 1, 3 and 5
 on a model with more states and a deeper network than Pendulum and DubinsCar, and expects
 ``cv.ok`` at states along the trajectories, no constraint violation in either closed loop,
 and the ``exact`` cost at most the ``reach`` cost at every state checked. The models here are
-random ReLU networks (4 or 5 states, 1 or 2 controls, three hidden layers of 16-24), so
+random ReLU networks (4 or 5 states, 1 or 2 controls, three hidden layers of 16-24; at N = 5
+smaller ones of 2 or 3 states), so
 nothing is tuned to a shipped model.
 """
 
@@ -145,6 +146,17 @@ def test_unseen_models_closed_loop_and_cross_validation(
     prob, x0, refs = unseen_task(seed, nx, nu, hidden, horizon, ref_scale, steps)
     cv_at = {"reach": [5], "exact": [0, 9]} if horizon == 1 else {"reach": [9], "exact": [5]}
     run_check(prob, x0, refs, steps=steps, seed=seed, cv_at=cv_at)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("seed", "nx", "nu", "hidden"), [(0, 2, 1, (8, 8)), (1, 3, 1, (12,)), (2, 2, 2, (8,))])
+def test_unseen_models_at_horizon_five_close_and_cross_validate(
+    seed: int, nx: int, nu: int, hidden: tuple[int, ...]
+) -> None:
+    # N = 5 (5 to 10 control variables): every exact step of a short closed loop closes its
+    # gap and is certified, and cross_validate holds at one state of each loop
+    prob, x0, refs = unseen_task(seed, nx, nu, hidden, 5, 1.0, 4)
+    run_check(prob, x0, refs, steps=4, seed=seed, cv_at={"reach": [3], "exact": [2]})
 
 
 @pytest.mark.slow
