@@ -421,8 +421,8 @@ def run(cfg: Config) -> Section:
         f"NNDM.rollout within {AGREE:g} of the cell search's optimum (relative to max(1, |optimum|)), "
         "the re-simulated controls feasible to 1e-6; rollout err: max |encoded state - NNDM.rollout| of the "
         "peer's solution; Δ optimum: the solver's optimum minus the cell search's (the cell search stops once "
-        "every open cell is within max(gap_abs, gap_rel |optimum|) of its incumbent and drops them, so its own "
-        "gap shows 0 and a peer may sit that much below it)",
+        "every open cell is within max(gap_abs, gap_rel |optimum|) of its incumbent and drops them: its gap "
+        "is that tolerance, and a peer may sit that much below it)",
         "a peer faster than the cell search: " + ("; ".join(wins) if wins else "none"),
         *skips,
     ]
