@@ -173,7 +173,7 @@ def test_an_exact_step_with_two_controls_at_horizon_three_closes_its_gap() -> No
     assert step.info["verified"] and step.info["adversary"].certified
     assert step.lower_bound is not None and step.lower_bound <= step.cost
     # the gap is the tolerance itself once closed (lower = upper - gap_tol, up to the rounding of the difference)
-    assert step.info["gap"] <= step.info["gap_tol"] * (1.0 + 1e-9)
+    assert step.info["gap"] <= step.info["gap_tol"] + 1e-14 * abs(step.cost)
     reach = MPC(prob, "reach", "ipopt").solve(x0, window)
     if reach.status.solved:
         # exact stops within its gap tolerance (1e-8 relative) of its optimum

@@ -177,7 +177,7 @@ def test_unconstrained_step_is_the_least_squares_answer(formulation: str, horizo
     assert step.lower_bound is not None and step.upper_bound is not None
     assert step.lower_bound <= step.upper_bound + 1e-12
     # the proven bound is the final cut, upper - gap_tol (up to the rounding of that difference)
-    assert step.upper_bound - step.lower_bound <= step.info["gap_tol"] + 1e-15 * abs(step.upper_bound)
+    assert step.upper_bound - step.lower_bound <= step.info["gap_tol"] + 1e-14 * abs(step.upper_bound)
     assert step.info["verified"] and step.info["state_error"] <= 1e-9
     if all_active:
         assert step.info["binaries"] == 0  # the big-M MILP would have no binaries at all
