@@ -1860,8 +1860,8 @@ class CellSearch:
             sep, inside = self._separable_lb(lo_all, hi_all, [b[0] for b in bounds])
             lb_all = np.maximum(lb_all, sep)
         # leaves are solved exactly anyway (their QPs give the argmin, not only the bound)
-        leaf = int(math.log2(self.o.max_patterns))
-        open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf]
+        leaf_unstable = int(math.log2(self.o.max_patterns))
+        open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf_unstable]
         tangent = None
         if open_ and self.o.linearized is not None:
             warm = None if tangents is None else tangents[open_]
