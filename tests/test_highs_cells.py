@@ -870,3 +870,15 @@ def test_a_small_cell_is_a_leaf_with_more_patterns_than_a_large_one() -> None:
     small.copies = [type(cb)(cb.batch, cb.k, 9) for cb in root.copies[:1]]
     small.live = None
     assert not search._is_leaf(small)
+
+
+def test_the_linearized_bound_is_not_used_on_an_indefinite_cost() -> None:
+    # A tangent lies below a convex cost only: a hand-built CellProblem with an indefinite
+    # Q gets no linearized bound (the controllers check their weights PSD before this)
+    base = problem_of(0)
+    Q = np.array([[1.0, 0.0], [0.0, -0.5]])
+    problem = CellProblem(
+        base.dyn, base.x, base.refs, Q, base.Qf, base.R, base.lower, base.upper, nominal_rows=base.nominal_rows
+    )
+    assert not CellSearch(problem, CellOptions())._convex
+    assert CellSearch(base, CellOptions())._convex

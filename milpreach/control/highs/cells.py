@@ -72,6 +72,7 @@ import scipy.sparse as sp
 
 from milpreach.bounds.crown import concretize, crown_preactivations, relu_relaxation
 from milpreach.bounds.recursion import skip_connection, substitute
+from milpreach.core import tolerances
 from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
@@ -900,6 +901,10 @@ class CellSearch:
         k = _weights_of(problem.Q, problem.Qf, problem.R, N, self.net.nx)
         self._W_stack, self.Rb, self.lam_R, self._q_flat = k.W_stack, k.Rb, k.lam_R, k.q_flat
         self.lam_Q, self.diag_Q, self.diag_R = k.lam_Q, k.diag_Q, k.diag_R
+        # the linearized bound needs convex stage costs (a tangent below the cost); the
+        # controllers' weights are checked PSD, a CellProblem built by hand may not be
+        scale = max(1.0, float(np.abs(problem.R).max()), *(float(np.abs(W).max()) for W in self.weights))
+        self._convex = min([*self.lam_Q, self.lam_R]) >= -tolerances.PSD * scale
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
         # u_i drives the neurons of steps i..N-1 (N - i of them): the widest coordinate is
         # taken relative to the root box and weighted by sqrt(N - i) (see _bisect)
@@ -1863,7 +1868,7 @@ class CellSearch:
         leaf_unstable = int(math.log2(self.o.max_patterns))
         open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf_unstable]
         tangent = None
-        if open_ and self.o.linearized is not None:
+        if open_ and self.o.linearized is not None and self._convex:
             warm = None if tangents is None else tangents[open_]
             noms = [bounds[k][0] for k in open_]
             lin, points, tangent = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, warm)
