@@ -751,27 +751,16 @@ def test_the_search_optimum_is_the_brute_force_pattern_enumeration_at_n_2(seed: 
 
 
 # ====================================================================== the linearized bound
-def _batch_costs(problem: CellProblem, us: np.ndarray) -> np.ndarray:
-    """The step cost of each row of ``us`` ``(S, N n_u)``, from one batched rollout."""
-    N, nu = problem.lower.shape
-    U = us.reshape(-1, N, nu)
-    e = problem.dyn.rollout(problem.x, U) - problem.refs
-    Ws = [problem.Q] * N + [problem.Qf]
-    cost = sum(np.einsum("bi,ij,bj->b", e[:, i], Ws[i], e[:, i]) for i in range(N + 1))
-    return cost + np.einsum("bki,ij,bkj->b", U, problem.R, U)
-
-
 def _linearized_of(search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: int) -> tuple[float, np.ndarray]:
     copies = search._bounds(lo[None], hi[None], search.shifts)[0]
     p = search.p
-    r_diag = np.diag(search.Rb) if search.diag_R else np.full(search.d, max(search.lam_R, 0.0))
     lb, u, _ = _linearized_lb(
         search.net,
         p.x,
         p.refs,
         search.weights,
         search.c0,
-        r_diag,
+        search._r_diag,
         lo[None],
         hi[None],
         _nominal_pres([copies[0]]),
@@ -817,7 +806,7 @@ def test_the_linearized_bound_is_below_every_sampled_cost(
         r = rng.uniform(0.05, 1.0, (N, nu))
         lo, hi = np.maximum(c - r, -2.0), np.minimum(c + r, 2.0)
         us = rng.uniform(lo.reshape(-1), hi.reshape(-1), (3000, N * nu))
-        sampled = _batch_costs(problem, us).min()
+        sampled = problem.batch_cost(us)[0].min()
         previous = -math.inf
         for rounds in (0, 1, 4, 12):
             lb, u = _linearized_of(search, lo, hi, rounds)
@@ -882,3 +871,11 @@ def test_the_linearized_bound_is_not_used_on_an_indefinite_cost() -> None:
     )
     assert not CellSearch(problem, CellOptions())._convex
     assert CellSearch(base, CellOptions())._convex
+
+
+def test_batch_cost_is_cost_row_by_row() -> None:
+    problem = problem_of(1, N=3)
+    us = np.random.default_rng(1).uniform(-2.0, 2.0, (7, problem.n_vars))
+    cost, xs = problem.batch_cost(us)
+    np.testing.assert_allclose(cost, [problem.cost(u) for u in us], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(xs[3], problem.rollout(us[3]), rtol=0.0, atol=1e-14)

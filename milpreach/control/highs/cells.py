@@ -160,6 +160,19 @@ class CellProblem:
         us = u.reshape(self.lower.shape)
         return self.dyn.rollout(self.x, us if shift is None else us + shift)
 
+    def batch_cost(self, us: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The step objective of each row of ``us`` ``(B, N n_u)``, and the rollouts ``(B, N + 1, n_x)``.
+
+        One batched rollout; the same values as :meth:`cost` row by row.
+        """
+        U = us.reshape(-1, *self.lower.shape)
+        xs = self.dyn.rollout(self.x, U)
+        e = xs - self.refs
+        N = self.horizon
+        Qs = [self.Q] * N + [self.Qf]
+        cost = sum(np.einsum("bi,ij,bj->b", e[:, i], Qs[i], e[:, i]) for i in range(N + 1))
+        return cost + np.einsum("bki,ij,bkj->b", U, self.R, U), xs
+
     def cost(self, u: FloatArray, xs: FloatArray | None = None) -> float:
         """The step objective at controls ``u`` (stacked ``(N n_u,)`` or ``(N, n_u)``)."""
         us = u.reshape(self.lower.shape)
@@ -905,6 +918,8 @@ class CellSearch:
         # controllers' weights are checked PSD, a CellProblem built by hand may not be
         scale = max(1.0, float(np.abs(problem.R).max()), *(float(np.abs(W).max()) for W in self.weights))
         self._convex = min([*self.lam_Q, self.lam_R]) >= -tolerances.PSD * scale
+        # the linearized bound's control weights: R's diagonal, else its least eigenvalue
+        self._r_diag = np.diag(self.Rb) if self.diag_R else np.full(self.d, max(self.lam_R, 0.0))
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
         # u_i drives the neurons of steps i..N-1 (N - i of them): the widest coordinate is
         # taken relative to the root box and weighted by sqrt(N - i) (see _bisect)
@@ -1023,14 +1038,13 @@ class CellSearch:
         else:
             y0 = tangents
             rounds = max(1, self.o.linearized // 3)
-        r_diag = np.diag(self.Rb) if self.diag_R else np.full(self.d, max(self.lam_R, 0.0))
         return _linearized_lb(
             self.net,
             p.x,
             p.refs,
             self.weights,
             self.c0,
-            r_diag,
+            self._r_diag,
             lo,
             hi,
             _nominal_pres(noms),
@@ -1867,14 +1881,14 @@ class CellSearch:
         # leaves are solved exactly anyway (their QPs give the argmin, not only the bound)
         leaf_unstable = int(math.log2(self.o.max_patterns))
         open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf_unstable]
-        tangent = None
+        tangent_of: dict[int, FloatArray] = {}
         if open_ and self.o.linearized is not None and self._convex:
             warm = None if tangents is None else tangents[open_]
             noms = [bounds[k][0] for k in open_]
-            lin, points, tangent = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, warm)
+            lin, points, last = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, warm)
             lb_all[open_] = np.maximum(lb_all[open_], lin)
             self._try_points(points)
-            tangent = dict(zip(open_, tangent, strict=True))
+            tangent_of = dict(zip(open_, last, strict=True))
         out = []
         for k in alive:
             if lb_all[k] >= cut:
@@ -1882,8 +1896,7 @@ class CellSearch:
             copies = bounds[k]
             lb = float(lb_all[k])
             child = _Cell(lo_all[k], hi_all[k], lb, copies)
-            if tangent is not None:
-                child.tangent = tangent.get(k)
+            child.tangent = tangent_of.get(k)
             if inside is not None and inside[k] and self._qp_adds_nothing():
                 child.relaxed = len(copies)
             out.append((k, child))
@@ -1905,11 +1918,7 @@ class CellSearch:
         """
         p = self.p
         U = us.reshape(-1, self.N, self.nu)
-        xs = p.dyn.rollout(p.x, U)
-        e = xs - p.refs
-        Qs = [p.Q] * self.N + [p.Qf]
-        cost = sum(np.einsum("bi,ij,bj->b", e[:, i], Qs[i], e[:, i]) for i in range(self.N + 1))
-        cost = cost + np.einsum("bki,ij,bkj->b", U, p.R, U)
+        cost, xs = p.batch_cost(us)
         k = int(np.argmin(cost))
         if cost[k] >= self.upper - self.gap_tol():
             return
