@@ -1,0 +1,122 @@
+"""Closed loops of ``MPC(prob, "exact", "highs")`` on the models of issue 15's targets, one step at a time.
+
+Not a section of ``python -m benchmarks`` (a full run is 10-20 min, most of it steps at their
+time limit); run one model at a time from the repository root::
+
+    python -m benchmarks.exact_loops pendulum 5 8
+    python -m benchmarks.exact_loops unicycle-2x64 3 5
+    python -m benchmarks.exact_loops random1 3 4 --time-limit 60
+    python -m benchmarks.exact_loops random1 3 4 --near 0.7   # started near the state bound
+
+Models: ``pendulum``, ``dubins`` (shipped, eps = 1, the paper's first start and task),
+``unicycle-<size>`` (eps = 0.1, ``unicycle_tasks(1, 0)``), ``random<seed>`` (4 states, 2
+controls, three hidden layers of 24, weights N(0, 1/fan_in), biases 0.3 N(0, 1), X = [-1, 1]^4,
+U = [-2, 2]^2, eps = 0.2, a reference at +-0.8..1.2 per coordinate: outside X in some).
+Each step prints its wall and CPU time, status, cells and gap; the last line the median
+(without the first step when there are more) and the worst wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+import milpreach.systems as systems
+from milpreach.control.mpc import MPC
+from milpreach.control.problem import RobustTracking
+from milpreach.core.network import ReLUNetwork
+from milpreach.core.nndm import NNDM
+from milpreach.core.sets import Box
+
+__all__ = ["loop", "task"]
+
+Refs = Callable[[int, np.ndarray], np.ndarray]
+
+
+def _random_task(seed: int, N: int, near: float | None) -> tuple[RobustTracking, np.ndarray, Refs, float]:
+    rng = np.random.default_rng(seed)
+    widths = [6, 24, 24, 24, 4]
+    Ws = [rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(4)]
+    bs = [rng.normal(size=widths[i + 1]) * 0.3 for i in range(4)]
+    dyn = NNDM(ReLUNetwork(Ws, bs), 4, 0.1)
+    eps = 0.2
+    prob = RobustTracking(
+        dyn,
+        Q=np.eye(4),
+        R=0.01 * np.eye(2),
+        Qf=np.eye(4),
+        X=Box.linf(np.zeros(4), 1.0),
+        U=Box.linf(np.zeros(2), 2.0),
+        eps=eps,
+        horizon=N,
+    )
+    draw = np.random.default_rng(seed)
+    x0 = draw.uniform(-0.5, 0.5, 4)
+    target = draw.uniform(0.8, 1.2, 4) * draw.choice([-1.0, 1.0], 4)
+    if near is not None:
+        x0 = np.clip(target, -near, near)
+    return prob, x0, lambda k, x: np.tile(target, (N + 1, 1)), eps
+
+
+def task(name: str, N: int, near: float | None = None) -> tuple[RobustTracking, np.ndarray, Refs, float]:
+    """The problem, start state, reference callable ``(k, x) -> (N + 1, n_x)`` and eps of a model name."""
+    if name.startswith("random"):
+        return _random_task(int(name[6:] or 0), N, near)
+    if name == "pendulum":
+        sysm: Any = systems.pendulum()
+        x0, planner, eps = systems.pendulum_initial_states(1, 0)[0], sysm.planner(horizon=N), 1.0
+    elif name == "dubins":
+        sysm = systems.dubins_car()
+        starts, targets = systems.dubins_tasks(1, 0)
+        x0, planner, eps = starts[0], sysm.planner(targets[0], horizon=N), 1.0
+    elif name.startswith("unicycle-"):
+        starts, targets = systems.unicycle_tasks(1, 0)
+        sysm = systems.unicycle(name.split("-", 1)[1], target=targets[0][:2])
+        x0, planner, eps = starts[0], sysm.planner(targets[0][:2], horizon=N), 0.1
+    else:
+        raise SystemExit(f"unknown model {name!r}: pendulum, dubins, unicycle-<size> or random<seed>")
+    prob = RobustTracking(sysm.dyn, Q=sysm.Q, R=sysm.R, Qf=sysm.Qf, X=sysm.X, U=sysm.U, eps=eps, horizon=N)
+    return prob, np.asarray(x0, dtype=float), planner, eps
+
+
+def loop(name: str, N: int, steps: int, time_limit: float | None = 60.0, near: float | None = None) -> list[float]:
+    """Run ``steps`` closed-loop exact/highs steps (perturbations uniform in ``+-eps``, seed 1); returns wall times."""
+    prob, x, refs_of, eps = task(name, N, near)
+    ctl = MPC(prob, formulation="exact", solver="highs", time_limit=time_limit)
+    rng = np.random.default_rng(1)
+    walls = []
+    for k in range(steps):
+        t, c = time.perf_counter(), time.process_time()
+        st = ctl.solve(x, refs_of(k, x))
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+        walls.append(wall)
+        print(
+            f"k={k} wall={wall:.3f} cpu={cpu:.3f} {st.status} cells={st.info.get('nodes')} "
+            f"leaves={st.info.get('leaves')} gap={st.info.get('gap'):.2e} cost={st.cost:.6g} "
+            f"scenarios={st.info.get('scenarios')}",
+            flush=True,
+        )
+        x = prob.dyn.step(x, st.u, rng.uniform(-eps, eps, prob.dyn.control_dim))
+    timed = walls[1:] if len(walls) > 1 else walls
+    print(f"median {np.median(timed):.3f} s, worst {max(walls):.3f} s")
+    return walls
+
+
+def main() -> None:
+    """Parse the command line and run one closed loop."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("model")
+    ap.add_argument("horizon", type=int)
+    ap.add_argument("steps", type=int)
+    ap.add_argument("--time-limit", type=float, default=60.0, help="seconds per step (default 60)")
+    ap.add_argument("--near", type=float, default=None, help="random models: start at the reference clipped to +-NEAR")
+    args = ap.parse_args()
+    loop(args.model, args.horizon, args.steps, args.time_limit, args.near)
+
+
+if __name__ == "__main__":
+    main()
