@@ -26,7 +26,7 @@ from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box, HPolytope
 from milpreach.encoders import encode
 from milpreach.milp.status import SolveStatus
-from milpreach.solvers.qp import SmallQP, certified_lower_bound
+from milpreach.solvers.qp import SmallQP, box_lower_bounds, certified_lower_bound
 from milpreach.solvers.quadratic import solve_miqp_oa
 from milpreach.systems import dubins_car, pendulum
 
@@ -553,6 +553,31 @@ def test_certified_lower_bound_is_below_the_optimum_for_any_multipliers(seed: in
     for _ in range(5):  # any point and any multipliers give a valid bound
         u, lam = rng.uniform(-1, 1, d), rng.uniform(0, 2, m)
         assert certified_lower_bound(H, g, 0.5, lo, hi, A, b, u, lam) <= out.value + 1e-9
+
+
+@settings(derandomize=True, deadline=None, max_examples=30)
+@given(seed=st.integers(0, 10_000), d=st.integers(1, 4), rank=st.integers(0, 4))
+def test_box_lower_bounds_are_below_every_box_minimum(seed: int, d: int, rank: int) -> None:
+    # PSD Hessians of every rank (singular ones included), minimizers inside and outside the
+    # box: each bound is at most the QP's minimum over the box and at most every sampled value
+    rng = np.random.default_rng(seed)
+    P = 6
+    L = rng.normal(size=(P, d, min(rank, d)))
+    H = np.einsum("pik,pjk->pij", L, L)
+    g, c = rng.normal(scale=3.0, size=(P, d)), rng.normal(size=P)
+    lo = rng.uniform(-1.0, 0.0, d)
+    hi = lo + rng.uniform(0.1, 2.0, d)
+    lb = box_lower_bounds(H, g, c, lo, hi)
+    assert lb.shape == (P,) and np.all(np.isfinite(lb))
+    U = rng.uniform(lo, hi, size=(400, d))
+    for p in range(P):
+        vals = np.einsum("ni,ij,nj->n", U, H[p], U) + U @ g[p] + c[p]
+        assert lb[p] <= vals.min() + 1e-9 * (1 + abs(vals.min()))
+        out = SmallQP("clarabel").solve(H[p], g[p], float(c[p]), lo, hi, np.zeros((0, d)), np.zeros(0))
+        assert lb[p] <= out.value + 1e-7 * (1 + abs(out.value))
+        if rank >= d and np.all(np.abs(np.linalg.solve(H[p], g[p]) / 2 + (lo + hi) / 2) < (hi - lo) / 2 - 1e-3):
+            # the minimizer inside the box: the bound is the minimum itself
+            assert out.value - lb[p] <= 1e-6 * (1 + abs(out.value))
 
 
 def test_cell_search_reports_a_feasible_incumbent_and_its_model_error() -> None:

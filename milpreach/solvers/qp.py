@@ -23,7 +23,15 @@ from milpreach.core.errors import MissingDependencyError, ValidationError
 from milpreach.core.validation import FloatArray
 from milpreach.solvers.highs import new_qp_highs, solve_dense_qp
 
-__all__ = ["QP_BACKENDS", "QPOutcome", "SmallQP", "certified_lower_bound", "dense_qp", "sparse_qp_lower_bound"]
+__all__ = [
+    "QP_BACKENDS",
+    "QPOutcome",
+    "SmallQP",
+    "box_lower_bounds",
+    "certified_lower_bound",
+    "dense_qp",
+    "sparse_qp_lower_bound",
+]
 
 #: Names accepted by the ``qp`` option of the HiGHS step solvers.
 QP_BACKENDS = ("highs", "clarabel", "daqp")
@@ -117,6 +125,38 @@ def _certified_lower_bounds(
     val = (ub * Hu).sum(axis=1) + (g * ub).sum(axis=1) + c + (lm * (np.einsum("pmi,pi->pm", A, ub) - b)).sum(axis=1)
     grad = 2.0 * Hu + g + np.einsum("pmi,pm->pi", A, lm)
     return np.asarray(val + np.minimum(grad * (lo - ub), grad * (hi - ub)).sum(axis=1), dtype=np.float64)
+
+
+def box_lower_bounds(H: FloatArray, g: FloatArray, c: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    r"""Certified lower bounds of ``P`` convex quadratics over one box, without a solver: shape ``(P,)``.
+
+    ``H (P, d, d)`` PSD, ``g (P, d)``, ``c (P,)``, ``lo, hi (d,)``. The better of two
+    bounds of :math:`\min\{f_p(u) = u^\top H_p u + g_p^\top u + c_p : l \le u \le h\}`:
+
+    - the unconstrained minimum, certified whatever the accuracy of the solve: for any
+      :math:`s`, :math:`f_p(u) = (u + s/2)^\top H_p (u + s/2) - s^\top H_p s / 4
+      + (g_p - H_p s)^\top u + c_p`, so :math:`f_p \ge c_p - s^\top H_p s / 4 +
+      \min_{l \le u \le h} (g_p - H_p s)^\top u` on the box (with
+      :math:`s \approx H_p^{-1} g_p` the residual term is rounding);
+    - the tangent plane's minimum over the box at the unconstrained minimizer clipped
+      into it (:func:`certified_lower_bound` without rows), tighter when the minimizer
+      lies outside.
+
+    A QP with more rows over the same box has a minimum at least this, which lets a
+    caller skip the QPs that cannot beat an incumbent.
+    """
+    P, d = g.shape
+    try:
+        s = np.linalg.solve(H, g[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        s = np.einsum("pij,pj->pi", np.linalg.pinv(H, hermitian=True), g)
+    s = np.where(np.isfinite(s), s, 0.0)
+    Hs = np.einsum("pij,pj->pi", H, s)
+    r = g - Hs
+    free = c - 0.25 * (s * Hs).sum(axis=1) + np.minimum(r * lo, r * hi).sum(axis=1)
+    none = np.zeros((P, 0))
+    tangent = _certified_lower_bounds(H, g, c, lo, hi, np.zeros((P, 0, d)), none, -0.5 * s, none)
+    return np.asarray(np.maximum(free, tangent), dtype=np.float64)
 
 
 def _polish(

@@ -78,7 +78,7 @@ from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.milp.status import SolveStatus
-from milpreach.solvers.qp import SmallQP, sparse_qp_lower_bound
+from milpreach.solvers.qp import SmallQP, box_lower_bounds, sparse_qp_lower_bound
 
 __all__ = ["CellOptions", "CellProblem", "CellResult", "CellSearch", "Certification", "StateRows"]
 
@@ -1490,16 +1490,23 @@ class CellSearch:
         b_tight[:, n_part:] -= p.feas_tol / 10.0
         # a pattern whose region misses the box is skipped without a solve
         box_low = np.maximum(A, 0.0) @ lo + np.minimum(A, 0.0) @ hi
-        sel = np.flatnonzero(~np.any(box_low > b_true + 1e-12 * (1 + np.abs(b_true)), axis=1))
+        meets = ~np.any(box_low > b_true + 1e-12 * (1 + np.abs(b_true)), axis=1)
+        # and so is one whose cost cannot beat the incumbent anywhere in the box (its QP has
+        # more rows, hence a minimum at least that): nearly every pattern of a leaf
+        pat_lb = box_lower_bounds(Hq0, gq0, cq0, lo, hi)[combos[0]]
+        hopeless = meets & (pat_lb >= self.upper - self.gap_tol())
+        skipped = float(pat_lb[hopeless].min()) if hopeless.any() else math.inf
+        self.info["leaf_patterns_skipped"] = self.info.get("leaf_patterns_skipped", 0) + int(hopeless.sum())
+        sel = np.flatnonzero(meets & ~hopeless)
         if sel.size == 0:
-            return math.inf, None
+            return skipped, None
         k0 = combos[0, sel]
         if sel.size == n_combo and len(pats) == 1:
             out = self.qp.solve_batch(Hq0, gq0, cq0, lo, hi, A, b_tight, b_true)
         else:
             out = self.qp.solve_batch(Hq0[k0], gq0[k0], cq0[k0], lo, hi, A[sel], b_tight[sel], b_true[sel])
         # a QP no solver could solve proves nothing beyond the cell's bound
-        lower = float(np.min(np.where(out.ok, out.lower, cell.lb)))
+        lower = min(skipped, float(np.min(np.where(out.ok, out.lower, cell.lb))))
         vals = np.where(out.ok & ~np.isnan(out.u[:, 0]), out.value, math.inf)
         best = int(np.argmin(vals))
         if not vals[best] < math.inf:
