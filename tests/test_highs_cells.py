@@ -10,16 +10,13 @@ import pytest
 import scipy.sparse as sp
 from conftest import seeded_nndm
 
+from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres
 from milpreach.control.highs.cells import (
     CellOptions,
     CellProblem,
     CellSearch,
     StateRows,
     _Cell,
-    _cell_bounds,
-    _linearized_lb,
-    _net_of,
-    _nominal_pres,
 )
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
@@ -596,15 +593,15 @@ def test_backward_substitution_is_sound_and_inside_the_forward_one(seed: int) ->
     # From N = 3 on the two substitutions differ; the backward one picks each one-step
     # bound by the sign of the row's own accumulated coefficient, so it is never looser.
     dyn = random_nndm(seed)
-    net = _net_of(dyn)
+    net = net_of(dyn)
     rng = np.random.default_rng(seed)
     B, N, nu = 4, 5, 2
     x = rng.normal(size=2) * 0.3
     lo = rng.uniform(-1.5, 0.5, (B, N, nu))
     hi = lo + rng.uniform(0.0, 1.0, (B, N, nu))
     shift = rng.normal(size=(N, nu)) * 0.1
-    back = _cell_bounds(net, x, lo, hi, shift, backward=True)
-    fwd = _cell_bounds(net, x, lo, hi, shift, backward=False)
+    back = cell_bounds(net, x, lo, hi, shift, backward=True)
+    fwd = cell_bounds(net, x, lo, hi, shift, backward=False)
     tighter = 0.0
     for k in range(B):
         U = rng.uniform(lo[k], hi[k], (2000, N, nu))
@@ -754,7 +751,7 @@ def test_the_search_optimum_is_the_brute_force_pattern_enumeration_at_n_2(seed: 
 def _linearized_of(search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: int) -> tuple[float, np.ndarray]:
     copies = search._bounds(lo[None], hi[None], search.shifts)[0]
     p = search.p
-    lb, u, _ = _linearized_lb(
+    lb, u, _ = linearized_lb(
         search.net,
         p.x,
         p.refs,
@@ -763,7 +760,7 @@ def _linearized_of(search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: i
         search._r_diag,
         lo[None],
         hi[None],
-        _nominal_pres([copies[0]]),
+        nominal_pres([copies[0]]),
         p.dyn.rollout(p.x, ((lo + hi) / 2.0)[None]),
         rounds,
         0.5,

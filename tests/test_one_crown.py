@@ -1,7 +1,7 @@
 """One CROWN and one Theorem 1 recursion: every backend built from bounds/ equals the numpy one to 1e-9.
 
 The CasADi expressions (``control/ipopt/casadi_crown.py``), the cell search's bounds
-(``control/highs/cells.py``) and the unrolled graph CROWN (``bounds/unrolled.py``) all call
+(``control/highs/cell_bounds.py``) and the unrolled graph CROWN (``bounds/unrolled.py``) all call
 the formulas of ``bounds/crown.py`` and ``bounds/recursion.py``; these tests hold each of
 them equal, on random networks of 0 to 3 hidden layers and random boxes, to numpy's
 ``crown`` / ``step_bounds`` / ``recursion_bounds``.
@@ -22,7 +22,7 @@ from milpreach.bounds.recursion import (
     substitute_steps,
 )
 from milpreach.bounds.unrolled import graph_crown, graph_crown_preactivations
-from milpreach.control.highs.cells import _cell_bounds, _net_of
+from milpreach.control.highs.cell_bounds import cell_bounds, net_of
 from milpreach.control.ipopt.casadi_crown import crown_sx, reach_function, recursion_boxes_sx, step_bounds_sx
 from milpreach.control.ipopt.casadi_ops import CASADI
 from milpreach.core.graph import build_graph
@@ -151,14 +151,14 @@ def test_cell_bounds_are_numpy_crown_and_theorem_1(hidden: tuple[int, ...], hori
     # Up to two steps the cell search's forward substitution is Theorem 1's backward one;
     # its second box is also intersected with the one-step concretization, so it lies inside.
     dyn = random_nndm(8, 2, 2, hidden)
-    net = _net_of(dyn)
+    net = net_of(dyn)
     rng = np.random.default_rng(8)
     B, nu = 5, 2
     x = rng.normal(size=2) * 0.3
     lo = rng.uniform(-1.5, 0.5, (B, horizon, nu))
     hi = lo + rng.uniform(0, 1, (B, horizon, nu))
     shift = rng.normal(size=(horizon, nu)) * 0.1
-    copies = _cell_bounds(net, x, lo, hi, shift)
+    copies = cell_bounds(net, x, lo, hi, shift)
     for k, cb in enumerate(copies):
         ctrl = [Box(lo[k, i] + shift[i], hi[k, i] + shift[i]) for i in range(horizon)]
         want = _reach_recursion(dyn, Box.point(x), ctrl)

@@ -30,12 +30,12 @@ import highspy
 import numpy as np
 import scipy.sparse as sp
 
+from milpreach.control.highs.cell_bounds import Net
 from milpreach.control.highs.cells import (
     CellOptions,
     CellProblem,
     CellResult,
     Certification,
-    _Net,
     _region_at,
 )
 from milpreach.core import tolerances as tol
@@ -73,7 +73,7 @@ class MilpSearch:
     def __init__(self, problem: CellProblem, options: CellOptions, scenarios: Sequence[FloatArray] = ()) -> None:
         self.p = problem
         self.o = options
-        self.net = _Net(problem.dyn)
+        self.net = Net(problem.dyn)
         N, nu = problem.lower.shape
         self.N, self.nu, self.d = N, nu, N * nu
         self.qp = SmallQP(options.qp)

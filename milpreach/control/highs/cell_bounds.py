@@ -1,0 +1,405 @@
+r"""Bounds of control cells over an MPC horizon: batched CROWN through the steps, and the linearized cost bound.
+
+The cell search (:mod:`milpreach.control.highs.cells`) bounds batches of cells of the
+stacked controls ``(B, N, n_u)``. For every cell and trajectory copy (nominal, or a
+perturbation scenario as a shift of the controls), :func:`cell_bounds` runs CROWN step by
+step and composes the one-step bounds into linear bounds of every state in the cell's
+controls (the paper's Theorem 1); :func:`linearized_lb` bounds the step's convex cost
+below by its tangent at a trajectory, one linear function of the whole trajectory carried
+back through every step's relaxed network, with the tangent points and the unstable
+neurons' lower slopes optimized per cell.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from collections.abc import Sequence
+
+import numpy as np
+
+from milpreach.bounds.crown import concretize, crown_preactivations, relu_relaxation
+from milpreach.bounds.recursion import skip_connection, substitute
+from milpreach.core.nndm import NNDM
+from milpreach.core.validation import FloatArray
+
+__all__ = ["BoundsBatch", "CopyBounds", "Net", "cell_bounds", "gather", "linearized_lb", "net_of", "nominal_pres"]
+
+
+class Net:
+    """The NNDM's arrays in the shapes the cell code uses."""
+
+    def __init__(self, dyn: NNDM) -> None:
+        self.net = dyn.net
+        self.nx, self.nu, self.dt = dyn.state_dim, dyn.control_dim, float(dyn.dt)
+        self.W = [np.asarray(w) for w in dyn.net.weights]
+        self.b = [np.asarray(b) for b in dyn.net.biases]
+        self.hidden = len(self.W) - 1
+
+
+class BoundsBatch:
+    """The arrays of one :func:`cell_bounds` call, ``(B, ...)``, shared by its :class:`CopyBounds` views."""
+
+    __slots__ = ("lins", "pres", "shi", "slo", "stacked")
+
+    def __init__(
+        self,
+        pres: list[list[tuple[FloatArray, FloatArray]]],
+        slo: FloatArray,
+        shi: FloatArray,
+        lins: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]],
+        stacked: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+    ) -> None:
+        self.pres, self.slo, self.shi, self.lins, self.stacked = pres, slo, shi, lins, stacked
+
+
+class CopyBounds:
+    """CROWN over one cell for one trajectory copy (nominal or a scenario): item ``k`` of a :class:`BoundsBatch`.
+
+    Attributes
+    ----------
+    slo, shi : ndarray, shape ``(N, n_x)``
+        State boxes of ``x_1..x_N``.
+    unstable : int
+    pre : list of list of (ndarray, ndarray)
+        ``[step][layer] -> (lo, hi)``, each ``(n_l,)`` (views made on first use: most
+        cells are pruned before anyone reads them).
+    lins : list of (ndarray, ndarray, ndarray, ndarray)
+        ``x_i`` in ``[Ll u + ll, Lu u + lu]`` per step.
+    stacked : tuple of ndarray
+        The same linear bounds stacked over the steps: ``(N, n_x, d), (N, n_x), (N, n_x, d), (N, n_x)``.
+    """
+
+    __slots__ = ("batch", "k", "shi", "slo", "unstable")
+
+    def __init__(self, batch: BoundsBatch, k: int, unstable: int) -> None:
+        self.batch, self.k, self.unstable = batch, k, unstable
+        self.slo, self.shi = batch.slo[k], batch.shi[k]
+
+    @property
+    def pre(self) -> list[list[tuple[FloatArray, FloatArray]]]:
+        k = self.k
+        return [[(lo[k], hi[k]) for lo, hi in step] for step in self.batch.pres]
+
+    @property
+    def lins(self) -> list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]]:
+        k = self.k
+        return [(L1[k], l1[k], L2[k], l2[k]) for L1, l1, L2, l2 in self.batch.lins]
+
+    @property
+    def stacked(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        k, st = self.k, self.batch.stacked
+        return st[0][k], st[1][k], st[2][k], st[3][k]
+
+
+def gather(copies: Sequence[CopyBounds], field: str, t: int | None = None) -> FloatArray:
+    """``np.stack`` of one field (``"slo"``, ``"shi"`` or ``"stacked"`` item ``t``) over ``copies``.
+
+    When the copies are evenly spaced items of one batch (the nominal copies of the
+    cells of one :func:`cell_bounds` call), a slice of the batch's array: no copy.
+    """
+    first = copies[0]
+    batch = first.batch
+    n = len(copies)
+    step = copies[1].k - first.k if n > 1 else 1
+    arr = getattr(batch, field) if t is None else batch.stacked[t]
+    # (comprehensions, not a generator: this runs for every batch of new cells)
+    ks = [c.k for c in copies]
+    if step > 0 and ks == list(range(first.k, first.k + n * step, step)) and len({id(c.batch) for c in copies}) == 1:
+        return arr[first.k : first.k + (n - 1) * step + 1 : step]
+    return np.stack([arr[c.k] if c.batch is batch else _field(c, field, t) for c in copies])
+
+
+def _field(cb: CopyBounds, field: str, t: int | None) -> FloatArray:
+    return getattr(cb, field) if t is None else cb.stacked[t]
+
+
+def _einsum_mv(A: FloatArray, v: FloatArray) -> FloatArray:
+    return np.einsum("bmn,bn->bm", A, v)
+
+
+def cell_bounds(
+    net: Net, x: FloatArray, lo: FloatArray, hi: FloatArray, shift: FloatArray, backward: bool = True
+) -> list[CopyBounds]:
+    r"""CROWN bounds of the copies with controls ``u + shift`` over a batch of cells ``[lo, hi]`` ``(B, N, n_u)``.
+
+    ``shift`` is ``(N, n_u)`` or one shift per cell, ``(B, N, n_u)``.
+
+    Per step, one CROWN pass over the box of ``(x_i, u_i + shift_i)`` gives every
+    pre-activation bound and the one-step linear bounds of :math:`x_{i+1}` in
+    :math:`(x_i, u_i)`; they are substituted into bounds of :math:`x_{i+1}` in the cell's
+    controls (the paper's Theorem 1), and the state box is the intersection of that
+    recursion and the one-step concretization (both sound). The linear bounds returned
+    are in the *unshifted* controls ``u``.
+
+    ``backward`` (the default) substitutes as the paper does, from :math:`x_{i+1}` back
+    through :math:`x_i, \dots, x_1` (:func:`_substitute_back`, ``i`` products per step,
+    :math:`O(N^2)` per cell): each row picks the upper or lower one-step bound by the
+    sign of its own accumulated coefficient, so its bounds are never looser than the
+    forward substitution's (``backward=False``: the one-step rows rewritten through the
+    bounds of :math:`x_i` already formed, ``N`` products), and on the Pendulum at
+    ``N = 5`` much tighter on the last steps.
+    """
+    B, N, nu = lo.shape
+    nx, dt = net.nx, net.dt
+    d = N * nu
+    shift = np.broadcast_to(shift, lo.shape)
+    slo_c = lo + shift
+    shi_c = hi + shift
+    c = ((slo_c + shi_c) / 2.0).reshape(B, d)
+    r = ((shi_c - slo_c) / 2.0).reshape(B, d)
+    Rlo = np.broadcast_to(x, (B, nx)).copy()
+    Rhi = Rlo.copy()
+    Ll = np.zeros((B, nx, d))
+    ll = Rlo.copy()
+    Lu = np.zeros((B, nx, d))
+    lu = Rlo.copy()
+    pres: list[list[tuple[FloatArray, FloatArray]]] = []
+    slo_all, shi_all, lins_all = [], [], []
+    steps: list[FloatArray] = []  # [[S_up, s_up], [S_lo, s_lo]] of each step, (B, 2 n_x, n_x + n_u + 1)
+    for i in range(N):
+        cols = slice(i * nu, (i + 1) * nu)
+        zlo = np.concatenate([Rlo, slo_c[:, i]], axis=1)
+        zhi = np.concatenate([Rhi, shi_c[:, i]], axis=1)
+        pre, _, (A_lo, b_lo, A_up, b_up) = crown_preactivations(net.net, zlo, zhi)
+        pres.append(pre)
+        # the one-step bounds of x_{i+1} in (x_i, u_i), as recursion.step_bounds
+        S_lo, s_lo, S_up, s_up = skip_connection(A_lo, b_lo, A_up, b_up, nx, dt)
+        if backward:
+            steps.append(
+                np.concatenate(
+                    [
+                        np.concatenate([S_up, s_up[:, :, None]], axis=2),
+                        np.concatenate([S_lo, s_lo[:, :, None]], axis=2),
+                    ],
+                    axis=1,
+                )
+            )
+            Lu, lu, Ll, ll = _substitute_back(steps, x, nx, nu, d)
+        else:
+            # Theorem 1 forwards: the one-step rows [upper; -lower] on x_i take the bounds of
+            # x_i in the cell's controls, stacked [[Lu, lu], [Ll, ll]]
+            rows = np.concatenate([S_up[:, :, :nx], -S_lo[:, :, :nx]], axis=1)
+            known = np.concatenate(
+                [np.concatenate([Lu, lu[:, :, None]], axis=2), np.concatenate([Ll, ll[:, :, None]], axis=2)], axis=1
+            )
+            new = substitute(rows, known, nx)
+            Lu, lu = new[:, :nx, :d], new[:, :nx, d] + s_up
+            Ll, ll = -new[:, nx:, :d], s_lo - new[:, nx:, d]
+            Ll[:, :, cols] += S_lo[:, :, nx:]
+            Lu[:, :, cols] += S_up[:, :, nx:]
+        rec_lo = concretize(Ll, ll, c, r, upper=False)
+        rec_hi = concretize(Lu, lu, c, r, upper=True)
+        if i == 0:
+            # from a point the one-step concretization is the recursion's box itself
+            Rlo, Rhi = rec_lo, rec_hi
+        else:
+            zc, zr = (zlo + zhi) / 2.0, (zhi - zlo) / 2.0
+            Rlo = np.maximum(rec_lo, concretize(S_lo, s_lo, zc, zr, upper=False))
+            Rhi = np.minimum(rec_hi, concretize(S_up, s_up, zc, zr, upper=True))
+        # two sound boxes of one set cannot be disjoint; rounding can cross them
+        Rlo, Rhi = np.minimum(Rlo, Rhi), np.maximum(Rlo, Rhi)
+        slo_all.append(Rlo)
+        shi_all.append(Rhi)
+        # in the unshifted controls: L (u + shift) + l = L u + (L shift + l)
+        sv = shift.reshape(B, d)
+        lins_all.append((Ll, ll + _einsum_mv(Ll, sv), Lu, lu + _einsum_mv(Lu, sv)))
+    slo_s, shi_s = np.stack(slo_all, axis=1), np.stack(shi_all, axis=1)
+    stacked = tuple(np.stack([lin[t] for lin in lins_all], axis=1) for t in range(4))  # (B, N, ...)
+    # unstable neurons per cell, counted in one pass over every (step, layer)
+    unstable = sum(np.count_nonzero((a < 0.0) & (bb > 0.0), axis=1) for step in pres for a, bb in step)
+    batch = BoundsBatch(pres, slo_s, shi_s, lins_all, stacked)  # type: ignore[arg-type]
+    return [CopyBounds(batch, k, n) for k, n in enumerate(unstable.tolist())]
+
+
+def _substitute_back(
+    steps: Sequence[FloatArray], x: FloatArray, nx: int, nu: int, d: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    r"""Theorem 1 backwards: linear bounds of :math:`x_k` (``k = len(steps)``) in the stacked controls ``(B, d)``.
+
+    ``steps[j]`` stacks ``[[S_up, s_up], [S_lo, s_lo]]`` of :math:`x_{j+1}` in
+    :math:`(x_j, u_j)`, ``(B, 2 n_x, n_x + n_u + 1)``. The rows ``[upper; -lower]`` of
+    :math:`x_k` are rewritten through :math:`x_{k-1}, \dots, x_1` by
+    :func:`~milpreach.bounds.recursion.substitute` (as
+    :func:`~milpreach.bounds.recursion.substitute_steps`), and :math:`x_0` is the point
+    ``x``. Returns ``(Lu, lu, Ll, ll)``: ``(B, n_x, d), (B, n_x)`` each, zero on the
+    controls of steps ``>= k``.
+    """
+    k = len(steps)
+    last = steps[-1]
+    B = last.shape[0]
+    # running rows: coefficients on x_j, on the controls, and the bias
+    M = np.concatenate([last[:, :nx], -last[:, nx:]], axis=1)
+    Mx = M[:, :, :nx]
+    U = np.zeros((B, 2 * nx, d))
+    U[:, :, (k - 1) * nu : k * nu] = M[:, :, nx : nx + nu]
+    bias = M[:, :, -1].copy()
+    for j in range(k - 2, -1, -1):
+        new = substitute(Mx, steps[j], nx)  # (B, 2 n_x, n_x + n_u + 1)
+        Mx = new[:, :, :nx]
+        U[:, :, j * nu : (j + 1) * nu] += new[:, :, nx : nx + nu]
+        bias += new[:, :, -1]
+    bias += Mx @ x
+    return U[:, :nx], bias[:, :nx], -U[:, nx:], -bias[:, nx:]
+
+
+def nominal_pres(noms: Sequence[CopyBounds]) -> list[list[tuple[FloatArray, FloatArray]]]:
+    """The pre-activation bounds ``[step][layer] -> (lo, hi)``, each ``(B, n_l)``, of copies of one batch or several."""
+    batch = noms[0].batch
+    if all(c.batch is batch for c in noms):
+        ks = np.array([c.k for c in noms])
+        return [[(lo[ks], hi[ks]) for lo, hi in step] for step in batch.pres]
+    per = [c.pre for c in noms]
+    return [
+        [(np.stack([q[i][j][0] for q in per]), np.stack([q[i][j][1] for q in per])) for j in range(len(per[0][i]))]
+        for i in range(len(per[0]))
+    ]
+
+
+def linearized_lb(
+    net: Net,
+    x: FloatArray,
+    refs: FloatArray,
+    weights: Sequence[FloatArray],
+    c0: float,
+    r_diag: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    pres: list[list[tuple[FloatArray, FloatArray]]],
+    y0: FloatArray,
+    iterations: int,
+    damping: float,
+    stop_at: float = math.inf,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    r"""Cost bounds of a batch of cells from one CROWN pass of the linearized cost through the whole horizon.
+
+    A convex stage cost lies above its tangent at any point :math:`y^0_i`:
+    :math:`q_i(y) \ge q_i(y^0_i) + g_i^\top (y - y^0_i)`, :math:`g_i = \nabla q_i(y^0_i)`.
+    The linear function :math:`\sum_i g_i^\top x_i` of the whole trajectory is bounded
+    below on the cell by one backward CROWN pass from :math:`x_N` to :math:`x_0`, through
+    every step's network with the cell's per-step relaxations (``pres``): a single row
+    whose relaxation choices follow its own signs, where the coordinate bounds of the
+    relaxation QP (the cell search's ``_relaxation_lb``) choose per state coordinate and lose
+    the cancellations between coordinates and steps. With ``R`` diagonal (else its least
+    eigenvalue, :math:`u^\top R u \ge \lambda |u|^2`) the control cost and the pass's
+    linear term in :math:`u` separate: the bound is closed form.
+
+    The bound holds for every tangent point and every lower slope in ``[0, 1]`` of the
+    unstable neurons. Each round then moves both towards the relaxation's minimizer (the
+    relaxed trajectory :math:`\tilde x` of the pass at its minimizing controls, and its
+    pre-activations :math:`\tilde z`): the tangent points ``damping`` of the way to
+    :math:`\tilde x`, the lower slopes to the line tight at :math:`\tilde z` (1 where
+    :math:`\tilde z > 0`, else 0) — a fixed-point ascent on the dual of the convex QP over
+    the triangle relaxation of every neuron (whose optimal slopes are the α-CROWN ones) —
+    and the best bound of all rounds is kept.
+
+    Parameters
+    ----------
+    weights : sequence of ndarray
+        The stage weights of :math:`x_1, \dots, x_N` (``Q``, ..., ``Q_f``).
+    c0 : float
+        The constant stage cost of :math:`x_0`.
+    r_diag : ndarray, shape ``(N n_u,)``
+        The diagonal of ``R``'s block diagonal (or its least eigenvalue repeated).
+    lo, hi : ndarray, shape ``(B, N, n_u)``
+    pres : list of list of (ndarray, ndarray)
+        ``[step][layer] -> (lo, hi)`` of the nominal copies, ``(B, n_l)``.
+    y0 : ndarray, shape ``(B, N + 1, n_x)``
+        The first tangent points (``y0[:, 0]`` is ignored).
+    stop_at : float
+        No more rounds once every bound reaches this value (the incumbent's cut).
+
+    Returns
+    -------
+    lb : ndarray, shape ``(B,)``
+    u : ndarray, shape ``(B, N n_u)``
+        The minimizing controls of the best round (points of the cells).
+    y : ndarray, shape ``(B, N + 1, n_x)``
+        The last tangent points (to warm-start the cells' children).
+    """
+    B, N, nu = lo.shape
+    nx, dt, L = net.nx, net.dt, net.hidden
+    # per step and layer: (upper slope - lower slope, upper intercept, lower slope), (B, n_l)
+    relax = []
+    unstable = []
+    for step in pres:
+        relax.append([(su - sl, tu, sl) for su, tu, sl in (relu_relaxation(a, b) for a, b in step)])
+        unstable.append([(a < 0.0) & (b > 0.0) for a, b in step])
+    WT = [w.T for w in net.W]
+    lo_f, hi_f = lo.reshape(B, -1), hi.reshape(B, -1)
+    r = np.broadcast_to(r_diag, (B, N * nu))
+    ref = refs[1:]
+    sym = [w + w.T for w in weights]
+    best = np.full(B, -np.inf)
+    best_u = (lo_f + hi_f) / 2.0
+    y = np.array(y0, dtype=np.float64)
+    y[:, 0] = x
+    signs: list[list[FloatArray]] = [[None] * L for _ in range(N)]  # type: ignore[list-item]
+    A = np.empty((B, N * nu))
+    for _ in range(iterations + 1):
+        e = y[:, 1:] - ref  # (B, N, n_x)
+        g = np.stack([e[:, i] @ sym[i] for i in range(N)], axis=1)
+        # sum_i q_i(y_i) - g_i y_i, the tangents' constant terms
+        const = c0 + np.einsum("bij,bij->b", e, g) / 2.0 - np.einsum("bij,bij->b", g, y[:, 1:])
+        # an upper bound of -sum_i g_i x_i, one row per cell carried from x_N back to x_0
+        lam = -g[:, N - 1]
+        bias = np.zeros(B)
+        for i in range(N - 1, -1, -1):
+            # x_{i+1} = x_i + dt f(x_i, u_i): the row on x_{i+1} passes to x_i unchanged and,
+            # scaled by dt, back through the network to (x_i, u_i) -- relu_back and
+            # affine_back of bounds.crown, written out for one row per cell
+            c = dt * lam
+            bias = bias + c @ net.b[L]
+            c = c @ net.W[L]
+            for layer in range(L - 1, -1, -1):
+                dslope, tu, sl = relax[i][layer]
+                pos = c > 0.0
+                signs[i][layer] = pos
+                cp = np.where(pos, c, 0.0)
+                bias = bias + np.einsum("bn,bn->b", cp, tu)
+                c = c * sl + cp * dslope
+                bias = bias + c @ net.b[layer]
+                c = c @ net.W[layer]
+            A[:, i * nu : (i + 1) * nu] = c[:, nx:]
+            lam = lam + c[:, :nx]
+            if i > 0:
+                lam = lam - g[:, i - 1]
+        total = bias + lam @ x
+        # sum_i g_i x_i >= -A u - total on the cell: minimize r u^2 - A u per coordinate
+        with np.errstate(divide="ignore", invalid="ignore"):
+            free = np.where(r > 0.0, A / (2.0 * r), np.where(A > 0.0, hi_f, lo_f))
+        u = np.clip(free, lo_f, hi_f)
+        lb = const + np.einsum("bd,bd->b", r * u - A, u) - total
+        better = lb > best
+        best = np.where(better, lb, best)
+        best_u = np.where(better[:, None], u, best_u)
+        if best.min() >= stop_at:
+            break
+        # the relaxed trajectory at u: each relaxed neuron on the line its sign chose
+        us = u.reshape(B, N, nu)
+        xt = y.copy()
+        for i in range(N):
+            h = np.concatenate([xt[:, i], us[:, i]], axis=1)
+            for layer in range(L):
+                z = h @ WT[layer] + net.b[layer]
+                dslope, tu, sl = relax[i][layer]
+                h = sl * z + np.where(signs[i][layer], dslope * z + tu, 0.0)
+                # the next round's lower line of each unstable neuron: the one that is tight
+                # at the relaxed point (slope 1 where z > 0, else 0); any slope in [0, 1]
+                # keeps the bound sound, and this one is the best response to the point
+                new_sl = np.where(unstable[i][layer], z > 0.0, sl)
+                relax[i][layer] = (dslope + sl - new_sl, tu, new_sl)
+            xt[:, i + 1] = xt[:, i] + dt * (h @ WT[L] + net.b[L])
+        y = (1.0 - damping) * y + damping * xt
+    return best, best_u, y
+
+
+_NETS: weakref.WeakKeyDictionary[NNDM, Net] = weakref.WeakKeyDictionary()
+
+
+def net_of(dyn: NNDM) -> Net:
+    """The :class:`Net` of ``dyn``, kept for as long as ``dyn`` lives (its arrays are read-only)."""
+    found = _NETS.get(dyn)
+    if found is None:
+        found = _NETS[dyn] = Net(dyn)
+    return found
