@@ -748,10 +748,12 @@ def test_the_search_optimum_is_the_brute_force_pattern_enumeration_at_n_2(seed: 
 
 
 # ====================================================================== the linearized bound
-def _linearized_of(search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: int) -> tuple[float, np.ndarray]:
+def _linearized_of(
+    search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: int, slopes: np.ndarray | None = None
+) -> tuple[float, np.ndarray]:
     copies = search._bounds(lo[None], hi[None], search.shifts)[0]
     p = search.p
-    lb, u, _ = linearized_lb(
+    lb, u, _, _ = linearized_lb(
         search.net,
         p.x,
         p.refs,
@@ -763,7 +765,8 @@ def _linearized_of(search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: i
         nominal_pres([copies[0]]),
         p.dyn.rollout(p.x, ((lo + hi) / 2.0)[None]),
         rounds,
-        0.5,
+        0.2,
+        slopes0=slopes,
     )
     return float(lb[0]), u[0]
 
@@ -812,6 +815,44 @@ def test_the_linearized_bound_is_below_every_sampled_cost(
             assert lb >= previous - 1e-12
             previous = lb
             assert np.all(u >= lo.reshape(-1) - 1e-12) and np.all(u <= hi.reshape(-1) + 1e-12)
+        # any first slopes in [0, 1] (a parent's) give a bound too
+        slopes = rng.uniform(0.0, 1.0, (1, N * sum(hidden)))
+        lb, _ = _linearized_of(search, lo, hi, 4, slopes)
+        assert lb <= sampled + 1e-9 * (1.0 + abs(sampled))
+
+
+@pytest.mark.parametrize(("seed", "hidden", "N"), [(0, (8, 8), 2), (2, (6, 6), 3), (5, (10,), 4)])
+def test_the_linearized_bound_is_below_the_triangle_qp_and_rises_towards_it(
+    seed: int, hidden: tuple[int, ...], N: int
+) -> None:
+    # Weak duality: for any tangent and slopes the linearized bound is at most the minimum
+    # of the QP over the triangle relaxation of every neuron (on the same pre-activation
+    # bounds), its best value over both; the rounds are an ascent on that dual, and 200 of
+    # them close nearly all the distance from CROWN's own slopes (round 0) to it
+    rng = np.random.default_rng(seed)
+    problem = CellProblem(
+        seeded_nndm(seed, 2, 1, hidden, 2.0, DT),
+        rng.uniform(-0.3, 0.3, 2),
+        rng.uniform(-1.0, 1.0, (N + 1, 2)),
+        np.eye(2),
+        2.0 * np.eye(2),
+        0.05 * np.eye(1),
+        np.full((N, 1), -2.0),
+        np.full((N, 1), 2.0),
+    )
+    search = CellSearch(problem, CellOptions(qp="clarabel"))
+    closed = []
+    for _ in range(4):
+        c = rng.uniform(-1.0, 1.0, (N, 1))
+        lo, hi = np.maximum(c - 0.6, -2.0), np.minimum(c + 0.6, 2.0)
+        cell = _Cell(lo, hi, -math.inf, search._bounds(lo[None], hi[None], search.shifts)[0])
+        triangle = search._triangle_lb(cell)
+        first, _ = _linearized_of(search, lo, hi, 0)
+        many, _ = _linearized_of(search, lo, hi, 200)
+        assert first <= many <= triangle + 1e-6 * (1.0 + abs(triangle))
+        if triangle - first > 1e-6 * (1.0 + abs(triangle)):
+            closed.append((many - first) / (triangle - first))
+    assert closed and np.median(closed) >= 0.9
 
 
 def test_the_linearized_bound_is_the_cost_on_a_cell_without_unstable_neurons() -> None:

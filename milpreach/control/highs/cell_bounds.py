@@ -23,7 +23,21 @@ from milpreach.bounds.recursion import skip_connection, substitute
 from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray
 
-__all__ = ["BoundsBatch", "CopyBounds", "Net", "cell_bounds", "gather", "linearized_lb", "net_of", "nominal_pres"]
+#: The Adam step of the lower slopes in :func:`linearized_lb`.
+SLOPE_STEP = 0.3
+_ADAM_BETA1, _ADAM_BETA2 = 0.9, 0.999
+
+__all__ = [
+    "SLOPE_STEP",
+    "BoundsBatch",
+    "CopyBounds",
+    "Net",
+    "cell_bounds",
+    "gather",
+    "linearized_lb",
+    "net_of",
+    "nominal_pres",
+]
 
 
 class Net:
@@ -270,7 +284,9 @@ def linearized_lb(
     iterations: int,
     damping: float,
     stop_at: float = math.inf,
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+    slopes0: FloatArray | None = None,
+    slope_step: float = SLOPE_STEP,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     r"""Cost bounds of a batch of cells from one CROWN pass of the linearized cost through the whole horizon.
 
     A convex stage cost lies above its tangent at any point :math:`y^0_i`:
@@ -279,19 +295,28 @@ def linearized_lb(
     below on the cell by one backward CROWN pass from :math:`x_N` to :math:`x_0`, through
     every step's network with the cell's per-step relaxations (``pres``): a single row
     whose relaxation choices follow its own signs, where the coordinate bounds of the
-    relaxation QP (the cell search's ``_relaxation_lb``) choose per state coordinate and lose
-    the cancellations between coordinates and steps. With ``R`` diagonal (else its least
-    eigenvalue, :math:`u^\top R u \ge \lambda |u|^2`) the control cost and the pass's
-    linear term in :math:`u` separate: the bound is closed form.
+    relaxation QP (the cell search's ``_relaxation_lb``) choose per state coordinate and
+    lose the cancellations between coordinates and steps. With ``R`` diagonal (else its
+    least eigenvalue, :math:`u^\top R u \ge \lambda |u|^2`) the control cost and the
+    pass's linear term in :math:`u` separate: the bound is closed form.
 
     The bound holds for every tangent point and every lower slope in ``[0, 1]`` of the
-    unstable neurons. Each round then moves both towards the relaxation's minimizer (the
-    relaxed trajectory :math:`\tilde x` of the pass at its minimizing controls, and its
-    pre-activations :math:`\tilde z`): the tangent points ``damping`` of the way to
-    :math:`\tilde x`, the lower slopes to the line tight at :math:`\tilde z` (1 where
-    :math:`\tilde z > 0`, else 0) — a fixed-point ascent on the dual of the convex QP over
-    the triangle relaxation of every neuron (whose optimal slopes are the α-CROWN ones) —
-    and the best bound of all rounds is kept.
+    unstable neurons, and its best value over both is the minimum of the convex QP over
+    the triangle relaxation of every neuron (Lagrangian duality: the tangent's gradient is
+    the multiplier of the states, the slopes those of the neurons, as in α-CROWN). Each
+    round takes one ascent step on both, from the relaxed trajectory :math:`\tilde x` of
+    the pass at its minimizing controls :math:`\tilde u` (each neuron on the line its
+    sign chose) and its pre-activations :math:`\tilde z`:
+
+    - the tangent points move ``damping`` of the way to :math:`\tilde x` (the bound's
+      gradient in :math:`g_i` is :math:`\tilde x_i - y^0_i`);
+    - an unstable neuron whose lower line :math:`a \ge s z` the pass used with
+      coefficient :math:`c < 0` has gradient :math:`-c \tilde z` in :math:`s`; the slopes
+      take an Adam step (Kingma, Ba, ICLR 2015; the optimizer of α-CROWN: Xu et al.,
+      ICLR 2021) of ``slope_step`` and are clipped to ``[0, 1]``.
+
+    The best bound of all rounds is kept; a cell leaves the rounds once its bound reaches
+    ``stop_at``.
 
     Parameters
     ----------
@@ -307,7 +332,12 @@ def linearized_lb(
     y0 : ndarray, shape ``(B, N + 1, n_x)``
         The first tangent points (``y0[:, 0]`` is ignored).
     stop_at : float
-        No more rounds once every bound reaches this value (the incumbent's cut).
+        A cell takes no more rounds once its bound reaches this value (the incumbent's cut).
+    slopes0 : ndarray, shape ``(B, N * sum(n_l))``, optional
+        First lower slopes of the neurons, steps then layers flattened (the parents' last
+        ones); used for the neurons unstable on the cell, whose default is CROWN's.
+    slope_step : float
+        The Adam step of the slopes.
 
     Returns
     -------
@@ -316,15 +346,26 @@ def linearized_lb(
         The minimizing controls of the best round (points of the cells).
     y : ndarray, shape ``(B, N + 1, n_x)``
         The last tangent points (to warm-start the cells' children).
+    slopes : ndarray, shape ``(B, N * sum(n_l))``
+        The last lower slopes (likewise).
     """
     B, N, nu = lo.shape
     nx, dt, L = net.nx, net.dt, net.hidden
-    # per step and layer: (upper slope - lower slope, upper intercept, lower slope), (B, n_l)
-    relax = []
-    unstable = []
-    for step in pres:
-        relax.append([(su - sl, tu, sl) for su, tu, sl in (relu_relaxation(a, b) for a, b in step)])
-        unstable.append([(a < 0.0) & (b > 0.0) for a, b in step])
+    widths = [w.shape[0] for w in net.W[:L]]
+    offsets = np.cumsum([0, *widths])
+    # per step and layer: upper slope, upper intercept, lower slope, unstable mask, (B, n_l)
+    su_, tu_, sl_, un_ = [], [], [], []
+    for i, step in enumerate(pres):
+        for layer, (a, b) in enumerate(step):
+            su, tu, sl = relu_relaxation(a, b)
+            unstable = (a < 0.0) & (b > 0.0)
+            if slopes0 is not None:
+                o = i * offsets[-1] + offsets[layer]
+                sl = np.where(unstable, slopes0[:, o : o + widths[layer]], sl)
+            su_.append(su)
+            tu_.append(tu)
+            sl_.append(np.array(sl, dtype=np.float64))
+            un_.append(unstable)
     WT = [w.T for w in net.W]
     lo_f, hi_f = lo.reshape(B, -1), hi.reshape(B, -1)
     r = np.broadcast_to(r_diag, (B, N * nu))
@@ -334,16 +375,23 @@ def linearized_lb(
     best_u = (lo_f + hi_f) / 2.0
     y = np.array(y0, dtype=np.float64)
     y[:, 0] = x
-    signs: list[list[FloatArray]] = [[None] * L for _ in range(N)]  # type: ignore[list-item]
-    A = np.empty((B, N * nu))
-    for _ in range(iterations + 1):
-        e = y[:, 1:] - ref  # (B, N, n_x)
+    y_out = y.copy()
+    sl_out = [s.copy() for s in sl_]
+    mom = [np.zeros_like(s) for s in sl_]
+    vel = [np.zeros_like(s) for s in sl_]
+    rows = np.arange(B)  # the cells still taking rounds, as rows of the full batch
+    for it in range(iterations + 1):
+        n = rows.size
+        e = y[:, 1:] - ref  # (n, N, n_x)
         g = np.stack([e[:, i] @ sym[i] for i in range(N)], axis=1)
         # sum_i q_i(y_i) - g_i y_i, the tangents' constant terms
         const = c0 + np.einsum("bij,bij->b", e, g) / 2.0 - np.einsum("bij,bij->b", g, y[:, 1:])
         # an upper bound of -sum_i g_i x_i, one row per cell carried from x_N back to x_0
         lam = -g[:, N - 1]
-        bias = np.zeros(B)
+        bias = np.zeros(n)
+        A = np.empty((n, N * nu))
+        lower_coef: list[FloatArray] = [None] * (N * L)  # type: ignore[list-item]
+        on_upper: list[FloatArray] = [None] * (N * L)  # type: ignore[list-item]
         for i in range(N - 1, -1, -1):
             # x_{i+1} = x_i + dt f(x_i, u_i): the row on x_{i+1} passes to x_i unchanged and,
             # scaled by dt, back through the network to (x_i, u_i) -- relu_back and
@@ -352,12 +400,13 @@ def linearized_lb(
             bias = bias + c @ net.b[L]
             c = c @ net.W[L]
             for layer in range(L - 1, -1, -1):
-                dslope, tu, sl = relax[i][layer]
+                k = i * L + layer
                 pos = c > 0.0
-                signs[i][layer] = pos
                 cp = np.where(pos, c, 0.0)
-                bias = bias + np.einsum("bn,bn->b", cp, tu)
-                c = c * sl + cp * dslope
+                on_upper[k] = pos
+                lower_coef[k] = c - cp  # the coefficients the lower lines took (<= 0)
+                bias = bias + np.einsum("bn,bn->b", cp, tu_[k])
+                c = (c - cp) * sl_[k] + cp * su_[k]
                 bias = bias + c @ net.b[layer]
                 c = c @ net.W[layer]
             A[:, i * nu : (i + 1) * nu] = c[:, nx:]
@@ -366,32 +415,51 @@ def linearized_lb(
                 lam = lam - g[:, i - 1]
         total = bias + lam @ x
         # sum_i g_i x_i >= -A u - total on the cell: minimize r u^2 - A u per coordinate
+        rr, lo_r, hi_r = r[rows], lo_f[rows], hi_f[rows]
         with np.errstate(divide="ignore", invalid="ignore"):
-            free = np.where(r > 0.0, A / (2.0 * r), np.where(A > 0.0, hi_f, lo_f))
-        u = np.clip(free, lo_f, hi_f)
-        lb = const + np.einsum("bd,bd->b", r * u - A, u) - total
-        better = lb > best
-        best = np.where(better, lb, best)
-        best_u = np.where(better[:, None], u, best_u)
-        if best.min() >= stop_at:
+            free = np.where(rr > 0.0, A / (2.0 * rr), np.where(A > 0.0, hi_r, lo_r))
+        u = np.clip(free, lo_r, hi_r)
+        lb = const + np.einsum("bd,bd->b", rr * u - A, u) - total
+        better = lb > best[rows]
+        best[rows[better]] = lb[better]
+        best_u[rows[better]] = u[better]
+        done = best[rows] >= stop_at
+        if it == iterations or done.all():
             break
         # the relaxed trajectory at u: each relaxed neuron on the line its sign chose
-        us = u.reshape(B, N, nu)
+        us = u.reshape(n, N, nu)
         xt = y.copy()
+        bc1, bc2 = 1.0 - _ADAM_BETA1 ** (it + 1), 1.0 - _ADAM_BETA2 ** (it + 1)
         for i in range(N):
             h = np.concatenate([xt[:, i], us[:, i]], axis=1)
             for layer in range(L):
+                k = i * L + layer
                 z = h @ WT[layer] + net.b[layer]
-                dslope, tu, sl = relax[i][layer]
-                h = sl * z + np.where(signs[i][layer], dslope * z + tu, 0.0)
-                # the next round's lower line of each unstable neuron: the one that is tight
-                # at the relaxed point (slope 1 where z > 0, else 0); any slope in [0, 1]
-                # keeps the bound sound, and this one is the best response to the point
-                new_sl = np.where(unstable[i][layer], z > 0.0, sl)
-                relax[i][layer] = (dslope + sl - new_sl, tu, new_sl)
+                h = np.where(on_upper[k], su_[k] * z + tu_[k], sl_[k] * z)
+                # ascent on the slopes of the unstable neurons on their lower lines
+                grad = np.where(un_[k], -lower_coef[k] * z, 0.0)
+                mom[k] = _ADAM_BETA1 * mom[k] + (1.0 - _ADAM_BETA1) * grad
+                vel[k] = _ADAM_BETA2 * vel[k] + (1.0 - _ADAM_BETA2) * grad * grad
+                step = slope_step * (mom[k] / bc1) / (np.sqrt(vel[k] / bc2) + 1e-12)
+                sl_[k] = np.where(un_[k], np.clip(sl_[k] + step, 0.0, 1.0), sl_[k])
             xt[:, i + 1] = xt[:, i] + dt * (h @ WT[L] + net.b[L])
         y = (1.0 - damping) * y + damping * xt
-    return best, best_u, y
+        if done.any():
+            # the cells whose bound prunes them keep their tangents and slopes and leave
+            gone, keep = rows[done], ~done
+            y_out[gone] = y[done]
+            for k in range(N * L):
+                sl_out[k][gone] = sl_[k][done]
+            rows = rows[keep]
+            y = y[keep]
+            for arrs in (su_, tu_, sl_, un_, mom, vel):
+                for k in range(N * L):
+                    arrs[k] = arrs[k][keep]
+    y_out[rows] = y
+    for k in range(N * L):
+        sl_out[k][rows] = sl_[k]
+    slopes = np.concatenate(sl_out, axis=1) if sl_out else np.zeros((B, 0))
+    return best, best_u, y_out, slopes
 
 
 _NETS: weakref.WeakKeyDictionary[NNDM, Net] = weakref.WeakKeyDictionary()

@@ -24,9 +24,10 @@ module splits the box into cells:
 - a second bound linearizes the cost at a trajectory (a convex cost lies above its
   tangent) and bounds the tangent, one linear function of the whole trajectory, by a
   single CROWN pass from :math:`x_N` back to :math:`x_0`
-  (:func:`~milpreach.control.highs.cell_bounds.linearized_lb`); its
-  tangent points move towards the relaxation's minimizer for a few rounds, warm-started
-  from the parent cell's;
+  (:func:`~milpreach.control.highs.cell_bounds.linearized_lb`); a few rounds of ascent
+  on its tangent points and on the unstable neurons' lower slopes, warm-started from the
+  parent cell's, move it towards its best value, the minimum over the triangle
+  relaxation of every neuron;
 - a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
   neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
   exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated; a small
@@ -438,7 +439,7 @@ def _region_at(dyn: NNDM, x: FloatArray, shift: FloatArray, u: FloatArray) -> _P
 
 # ====================================================================== the search
 class _Cell:
-    __slots__ = ("copies", "hi", "lb", "live", "lo", "relaxed", "splits", "tangent", "triangle")
+    __slots__ = ("copies", "hi", "lb", "live", "lo", "relaxed", "slopes", "splits", "tangent", "triangle")
 
     def __init__(self, lo: FloatArray, hi: FloatArray, lb: float, copies: list[CopyBounds], splits: int = 0) -> None:
         self.lo = lo
@@ -450,6 +451,8 @@ class _Cell:
         self.splits = splits
         # the tangent points of the linearized bound (linearized_lb), for the children's first round
         self.tangent: FloatArray | None = None
+        # and its last lower slopes of the neurons, likewise
+        self.slopes: FloatArray | None = None
         # (number of copies, live copy indices, their live rows), see CellSearch._live_copies
         self.live: tuple[int, list[int], list[list[StateRows]]] | None = None
 
@@ -463,7 +466,7 @@ _SPLIT_TARGET = 4
 
 # Each round of the linearized bound (linearized_lb) moves the tangent points this much of
 # the way to the relaxed trajectory.
-_TANGENT_DAMPING = 0.5
+_TANGENT_DAMPING = 0.2
 
 # A cell narrower than _SMALL_CELL_WIDTH of the root box everywhere is a leaf with up to
 # _SMALL_CELL_PATTERNS times max_patterns activation patterns (CellSearch._is_leaf).
@@ -654,19 +657,20 @@ class CellSearch:
         return lb
 
     def _linearized_lbs(
-        self, lo: FloatArray, hi: FloatArray, noms: Sequence[CopyBounds], tangents: FloatArray | None
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        self, lo: FloatArray, hi: FloatArray, noms: Sequence[CopyBounds], warm: tuple[FloatArray, FloatArray] | None
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """:func:`~milpreach.control.highs.cell_bounds.linearized_lb` of cells ``(B, N, n_u)``.
 
-        The first tangents are ``tangents`` (the parents' last ones) when given, else the
-        rollouts of the cells' centres.
+        The first tangents and slopes are ``warm`` (the parents' last ones) when given,
+        else the rollouts of the cells' centres and CROWN's slopes.
         """
         p = self.p
-        if tangents is None:
+        slopes = None
+        if warm is None:
             y0 = p.dyn.rollout(p.x, (lo + hi) / 2.0)
             rounds = self.o.linearized
         else:
-            y0 = tangents
+            y0, slopes = warm
             rounds = max(1, self.o.linearized // 3)
         return linearized_lb(
             self.net,
@@ -682,6 +686,7 @@ class CellSearch:
             rounds,
             _TANGENT_DAMPING,
             self.upper - self.gap_tol(),
+            slopes,
         )
 
     def _coordinate_rows(self) -> tuple[FloatArray, FloatArray] | None:
@@ -1448,10 +1453,10 @@ class CellSearch:
         lo_all = np.concatenate(los).reshape(-1, self.N, self.nu)
         hi_all = np.concatenate(his).reshape(-1, self.N, self.nu)
         lbs = np.array([c.lb for c in parents])
-        tangents = None
-        if all(c.tangent is not None for c in parents):
-            tangents = np.stack([c.tangent for c in parents])
-        for k, child in self._new_cells(lo_all, hi_all, lbs, tangents=tangents):
+        warm = None
+        if all(c.tangent is not None and c.slopes is not None for c in parents):
+            warm = (np.stack([c.tangent for c in parents]), np.stack([c.slopes for c in parents]))
+        for k, child in self._new_cells(lo_all, hi_all, lbs, warm=warm):
             child.splits = parents[k].splits + levels
             heapq.heappush(heap, (child.lb, next(counter), child))
             self._offer_centre(lo_all[k], hi_all[k], certify, quick)
@@ -1497,14 +1502,15 @@ class CellSearch:
         hi_all: FloatArray,
         lbs: FloatArray,
         bounds: list[list[CopyBounds]] | None = None,
-        tangents: FloatArray | None = None,
+        warm: tuple[FloatArray, FloatArray] | None = None,
     ) -> list[tuple[int, _Cell]]:
         """Bound a batch of cells ``(B, N, n_u)`` whose bounds are at least ``lbs`` ``(B,)``: the unpruned ones.
 
         Each cell's bound is the best of ``lbs``, the state-box bound (:meth:`_box_lbs`)
         and, with coordinate rows, the separable one (:meth:`_separable_lb`); cells
         proven infeasible or whose bound cannot beat the incumbent are left out.
-        ``bounds`` are the cells' CROWN bounds when already computed (:meth:`_bounds`).
+        ``bounds`` are the cells' CROWN bounds when already computed (:meth:`_bounds`);
+        ``warm`` the parents' last tangents and slopes of the linearized bound.
         """
         if bounds is None:
             bounds = self._bounds(lo_all, hi_all, self.shifts)
@@ -1518,14 +1524,15 @@ class CellSearch:
         # leaves are solved exactly anyway (their QPs give the argmin, not only the bound)
         leaf_unstable = int(math.log2(self.o.max_patterns))
         open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf_unstable]
-        tangent_of: dict[int, FloatArray] = {}
+        # each open cell's last tangents and slopes, for its children's first round
+        last_of: dict[int, tuple[FloatArray, FloatArray]] = {}
         if open_ and self.o.linearized is not None and self._convex:
-            warm = None if tangents is None else tangents[open_]
+            first = None if warm is None else (warm[0][open_], warm[1][open_])
             noms = [bounds[k][0] for k in open_]
-            lin, points, last = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, warm)
+            lin, points, ys, slopes = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, first)
             lb_all[open_] = np.maximum(lb_all[open_], lin)
             self._try_points(points)
-            tangent_of = dict(zip(open_, last, strict=True))
+            last_of = {k: (ys[j], slopes[j]) for j, k in enumerate(open_)}
         out = []
         for k in alive:
             if lb_all[k] >= cut:
@@ -1533,7 +1540,8 @@ class CellSearch:
             copies = bounds[k]
             lb = float(lb_all[k])
             child = _Cell(lo_all[k], hi_all[k], lb, copies)
-            child.tangent = tangent_of.get(k)
+            if k in last_of:
+                child.tangent, child.slopes = last_of[k]
             if inside is not None and inside[k] and self._qp_adds_nothing():
                 child.relaxed = len(copies)
             out.append((k, child))
