@@ -73,13 +73,13 @@ import scipy.sparse as sp
 
 from milpreach.control.highs.cell_bounds import (
     CopyBounds,
-    Net,
     cell_bounds,
     gather,
     linearized_lb,
     net_of,
     nominal_pres,
 )
+from milpreach.control.highs.patterns import patterns_of
 from milpreach.core import tolerances
 from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ValidationError
@@ -362,79 +362,6 @@ class CellResult:
     def gap(self) -> float:
         """``upper - lower`` (``inf`` without an incumbent)."""
         return self.upper - self.lower if math.isfinite(self.upper) else math.inf
-
-
-# ====================================================================== activation patterns
-@dataclass
-class _Patterns:
-    """Every activation pattern of one copy on one cell, with its affine trajectory.
-
-    ``M[p, i] u + m[p, i]`` is ``x_i`` under pattern ``p``; ``SA[p] u <= Sb[p]`` says
-    that ``p`` is the pattern at ``u`` (one row per unstable neuron).
-    """
-
-    M: FloatArray  # (P, N + 1, n_x, d)
-    m: FloatArray  # (P, N + 1, n_x)
-    SA: FloatArray  # (P, k, d)
-    Sb: FloatArray  # (P, k)
-
-
-def _patterns(net: Net, x: FloatArray, shift: FloatArray, bounds: CopyBounds) -> _Patterns:
-    """The affine maps of every activation pattern of the unstable neurons of ``bounds``."""
-    N, nu = shift.shape
-    nx, dt = net.nx, net.dt
-    d = N * nu
-    # the unstable neurons of each (step, layer), numbered in that order
-    pre = bounds.pre  # (a view built per access)
-    unstable = [[np.flatnonzero((lo < 0.0) & (hi > 0.0)) for lo, hi in pre[i]] for i in range(N)]
-    k = sum(js.size for step in unstable for js in step)
-    P = 1 << k
-    on_all = ((np.arange(P)[:, None] >> np.arange(k)[None, :]) & 1).astype(bool)  # (P, k): pattern bits
-    M = np.zeros((P, nx, d))
-    m = np.broadcast_to(x, (P, nx)).copy()
-    Ms, ms = [M], [m]
-    SA = np.zeros((P, k, d))
-    Sb = np.zeros((P, k))
-    t0 = 0
-    eye_u = np.eye(nu)
-    for i in range(N):
-        A = np.concatenate([M, np.zeros((P, nu, d))], axis=1)
-        A[:, nx:, i * nu : (i + 1) * nu] = eye_u
-        a = np.concatenate([m, np.broadcast_to(shift[i], (P, nu))], axis=1)
-        for layer in range(net.hidden):
-            A = net.W[layer] @ A
-            a = a @ net.W[layer].T + net.b[layer]
-            lo = pre[i][layer][0]
-            js = unstable[i][layer]
-            mask = np.broadcast_to(lo >= 0.0, (P, lo.size)).copy()
-            if js.size:
-                ts = slice(t0, t0 + js.size)
-                t0 += js.size
-                on = on_all[:, ts]
-                mask[:, js] = on
-                # on: pre >= 0, i.e. -A u <= a; off: pre <= 0, i.e. A u <= -a
-                sign = np.where(on, -1.0, 1.0)
-                SA[:, ts] = sign[:, :, None] * A[:, js]
-                Sb[:, ts] = -sign * a[:, js]
-            A = A * mask[:, :, None]
-            a = a * mask
-        A = net.W[-1] @ A
-        a = a @ net.W[-1].T + net.b[-1]
-        M = M + dt * A
-        m = m + dt * a
-        Ms.append(M)
-        ms.append(m)
-    return _Patterns(np.stack(Ms, axis=1), np.stack(ms, axis=1), SA, Sb)
-
-
-def _region_at(dyn: NNDM, x: FloatArray, shift: FloatArray, u: FloatArray) -> _Patterns:
-    """The affine model of the linear region holding controls ``u``: one pattern, a sign row per neuron.
-
-    :meth:`NNDM.affine_region` of the rollout under ``u + shift`` (a pre-activation of
-    exactly 0 counts as inactive), in the shapes of :class:`_Patterns`.
-    """
-    region = dyn._affine_region(x, np.asarray(u, dtype=np.float64).reshape(shift.shape), shift, None)
-    return _Patterns(region.F[None], region.f[None], region.A[None], region.b[None])
 
 
 # ====================================================================== the search
@@ -1089,7 +1016,7 @@ class CellSearch:
         """
         p, d = self.p, self.d
         keep, live = self._live_copies(cell)
-        pats = [_patterns(self.net, p.x, self.shifts[c], cell.copies[c]) for c in keep]
+        pats = [patterns_of(self.net, p.x, self.shifts[c], cell.copies[c]) for c in keep]
         lo, hi = cell.lo.reshape(-1), cell.hi.reshape(-1)
         # the cost of every nominal pattern, u'Hq u + gq'u + cq: (P0, d, d), (P0, d), (P0,)
         nom = pats[0]

@@ -36,8 +36,8 @@ from milpreach.control.highs.cells import (
     CellProblem,
     CellResult,
     Certification,
-    _region_at,
 )
+from milpreach.control.highs.patterns import region_at
 from milpreach.core import tolerances as tol
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray
@@ -232,7 +232,7 @@ class MilpSearch:
     def _region_qp(self, u: FloatArray) -> tuple[FloatArray | None, float]:
         """The exact optimum over the linear region at ``u`` (every copy's pattern kept)."""
         p = self.p
-        chosen = [(_region_at(p.dyn, p.x, w, u), 0) for w in self.shifts]
+        chosen = [(region_at(p.dyn, p.x, w, u), 0) for w in self.shifts]
         nom, k0 = chosen[0]
         d = self.d
         Hq = np.array(np.kron(np.eye(self.N), p.R), dtype=np.float64)
