@@ -311,8 +311,10 @@ def test_a_coordinate_narrower_than_min_width_is_not_split_whatever_its_weight()
 @pytest.mark.parametrize("seed", [0, 2])
 def test_the_optimum_does_not_depend_on_the_order_of_the_splits(seed: int) -> None:
     problem = problem_of(seed, N=2, hidden=(6, 6))
-    weighted = CellSearch(problem, CellOptions()).run()
-    reversed_search = CellSearch(problem, CellOptions())
+    # batches of 8: a batch of 32 splits this small problem's root into 32 cells in the
+    # first round, whatever the order, and the two searches may coincide
+    weighted = CellSearch(problem, CellOptions(batch=8)).run()
+    reversed_search = CellSearch(problem, CellOptions(batch=8))
     # the last step's controls first: other cells, the same certified optimum
     reversed_search.split_weight = reversed_search.split_weight[::-1].copy()
     other = reversed_search.run()
@@ -652,8 +654,9 @@ def test_backward_substitution_keeps_the_optima_of_recorded_pendulum_steps_with_
     nodes = {"backward": 0, "forward": 0}
     for k, x in enumerate([[0.5, 0.0], [0.52, 0.36], [0.57, 0.71]]):
         problem = _pendulum_problem(np.array(x), k, 3)
-        # (without the linearized bound, whose tangent pass does not use the substitution)
-        res = {s: CellSearch(problem, CellOptions(substitution=s, linearized=None)).run() for s in nodes}
+        # (without the linearized bound, whose tangent pass does not use the substitution, and
+        # in batches of 8, where the cells processed follow the bounds closest to best first)
+        res = {s: CellSearch(problem, CellOptions(substitution=s, linearized=None, batch=8)).run() for s in nodes}
         assert all(r.status is SolveStatus.OPTIMAL for r in res.values())
         assert res["backward"].upper == pytest.approx(res["forward"].upper, rel=1e-7, abs=1e-9)
         for s, r in res.items():
