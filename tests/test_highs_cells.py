@@ -129,8 +129,9 @@ def _root_cell(search: CellSearch) -> _Cell:
 
 def test_the_triangle_bound_is_solved_only_where_the_crown_qp_leaves_the_cell_open() -> None:
     # The root box of a random net has far more than 16 activation patterns: a large cell.
+    # (without the linearized bound: with it, a cell where no row can bind skips CROWN's QP)
     problem = problem_of(0, bound=50.0)
-    options = CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False)
+    options = CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False, linearized=None)
     search = CellSearch(problem, options)
     search.nodes = 1
     crown = search._relaxation_lb(_root_cell(search))
@@ -148,11 +149,26 @@ def test_the_triangle_bound_is_solved_only_where_the_crown_qp_leaves_the_cell_op
     assert search.info["triangle_qps"] == 1
     assert cell.lb >= crown - 1e-6 * (1.0 + abs(crown))
     # the adaptive rule before it switches on: CROWN's QP alone
-    search = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0))
+    search = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0, linearized=None))
     search.nodes = 1
     cell = _root_cell(search)
     search._process(cell, None)
     assert "triangle_qps" not in search.info and cell.lb == pytest.approx(crown)
+
+
+def test_a_cell_where_no_constraint_can_bind_skips_the_crown_qp() -> None:
+    # rows far outside the reachable states and no scenario: with the linearized bound on,
+    # the root's CROWN QP is not solved (the cell is split at once); with it off, it is
+    far = CellSearch(problem_of(0, bound=50.0), CellOptions(qp="clarabel"))
+    far.nodes = 1
+    cell = _root_cell(far)
+    assert far._constraints_idle(cell)
+    solves = far.qp.solves
+    assert far._process(cell, None) == "split" and far.qp.solves == solves
+    near = CellSearch(problem_of(0), CellOptions(qp="clarabel"))
+    assert not near._constraints_idle(_root_cell(near))
+    off = CellSearch(problem_of(0, bound=50.0), CellOptions(qp="clarabel", linearized=None))
+    assert not off._constraints_idle(_root_cell(off))
 
 
 def test_the_adaptive_rule_switches_on_once_the_open_cells_stop_decreasing() -> None:

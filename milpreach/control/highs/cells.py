@@ -812,6 +812,21 @@ class CellSearch:
         G = self.p.G
         return len(self.shifts) == 1 and (G is None or G.shape[0] == 0)
 
+    def _constraints_idle(self, cell: _Cell) -> bool:
+        """True when no constraint can bind on ``cell`` and the linearized bound is on: its relaxation QP is skipped.
+
+        With no live scenario copy, no live nominal row and no ``G`` rows, the relaxation
+        QP only bounds the cost through CROWN's per-coordinate state bounds, which the
+        linearized bound (optimized towards the triangle relaxation's minimum) already
+        did when the cell was made; skipping it costs no soundness (a bound less) and, on
+        the closed loops measured, no cells (benchmarks/README.md, "Design measurements").
+        """
+        G = self.p.G
+        if self.o.linearized is None or not self._convex or (G is not None and G.shape[0]):
+            return False
+        keep, live = self._live_copies(cell)
+        return len(keep) == 1 and not live[0]
+
     def _relaxation_lb(self, cell: _Cell) -> float:
         """The QP over CROWN's linear state bounds of every copy (a certified lower bound)."""
         N, nx, d = self.N, self.net.nx, self.d
@@ -1264,7 +1279,7 @@ class CellSearch:
         if not self._is_leaf(cell):
             n = len(cell.copies)
             raised = False
-            if cell.relaxed < n:
+            if cell.relaxed < n and not self._constraints_idle(cell):
                 cell.relaxed = n
                 bound = self._relaxation_lb(cell)
                 if bound == math.inf:
