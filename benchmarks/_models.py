@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from milpreach.control.problem import RobustTracking
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box
@@ -27,6 +28,34 @@ def random_network(widths: tuple[int, ...], seed: int = 0) -> ReLUNetwork:
     weights = [rng.normal(size=(m, n)) * np.sqrt(2.0 / n) for n, m in itertools.pairwise(widths)]
     biases = [rng.normal(size=m) * 0.1 for m in widths[1:]]
     return ReLUNetwork(weights, biases)
+
+
+def random_tracking(seed: int, N: int, eps: float) -> tuple[RobustTracking, np.ndarray, np.ndarray]:
+    """The random 4-state, 2-control tracking task of issue 15's targets: ``(problem, x0, reference)``.
+
+    Three hidden layers of 24, weights N(0, 1/fan_in), biases 0.3 N(0, 1) (drawn in that
+    order from ``default_rng(seed)``), dt 0.1; Q = Qf = I, R = 0.01 I, X = [-1, 1]^4,
+    U = [-2, 2]^2. A second ``default_rng(seed)`` draws ``x0`` in [-0.5, 0.5]^4 and the
+    reference at +-0.8..1.2 per coordinate: outside X in some, so the state rows bind.
+    """
+    rng = np.random.default_rng(seed)
+    nx, nu = 4, 2
+    widths = [nx + nu, 24, 24, 24, nx]
+    Ws = [rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(len(widths) - 1)]
+    bs = [0.3 * rng.normal(size=widths[i + 1]) for i in range(len(widths) - 1)]
+    prob = RobustTracking(
+        NNDM(ReLUNetwork(Ws, bs), nx, 0.1),
+        Q=np.eye(nx),
+        R=0.01 * np.eye(nu),
+        X=Box.linf(np.zeros(nx), 1.0),
+        U=Box.linf(np.zeros(nu), 2.0),
+        eps=eps,
+        horizon=N,
+    )
+    task = np.random.default_rng(seed)
+    x0 = task.uniform(-0.5, 0.5, nx)
+    ref = task.uniform(0.8, 1.2, nx) * task.choice([-1.0, 1.0], nx)
+    return prob, x0, ref
 
 
 @dataclass(frozen=True)

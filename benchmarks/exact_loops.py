@@ -26,11 +26,9 @@ from typing import Any
 import numpy as np
 
 import milpreach.systems as systems
+from benchmarks._models import random_tracking
 from milpreach.control.mpc import MPC
 from milpreach.control.problem import RobustTracking
-from milpreach.core.network import ReLUNetwork
-from milpreach.core.nndm import NNDM
-from milpreach.core.sets import Box
 
 __all__ = ["loop", "task"]
 
@@ -38,25 +36,8 @@ Refs = Callable[[int, np.ndarray], np.ndarray]
 
 
 def _random_task(seed: int, N: int, near: float | None) -> tuple[RobustTracking, np.ndarray, Refs, float]:
-    rng = np.random.default_rng(seed)
-    widths = [6, 24, 24, 24, 4]
-    Ws = [rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(4)]
-    bs = [rng.normal(size=widths[i + 1]) * 0.3 for i in range(4)]
-    dyn = NNDM(ReLUNetwork(Ws, bs), 4, 0.1)
     eps = 0.2
-    prob = RobustTracking(
-        dyn,
-        Q=np.eye(4),
-        R=0.01 * np.eye(2),
-        Qf=np.eye(4),
-        X=Box.linf(np.zeros(4), 1.0),
-        U=Box.linf(np.zeros(2), 2.0),
-        eps=eps,
-        horizon=N,
-    )
-    draw = np.random.default_rng(seed)
-    x0 = draw.uniform(-0.5, 0.5, 4)
-    target = draw.uniform(0.8, 1.2, 4) * draw.choice([-1.0, 1.0], 4)
+    prob, x0, target = random_tracking(seed, N, eps)
     if near is not None:
         x0 = np.clip(target, -near, near)
     return prob, x0, lambda k, x: np.tile(target, (N + 1, 1)), eps

@@ -28,13 +28,13 @@ import numpy as np
 import scipy.sparse as sp
 
 from benchmarks._config import Config
+from benchmarks._models import random_tracking
 from benchmarks._report import Section, Table
 from benchmarks._timing import timed_once
 from milpreach.control.highs.cells import CellOptions, CellProblem, CellSearch, StateRows
 from milpreach.control.highs.steps import _resolve_qp
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.simulate import violation_tolerance
-from milpreach.core.network import ReLUNetwork
 from milpreach.core.nndm import NNDM
 from milpreach.core.sets import Box
 from milpreach.encoders.encoding import Encoding, encode
@@ -96,25 +96,8 @@ def _tracking(dyn: NNDM, sysm: Any, eps: float, N: int) -> RobustTracking:
 
 
 def _random_case(N: int, seed: int = 0) -> PeerCase:
-    """A 4-state, 2-control NNDM with three hidden layers of 24; task as tests/test_crossval_unseen.py's."""
-    rng = np.random.default_rng(seed)
-    nx, nu = 4, 2
-    widths = [nx + nu, 24, 24, 24, nx]
-    Ws = [rng.normal(size=(widths[i + 1], widths[i])) / np.sqrt(widths[i]) for i in range(len(widths) - 1)]
-    bs = [0.3 * rng.normal(size=widths[i + 1]) for i in range(len(widths) - 1)]
-    dyn = NNDM(ReLUNetwork(Ws, bs), nx, 0.1)
-    prob = RobustTracking(
-        dyn,
-        Q=np.eye(nx),
-        R=0.01 * np.eye(nu),
-        X=Box.linf(np.zeros(nx), 1.0),
-        U=Box.linf(np.zeros(nu), 2.0),
-        eps=0.1,
-        horizon=N,
-    )
-    task = np.random.default_rng(seed)
-    x0 = task.uniform(-0.5, 0.5, nx)
-    ref = task.uniform(0.8, 1.2, nx) * task.choice([-1.0, 1.0], nx)  # ref_scale 1: X binds
+    """The random 3x24 tracking task (:func:`benchmarks._models.random_tracking`) at eps 0.1."""
+    prob, x0, ref = random_tracking(seed, N, 0.1)
     return PeerCase(f"random 4-24x3-4 (seed {seed})", prob, x0, np.tile(ref, (N + 1, 1)))
 
 
