@@ -19,6 +19,7 @@ Each step prints its wall and CPU time, status, cells and gap; the last line the
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Callable
 from typing import Any
@@ -43,30 +44,50 @@ def _random_task(seed: int, N: int, near: float | None) -> tuple[RobustTracking,
     return prob, x0, lambda k, x: np.tile(target, (N + 1, 1)), eps
 
 
-def task(name: str, N: int, near: float | None = None) -> tuple[RobustTracking, np.ndarray, Refs, float]:
-    """The problem, start state, reference callable ``(k, x) -> (N + 1, n_x)`` and eps of a model name."""
+def task(
+    name: str, N: int, near: float | None = None, eps: float | None = None
+) -> tuple[RobustTracking, np.ndarray, Refs, float]:
+    """The problem, start state, reference callable ``(k, x) -> (N + 1, n_x)`` and eps of a model name.
+
+    ``eps`` replaces the model's own perturbation bound when given.
+    """
     if name.startswith("random"):
-        return _random_task(int(name[6:] or 0), N, near)
+        prob, x0, refs, own = _random_task(int(name[6:] or 0), N, near)
+        return _with_eps(prob, eps), x0, refs, own if eps is None else eps
     if name == "pendulum":
         sysm: Any = systems.pendulum()
-        x0, planner, eps = systems.pendulum_initial_states(1, 0)[0], sysm.planner(horizon=N), 1.0
+        x0, planner, own = systems.pendulum_initial_states(1, 0)[0], sysm.planner(horizon=N), 1.0
     elif name == "dubins":
         sysm = systems.dubins_car()
         starts, targets = systems.dubins_tasks(1, 0)
-        x0, planner, eps = starts[0], sysm.planner(targets[0], horizon=N), 1.0
+        x0, planner, own = starts[0], sysm.planner(targets[0], horizon=N), 1.0
     elif name.startswith("unicycle-"):
         starts, targets = systems.unicycle_tasks(1, 0)
         sysm = systems.unicycle(name.split("-", 1)[1], target=targets[0][:2])
-        x0, planner, eps = starts[0], sysm.planner(targets[0][:2], horizon=N), 0.1
+        x0, planner, own = starts[0], sysm.planner(targets[0][:2], horizon=N), 0.1
     else:
         raise SystemExit(f"unknown model {name!r}: pendulum, dubins, unicycle-<size> or random<seed>")
+    eps = eps if eps is not None else own
     prob = RobustTracking(sysm.dyn, Q=sysm.Q, R=sysm.R, Qf=sysm.Qf, X=sysm.X, U=sysm.U, eps=eps, horizon=N)
     return prob, np.asarray(x0, dtype=float), planner, eps
 
 
-def loop(name: str, N: int, steps: int, time_limit: float | None = 60.0, near: float | None = None) -> list[float]:
+def _with_eps(prob: RobustTracking, eps: float | None) -> RobustTracking:
+    if eps is None:
+        return prob
+    return dataclasses.replace(prob, eps=eps)
+
+
+def loop(
+    name: str,
+    N: int,
+    steps: int,
+    time_limit: float | None = 60.0,
+    near: float | None = None,
+    eps: float | None = None,
+) -> list[float]:
     """Run ``steps`` closed-loop exact/highs steps (perturbations uniform in ``+-eps``, seed 1); returns wall times."""
-    prob, x, refs_of, eps = task(name, N, near)
+    prob, x, refs_of, eps = task(name, N, near, eps)
     ctl = MPC(prob, formulation="exact", solver="highs", time_limit=time_limit)
     rng = np.random.default_rng(1)
     walls = []
@@ -95,8 +116,9 @@ def main() -> None:
     ap.add_argument("steps", type=int)
     ap.add_argument("--time-limit", type=float, default=60.0, help="seconds per step (default 60)")
     ap.add_argument("--near", type=float, default=None, help="random models: start at the reference clipped to +-NEAR")
+    ap.add_argument("--eps", type=float, default=None, help="perturbation bound instead of the model's own")
     args = ap.parse_args()
-    loop(args.model, args.horizon, args.steps, args.time_limit, args.near)
+    loop(args.model, args.horizon, args.steps, args.time_limit, args.near, args.eps)
 
 
 if __name__ == "__main__":

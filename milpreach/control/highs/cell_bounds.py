@@ -54,7 +54,7 @@ class Net:
 class BoundsBatch:
     """The arrays of one :func:`cell_bounds` call, ``(B, ...)``, shared by its :class:`CopyBounds` views."""
 
-    __slots__ = ("lins", "pres", "shi", "slo", "stacked")
+    __slots__ = ("lins", "memo", "pres", "shi", "slo", "stacked")
 
     def __init__(
         self,
@@ -65,6 +65,8 @@ class BoundsBatch:
         stacked: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
     ) -> None:
         self.pres, self.slo, self.shi, self.lins, self.stacked = pres, slo, shi, lins, stacked
+        # arrays a caller derives from the whole batch once, for every cell that asks
+        self.memo: dict[str, FloatArray] = {}
 
 
 class CopyBounds:

@@ -80,6 +80,7 @@ from milpreach.control.highs.cell_bounds import (
     nominal_pres,
 )
 from milpreach.control.highs.patterns import patterns_of
+from milpreach.control.highs.rows import RowStack, StateRows
 from milpreach.core import tolerances
 from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ValidationError
@@ -92,22 +93,6 @@ __all__ = ["CellOptions", "CellProblem", "CellResult", "CellSearch", "Certificat
 
 
 # ====================================================================== problem data
-@dataclass(frozen=True, eq=False)
-class StateRows:
-    """The constraint ``H x_i <= h`` on the predicted state ``x_i`` (``1 <= i <= N``).
-
-    Attributes
-    ----------
-    H : ndarray, shape ``(k, n_x)``
-    h : ndarray, shape ``(k,)``
-    step : int
-    """
-
-    H: FloatArray
-    h: FloatArray
-    step: int
-
-
 @dataclass(frozen=True, eq=False)
 class CellProblem:
     r"""One step problem for the cell search (the module docstring's problem).
@@ -488,6 +473,8 @@ class CellSearch:
         # taken relative to the root box and weighted by sqrt(N - i) (see _bisect)
         self.split_weight = readonly(np.repeat(np.sqrt(np.arange(N, 0, -1, dtype=np.float64)), nu))
         self._coordinate_box = self._coordinate_rows()
+        # the nominal copy's rows and every scenario copy's, stacked (see _live_rows)
+        self._rows = (RowStack(problem.nominal_rows), RowStack(problem.scenario_rows))
         self.upper = math.inf
         self.best: FloatArray | None = None
         self.best_error = 0.0
@@ -757,14 +744,12 @@ class CellSearch:
         out = self._controls_infeasible(lo, hi)
         tol = self.p.feas_tol
         for c in range(len(bounds[0]) if B else 0):
-            copies = [b[c] for b in bounds]
-            rows = self.p.nominal_rows if c == 0 else self.p.scenario_rows
-            if not rows:
+            stack = self._rows[0] if c == 0 else self._rows[1]
+            if not len(stack):
                 continue
-            slo, shi = gather(copies, "slo"), gather(copies, "shi")  # (B, N, n_x)
-            for r in rows:
-                low = slo[:, r.step - 1] @ np.maximum(r.H, 0.0).T + shi[:, r.step - 1] @ np.minimum(r.H, 0.0).T
-                out |= np.any(low > r.h + tol, axis=1)
+            copies = [b[c] for b in bounds]
+            low = stack.lower(gather(copies, "slo"), gather(copies, "shi"))  # (B, R)
+            out |= np.any(low > stack.h + tol, axis=1)
         return out
 
     def _controls_infeasible(self, lo: FloatArray, hi: FloatArray) -> Any:
@@ -787,16 +772,17 @@ class CellSearch:
         """
         out: list[list[StateRows]] = []
         for c, cb in enumerate(copies):
-            live = []
-            for r in self.p.nominal_rows if c == 0 else self.p.scenario_rows:
-                Hp, Hn = np.maximum(r.H, 0.0), np.minimum(r.H, 0.0)
-                up = Hp @ cb.shi[r.step - 1] + Hn @ cb.slo[r.step - 1]
-                keep = up > r.h
-                if keep.all():
-                    live.append(r)
-                elif keep.any():
-                    live.append(StateRows(r.H[keep], r.h[keep], r.step))
-            out.append(live)
+            stack = self._rows[0] if c == 0 else self._rows[1]
+            if not len(stack):
+                out.append([])
+                continue
+            # one product over the copy's whole batch, kept with it: each of its cells asks
+            key = "live_rows_nominal" if c == 0 else "live_rows_scenario"
+            live = cb.batch.memo.get(key)
+            if live is None:
+                live = cb.batch.memo[key] = stack.upper(cb.batch.slo, cb.batch.shi) > stack.h
+            keep = live[cb.k]
+            out.append(stack.select(keep) if keep.any() else [])
         return out
 
     def _live_copies(self, cell: _Cell) -> tuple[list[int], list[list[StateRows]]]:
