@@ -218,7 +218,7 @@ class CellOptions:
         split again (a leaf that cannot be closed there leaves its bound in the gap).
     batch : int
         Cells taken from the queue at a time (best first); their children are bounded in
-        one batched CROWN call (default 32; up to 4x as many while more than 8x as many
+        one batched CROWN call (default 64; up to 4x as many while more than 8x as many
         cells are queued: larger batches amortize CROWN). A round of a small frontier
         bisects its cells into about 4x this many children, so the first rounds also
         spread many cells over the box and their relaxations' minimizers give the first
@@ -255,7 +255,7 @@ class CellOptions:
     node_limit: int | None = None
     qp: str = "highs"
     min_width: float = 1e-9
-    batch: int = 32
+    batch: int = 64
     triangle_after: int | None = 8000
     triangle_adaptive: bool = True
     substitution: str = "backward"
