@@ -11,13 +11,8 @@ import scipy.sparse as sp
 from conftest import seeded_nndm
 
 from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres
-from milpreach.control.highs.cells import (
-    CellOptions,
-    CellProblem,
-    CellSearch,
-    StateRows,
-    _Cell,
-)
+from milpreach.control.highs.cell_problem import CellProblem, StateRows
+from milpreach.control.highs.cells import CellOptions, CellSearch, _Cell
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.milp.status import SolveStatus

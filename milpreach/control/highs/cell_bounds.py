@@ -297,7 +297,7 @@ def linearized_lb(
     below on the cell by one backward CROWN pass from :math:`x_N` to :math:`x_0`, through
     every step's network with the cell's per-step relaxations (``pres``): a single row
     whose relaxation choices follow its own signs, where the coordinate bounds of the
-    relaxation QP (the cell search's ``_relaxation_lb``) choose per state coordinate and
+    relaxation QP (:meth:`~milpreach.control.highs.cell_qps.CellQPs.crown_qp_lb`) choose per state coordinate and
     lose the cancellations between coordinates and steps. With ``R`` diagonal (else its
     least eigenvalue, :math:`u^\top R u \ge \lambda |u|^2`) the control cost and the
     pass's linear term in :math:`u` separate: the bound is closed form.

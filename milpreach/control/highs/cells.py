@@ -18,9 +18,10 @@ module splits the box into cells:
 - a cell's lower bound comes from CROWN's linear bounds of the states
   (:math:`\underline A u + \underline a \le y \le \overline A u + \overline a`): in closed
   form by coordinate when the weights are diagonal and the rows bound coordinates
-  (:meth:`CellSearch._separable_lb`), else as a convex QP; every bound is certified by
-  weak duality or convexity (:func:`~milpreach.solvers.qp.certified_lower_bound`),
-  so no solver tolerance can make it unsound;
+  (:meth:`~milpreach.control.highs.cell_qps.CellQPs.separable_lb`), else as a convex QP;
+  every bound is certified by weak duality or convexity
+  (:func:`~milpreach.solvers.qp.certified_lower_bound`), so no solver tolerance can make
+  it unsound;
 - a second bound linearizes the cost at a trajectory (a convex cost lies above its
   tangent) and bounds the tangent, one linear function of the whole trajectory, by a
   single CROWN pass from :math:`x_N` back to :math:`x_0`
@@ -40,7 +41,7 @@ module splits the box into cells:
 - once the open cells stop decreasing after thousands of cells (deep networks, where
   CROWN's per-coordinate bounds stay loose on small cells), a cell too large for a leaf
   that CROWN's QP leaves open is bounded by the QP over the triangle relaxation of all its
-  neurons (:meth:`CellSearch._triangle_lb`), certified the same way;
+  neurons (:meth:`~milpreach.control.highs.cell_qps.CellQPs.triangle_qp_lb`), certified the same way;
 - the minimizers of the cells' relaxations are tried as incumbents (primal heuristic).
 
 A leaf's best point is offered to a *certifier* (the adversary of the ``exact``
@@ -50,6 +51,11 @@ tolerance of the smallest open lower bound: a global optimum with a certified ga
 big-M MIQP's own answer (the tests compare the two), at a small fraction of its time on
 the shipped models (the big-M disjunction over the whole box makes HiGHS's relaxation
 weak; on a cell most neurons are stable).
+
+The module holds the search (queue, splits, incumbents, limits); the problem and its
+cost are in :mod:`~milpreach.control.highs.cell_problem`, CROWN's bounds of a batch of
+cells in :mod:`~milpreach.control.highs.cell_bounds`, and the QP bounds and the leaves'
+exact solve in :mod:`~milpreach.control.highs.cell_qps`.
 
 References
 ----------
@@ -66,10 +72,9 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from milpreach.control.highs.cell_bounds import (
     CopyBounds,
@@ -79,123 +84,18 @@ from milpreach.control.highs.cell_bounds import (
     net_of,
     nominal_pres,
 )
-from milpreach.control.highs.patterns import patterns_of
-from milpreach.control.highs.rows import RowStack, StateRows
-from milpreach.core import tolerances
+from milpreach.control.highs.cell_problem import CellProblem, RowStack, StateRows, StepCost
+from milpreach.control.highs.cell_qps import CellQPs
 from milpreach.core.blas import blas_single_threaded
 from milpreach.core.errors import ValidationError
-from milpreach.core.nndm import NNDM
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.milp.status import SolveStatus
-from milpreach.solvers.qp import SmallQP, box_lower_bounds, sparse_qp_lower_bound
+from milpreach.solvers.qp import SmallQP
 
-__all__ = ["CellOptions", "CellProblem", "CellResult", "CellSearch", "Certification", "StateRows"]
+__all__ = ["CellOptions", "CellResult", "CellSearch", "Certification"]
 
 
 # ====================================================================== problem data
-@dataclass(frozen=True, eq=False)
-class CellProblem:
-    r"""One step problem for the cell search (the module docstring's problem).
-
-    Attributes
-    ----------
-    dyn : NNDM
-    x : ndarray, shape ``(n_x,)``
-        The current state ``x_k`` (a point).
-    refs : ndarray, shape ``(N + 1, n_x)``
-    Q, Qf : ndarray, shape ``(n_x, n_x)``
-    R : ndarray, shape ``(n_u, n_u)``
-    lower, upper : ndarray, shape ``(N, n_u)``
-        The control box :math:`C_0` of each step.
-    nominal_rows : tuple of StateRows
-        Rows on the nominal states :math:`\hat x_i`.
-    scenario_rows : tuple of StateRows
-        Rows on every scenario copy :math:`x(\hat u, w^s)`.
-    G : ndarray, shape ``(m, N n_u)``
-    g : ndarray, shape ``(m,)``
-        Rows on the stacked controls.
-    feas_tol : float
-        A candidate is feasible when it violates no row by more than this; the QPs that
-        produce candidates tighten their rows by a tenth of it.
-    """
-
-    dyn: NNDM
-    x: FloatArray
-    refs: FloatArray
-    Q: FloatArray
-    Qf: FloatArray
-    R: FloatArray
-    lower: FloatArray
-    upper: FloatArray
-    nominal_rows: tuple[StateRows, ...] = ()
-    scenario_rows: tuple[StateRows, ...] = ()
-    G: FloatArray | None = None
-    g: FloatArray | None = None
-    feas_tol: float = 1e-9
-
-    @property
-    def horizon(self) -> int:
-        """``N``."""
-        return int(self.refs.shape[0] - 1)
-
-    @property
-    def n_vars(self) -> int:
-        """``N n_u``, the number of decision variables."""
-        return int(self.lower.size)
-
-    def stage_weights(self) -> list[FloatArray]:
-        """The state weights of ``x_1..x_N``: ``Q, ..., Q, Qf``."""
-        N = self.horizon
-        return [self.Qf if i == N else self.Q for i in range(1, N + 1)]
-
-    def rollout(self, u: FloatArray, shift: FloatArray | None = None) -> FloatArray:
-        """States ``x_0..x_N`` under controls ``u + shift``, shape ``(N + 1, n_x)``."""
-        us = u.reshape(self.lower.shape)
-        return self.dyn.rollout(self.x, us if shift is None else us + shift)
-
-    def batch_cost(self, us: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """The step objective of each row of ``us`` ``(B, N n_u)``, and the rollouts ``(B, N + 1, n_x)``.
-
-        One batched rollout; the same values as :meth:`cost` row by row.
-        """
-        U = us.reshape(-1, *self.lower.shape)
-        xs = self.dyn.rollout(self.x, U)
-        e = xs - self.refs
-        N = self.horizon
-        Qs = [self.Q] * N + [self.Qf]
-        cost = sum(np.einsum("bi,ij,bj->b", e[:, i], Qs[i], e[:, i]) for i in range(N + 1))
-        return cost + np.einsum("bki,ij,bkj->b", U, self.R, U), xs
-
-    def cost(self, u: FloatArray, xs: FloatArray | None = None) -> float:
-        """The step objective at controls ``u`` (stacked ``(N n_u,)`` or ``(N, n_u)``)."""
-        us = u.reshape(self.lower.shape)
-        xs = self.rollout(u) if xs is None else xs
-        total = 0.0
-        for i in range(self.horizon):
-            e = xs[i] - self.refs[i]
-            total += float(e @ self.Q @ e + us[i] @ self.R @ us[i])
-        e = xs[-1] - self.refs[-1]
-        return total + float(e @ self.Qf @ e)
-
-    def violation(self, u: FloatArray, scenarios: Sequence[FloatArray] = (), xs: FloatArray | None = None) -> float:
-        """Worst violation of the control box, ``G u <= g`` and the rows of the nominal and scenario copies.
-
-        ``xs`` is the nominal rollout at ``u`` when the caller has it (``(N + 1, n_x)``).
-        """
-        v = u.reshape(-1)
-        worst = float(max(np.max(self.lower.reshape(-1) - v), np.max(v - self.upper.reshape(-1))))
-        if self.G is not None and self.g is not None and self.G.shape[0]:
-            worst = max(worst, float(np.max(self.G @ v - self.g)))
-        xs = self.rollout(v) if xs is None else xs
-        for r in self.nominal_rows:
-            worst = max(worst, float(np.max(r.H @ xs[r.step] - r.h)))
-        for w in scenarios:
-            xw = self.rollout(v, w)
-            for r in self.scenario_rows:
-                worst = max(worst, float(np.max(r.H @ xw[r.step] - r.h)))
-        return worst
-
-
 @dataclass(frozen=True)
 class CellOptions:
     """Options of the cell search.
@@ -224,8 +124,9 @@ class CellOptions:
         spread many cells over the box and their relaxations' minimizers give the first
         incumbents (benchmarks/README.md, "Design measurements").
     triangle_after : int or None
-        No cell is bounded by the triangle relaxation QP (:meth:`CellSearch._triangle_lb`:
-        every neuron of every live copy, several times a cell's other work) within the
+        No cell is bounded by the triangle relaxation QP
+        (:meth:`~milpreach.control.highs.cell_qps.CellQPs.triangle_qp_lb`: every neuron
+        of every live copy, several times a cell's other work) within the
         first this many cells; None: never. Steps that close within them (nearly all)
         never pay for it.
     triangle_adaptive : bool
@@ -396,45 +297,6 @@ _TRIANGLE_SHARE = 0.1
 _FRONTIER_WINDOW = 2048
 
 
-class _Weights(NamedTuple):
-    """The cost weights of a step problem in the shapes the search uses."""
-
-    W_stack: FloatArray  # Q, ..., Q, Qf stacked, (N, n_x, n_x)
-    Rb: FloatArray  # R's block diagonal, (N n_u, N n_u)
-    lam_R: float  # least eigenvalue of Rb
-    lam_Q: list[float]  # least eigenvalue of each stage weight
-    diag_Q: list[bool]
-    diag_R: bool
-    q_flat: FloatArray  # the stage weights' diagonals, concatenated, (N n_x,)
-
-
-# Per-controller constants, computed once instead of at every step (each CellSearch is one
-# step): keyed by the weights' bytes and the horizon, and by the NNDM (weakly).
-_WEIGHTS: dict[tuple[bytes, bytes, bytes, tuple[int, ...], int], _Weights] = {}
-_CACHE_SIZE = 32
-
-
-def _weights_of(Q: FloatArray, Qf: FloatArray, R: FloatArray, N: int, nx: int) -> _Weights:
-    """The stage weights stacked ``(N, n_x, n_x)``, ``R``'s block diagonal, their least eigenvalues and diagonality."""
-    key = (Q.tobytes(), Qf.tobytes(), R.tobytes(), (*Q.shape, *R.shape), N)
-    if key not in _WEIGHTS:
-        weights = [Qf if i == N else Q for i in range(1, N + 1)]
-        Rb = np.asarray(np.kron(np.eye(N), R), dtype=np.float64)
-        value = _Weights(
-            W_stack=readonly(np.stack(weights)) if weights else np.zeros((0, nx, nx)),
-            Rb=readonly(Rb),
-            lam_R=float(np.linalg.eigvalsh(Rb).min()) if Rb.size else 0.0,
-            lam_Q=[float(np.linalg.eigvalsh(W).min()) for W in weights],
-            diag_Q=[bool(np.allclose(W, np.diag(np.diag(W)))) for W in weights],
-            diag_R=bool(np.allclose(Rb, np.diag(np.diag(Rb)))),
-            q_flat=readonly(np.concatenate([np.diag(W) for W in weights])) if weights else np.zeros(0),
-        )
-        if len(_WEIGHTS) >= _CACHE_SIZE:
-            _WEIGHTS.clear()
-        _WEIGHTS[key] = value
-    return _WEIGHTS[key]
-
-
 class CellSearch:
     """Branch and bound over control cells for one :class:`CellProblem`.
 
@@ -456,23 +318,15 @@ class CellSearch:
         for w in scenarios:
             self._add_shift(np.asarray(w, dtype=np.float64).reshape(N, nu))
         self.qp = SmallQP(options.qp)
-        self.weights = problem.stage_weights()
-        e0 = problem.x - problem.refs[0]
-        self.c0 = float(e0 @ problem.Q @ e0)
-        k = _weights_of(problem.Q, problem.Qf, problem.R, N, self.net.nx)
-        self._W_stack, self.Rb, self.lam_R, self._q_flat = k.W_stack, k.Rb, k.lam_R, k.q_flat
-        self.lam_Q, self.diag_Q, self.diag_R = k.lam_Q, k.diag_Q, k.diag_R
-        # the linearized bound needs convex stage costs (a tangent below the cost); the
-        # controllers' weights are checked PSD, a CellProblem built by hand may not be
-        scale = max(1.0, float(np.abs(problem.R).max()), *(float(np.abs(W).max()) for W in self.weights))
-        self._convex = min([*self.lam_Q, self.lam_R]) >= -tolerances.PSD * scale
-        # the linearized bound's control weights: R's diagonal, else its least eigenvalue
-        self._r_diag = np.diag(self.Rb) if self.diag_R else np.full(self.d, max(self.lam_R, 0.0))
+        self.cost = StepCost(problem)
+        self.qps = CellQPs(problem, self.net, self.cost, self.qp)
+        self.weights, self.c0, self._r_diag = self.cost.weights, self.cost.c0, self.cost.r_diag
+        # the linearized bound needs convex stage costs (a tangent below the cost)
+        self._convex = self.cost.convex
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
         # u_i drives the neurons of steps i..N-1 (N - i of them): the widest coordinate is
         # taken relative to the root box and weighted by sqrt(N - i) (see _bisect)
         self.split_weight = readonly(np.repeat(np.sqrt(np.arange(N, 0, -1, dtype=np.float64)), nu))
-        self._coordinate_box = self._coordinate_rows()
         # the nominal copy's rows and every scenario copy's, stacked (see _live_rows)
         self._rows = (RowStack(problem.nominal_rows), RowStack(problem.scenario_rows))
         self.upper = math.inf
@@ -553,26 +407,6 @@ class CellSearch:
         )
         return [flat[k * S : (k + 1) * S] for k in range(B)]
 
-    def _box_lbs(self, lo: FloatArray, hi: FloatArray, noms: Sequence[CopyBounds]) -> FloatArray:
-        """Cost bounds ``(B,)`` of cells ``(B, N, n_u)`` from the nominal state boxes alone (cheap: every new cell)."""
-        B = lo.shape[0]
-        slo = gather(noms, "slo")  # (B, N, n_x)
-        shi = gather(noms, "shi")
-        ref = self.p.refs[1:]
-        dist = np.maximum(0.0, np.maximum(slo - ref, ref - shi))
-        lb = np.full(B, self.c0)
-        for i in range(self.N):
-            if self.diag_Q[i]:
-                lb += (dist[:, i] ** 2) @ np.diag(self.weights[i])
-            else:
-                lb += self.lam_Q[i] * (dist[:, i] ** 2).sum(axis=1)
-        du = np.maximum(0.0, np.maximum(lo.reshape(B, -1), -hi.reshape(B, -1)))
-        if self.diag_R:
-            lb += (du**2) @ np.diag(self.Rb)
-        else:
-            lb += self.lam_R * (du**2).sum(axis=1)
-        return lb
-
     def _linearized_lbs(
         self, lo: FloatArray, hi: FloatArray, noms: Sequence[CopyBounds], warm: tuple[FloatArray, FloatArray] | None
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -606,132 +440,11 @@ class CellSearch:
             slopes,
         )
 
-    def _coordinate_rows(self) -> tuple[FloatArray, FloatArray] | None:
-        """The nominal rows as intervals ``(N, n_x)`` per coordinate, or None.
-
-        Available when every weight is diagonal and every nominal row bounds one coordinate
-        (the benchmarks: ``Q`` diagonal, ``X`` a box); the cost bound of a cell then
-        separates by coordinate (:meth:`_separable_lb`).
-        """
-        if not all(self.diag_Q):
-            return None
-        lo = np.full((self.N, self.net.nx), -np.inf)
-        hi = np.full((self.N, self.net.nx), np.inf)
-        for r in self.p.nominal_rows:
-            for row, h in zip(r.H, r.h, strict=True):
-                nz = np.flatnonzero(row)
-                if nz.size != 1:
-                    return None
-                j, a = int(nz[0]), float(row[nz[0]])
-                if a > 0:
-                    hi[r.step - 1, j] = min(hi[r.step - 1, j], h / a)
-                else:
-                    lo[r.step - 1, j] = max(lo[r.step - 1, j], h / a)
-        return lo, hi
-
     def _separable_lb(
         self, lo: FloatArray, hi: FloatArray, noms: Sequence[CopyBounds]
     ) -> tuple[FloatArray, FloatArray]:
-        r"""Cost bounds of a batch of cells ``(B, N, n_u)`` from CROWN's linear state bounds, vectorized.
-
-        With diagonal weights and coordinate rows, for fixed ``u`` the best states inside
-        CROWN's bounds are the references clipped to
-        :math:`[a(u), b(u)] = [\max(\underline A u + \underline a, l),\ \min(\overline A u + \overline a, h)]`
-        (``l, h`` the state box and the rows), so the relaxation's optimum is
-        :math:`\min_{u \in C} \varphi(u)` with
-
-        .. math:: \varphi(u) = c_0 + \sum q\,[\max(0, a(u) - r)^2 + \max(0, r - b(u))^2] + u^\top R u,
-
-        a convex piecewise quadratic (``a`` is convex, ``b`` concave). A few projected
-        Newton steps approach its minimizer :math:`\bar u`, and the tangent plane there gives
-        the bound :math:`\varphi(\bar u) + \min_{u \in C} \partial\varphi(\bar u)^\top (u - \bar u)`,
-        valid wherever the iterations stopped (convexity).
-
-        Returns the bounds ``(B,)`` and, per cell, whether they are the relaxation QP's
-        bound: true when no row can bind inside the cell (:math:`a \le b` on all of it),
-        so that the QP would add nothing.
-        """
-        assert self._coordinate_box is not None
-        xlo, xhi = self._coordinate_box
-        B, d, N = lo.shape[0], self.d, self.N
-        K = N * self.net.nx
-        # the N steps' coordinates flattened into one axis of K = N n_x state coordinates
-        Ll = gather(noms, "stacked", 0).reshape(B, K, d)
-        ll = gather(noms, "stacked", 1).reshape(B, K)
-        Lu = gather(noms, "stacked", 2).reshape(B, K, d)
-        lu = gather(noms, "stacked", 3).reshape(B, K)
-        box_lo = np.maximum(gather(noms, "slo"), xlo).reshape(B, K)
-        box_hi = np.minimum(gather(noms, "shi"), xhi).reshape(B, K)
-        q = self._q_flat
-        ref = self.p.refs[1:].reshape(K)
-        ulo, uhi = lo.reshape(B, d), hi.reshape(B, d)
-        Rb = self.Rb
-        uc, ur = (ulo + uhi) / 2.0, (uhi - ulo) / 2.0
-        low_max = (Ll @ uc[:, :, None])[:, :, 0] + (np.abs(Ll) @ ur[:, :, None])[:, :, 0] + ll
-        up_min = (Lu @ uc[:, :, None])[:, :, 0] - (np.abs(Lu) @ ur[:, :, None])[:, :, 0] + lu
-        inside = np.all((low_max <= box_hi) & (up_min >= box_lo), axis=1)
-
-        # both sides in one system of 2K rows: the upper side negated, max(0, r - min(b, h)) =
-        # max(0, max(-b, -h) - (-r)), so that every row reads max(0, max(L u + l, box) - ref)
-        L2 = np.concatenate([Ll, -Lu], axis=1)  # (B, 2K, d)
-        l2 = np.concatenate([ll, -lu], axis=1)
-        box2 = np.concatenate([box_lo, -box_hi], axis=1)
-        ref2 = np.concatenate([ref, -ref])
-        q2 = np.concatenate([q, q])
-        L2T = L2.transpose(0, 2, 1)
-        R2 = 2.0 * Rb
-
-        def parts(u: FloatArray) -> tuple[FloatArray, FloatArray]:
-            # u is (..., B, d): the line search evaluates several candidates per cell at once;
-            # returns phi and, per row, its error e (0 where the box, not the bound, binds)
-            y = (L2 @ u[..., None])[..., 0] + l2
-            e = np.maximum(0.0, np.maximum(y, box2) - ref2)
-            val = self.c0 + (q2 * e * e).sum(axis=-1) + ((u @ Rb) * u).sum(axis=-1)
-            return val, e * (y > box2)
-
-        def phi(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-            val, e = parts(u)
-            w = 2.0 * q2 * e
-            grad = (w[:, None, :] @ L2)[:, 0] + u @ R2
-            hess = (L2T * (2.0 * q2 * (e > 0))[:, None, :]) @ L2
-            return val, grad, hess + R2
-
-        cut = self.upper - self.gap_tol()
-        u = (ulo + uhi) / 2.0
-        val, grad, hess = phi(u)
-        eye = np.eye(d)
-        steps = np.array([1.0, 0.5, 0.25, 0.1])[:, None, None]
-        rows = np.arange(B)
-        # a cell whose line search found nothing would find nothing again (same point)
-        stuck = np.zeros(B, dtype=bool)
-        for _ in range(8):
-            # phi is C^1 (squared hinges): at its minimizer over the box the tangent-plane
-            # bound equals phi, so a cell whose bound is within rounding of phi is done
-            # (this saves the last round, which only confirmed it: 3-4 rounds -> 2-3); so
-            # is a cell whose bound already prunes it
-            gap = -np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1)
-            if np.all(stuck | (gap <= 1e-12 * (1.0 + np.abs(val))) | (val - gap >= cut)):
-                break
-            # Newton on the coordinates not pinned at a bound by their gradient
-            pinned = ((u <= ulo) & (grad > 0)) | ((u >= uhi) & (grad < 0))
-            mask = pinned[:, :, None] | pinned[:, None, :]
-            reg = 1e-12 * (1.0 + np.abs(hess).max(axis=(1, 2)))[:, None, None]
-            Hf = np.where(mask, 0.0, hess) + eye * (pinned[:, :, None] + reg)
-            step = -np.linalg.solve(Hf, np.where(pinned, 0.0, grad)[:, :, None])[:, :, 0]
-            # the four step lengths of the line search, evaluated together: (4, B, d)
-            cand = np.clip(u + steps * step, ulo, uhi)
-            cv = parts(cand)[0]
-            pick = np.argmin(cv, axis=0)
-            best_val = cv[pick, rows]
-            better = best_val < val
-            if not np.any(better & (best_val < val - 1e-15 * (1.0 + np.abs(val)))):
-                break
-            stuck |= ~better
-            u = np.where(better[:, None], cand[pick, rows], u)
-            val, grad, hess = phi(u)
-        bound = np.asarray(val + np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1), dtype=np.float64)
-        # the relaxation's minimizers: the primal heuristic of _new_cells tries them
-        self._sep_points = u
+        """:meth:`CellQPs.separable_lb` of cells ``(B, N, n_u)``; its iterates are kept for the primal heuristic."""
+        bound, inside, self._sep_points = self.qps.separable_lb(lo, hi, noms, self.upper - self.gap_tol())
         return bound, inside
 
     def _infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray, copies: Sequence[CopyBounds]) -> bool:
@@ -814,273 +527,35 @@ class CellSearch:
         return len(keep) == 1 and not live[0]
 
     def _relaxation_lb(self, cell: _Cell) -> float:
-        """The QP over CROWN's linear state bounds of every copy (a certified lower bound)."""
-        N, nx, d = self.N, self.net.nx, self.d
+        """:meth:`CellQPs.crown_qp_lb` over the copies that matter on ``cell``."""
         keep, live = self._live_copies(cell)
-        copies = [cell.copies[c] for c in keep]
-        n_copies = len(copies)
-        nv = d + n_copies * N * nx
-        H = np.zeros((nv, nv))
-        g = np.zeros(nv)
-        const = self.c0
-        H[:d, :d] = self.Rb
-        for i in range(N):
-            sl = slice(d + i * nx, d + (i + 1) * nx)
-            W, r = self.weights[i], self.p.refs[i + 1]
-            H[sl, sl] = W
-            g[sl] = -2.0 * W @ r
-            const += float(r @ W @ r)
-        rows: list[FloatArray] = []
-        rhs: list[FloatArray] = []
-        ylo, yhi = [], []
-        eye = np.eye(nx)
-        for c, cb in enumerate(copies):
-            base = d + c * N * nx
-            for i in range(N):
-                Ll, ll, Lu, lu = cb.lins[i]
-                cols = slice(base + i * nx, base + (i + 1) * nx)
-                R1 = np.zeros((nx, nv))
-                R1[:, :d] = Ll
-                R1[:, cols] = -eye
-                R2 = np.zeros((nx, nv))
-                R2[:, :d] = -Lu
-                R2[:, cols] = eye
-                rows += [R1, R2]
-                rhs += [-ll, lu]
-            for r in live[c]:
-                R3 = np.zeros((r.H.shape[0], nv))
-                R3[:, base + (r.step - 1) * nx : base + r.step * nx] = r.H
-                rows.append(R3)
-                rhs.append(r.h)
-            ylo.append(cb.slo.reshape(-1))
-            yhi.append(cb.shi.reshape(-1))
-        G, gg = self.p.G, self.p.g
-        if G is not None and gg is not None and G.shape[0]:
-            R4 = np.zeros((G.shape[0], nv))
-            R4[:, :d] = G
-            rows.append(R4)
-            rhs.append(gg)
-        lo = np.concatenate([cell.lo.reshape(-1), *ylo])
-        hi = np.concatenate([cell.hi.reshape(-1), *yhi])
-        A = np.concatenate(rows) if rows else np.zeros((0, nv))
-        b = np.concatenate(rhs) if rhs else np.zeros(0)
-        out = self.qp.solve(H, g, const, lo, hi, A, b)
-        return out.lower
+        return self.qps.crown_qp_lb(cell.lo, cell.hi, [cell.copies[c] for c in keep], live)
 
     def _triangle_lb(self, cell: _Cell) -> float:
-        r"""The QP over the triangle relaxation of every neuron of every live copy (a certified lower bound).
-
-        Variables: the controls, every hidden layer's activations and every state of every
-        live copy. A stable neuron is affine (or zero); an unstable one (pre-activation
-        :math:`z_j \in [l_j, h_j]` on the cell, :math:`l_j < 0 < h_j`) has
-        :math:`y_j \in [0, h_j]`, :math:`y_j \ge z_j` and
-        :math:`y_j \le h_j (z_j - l_j) / (h_j - l_j)`, the convex hull of the ReLU on that
-        interval (Ehlers, ATVA 2017). With the cost, the live rows of every copy and ``G``
-        this is one sparse convex QP whose minimum is at most the cell's: much tighter
-        than CROWN's per-coordinate linear bounds on deep networks (their bounds of the
-        coordinates and of the steps cannot all be attained at once). Every
-        bound is finite (activations in their pre-activation bounds, states in their
-        boxes), so the certified bound of :func:`sparse_qp_lower_bound` applies.
-        """
-        p, N, nu, d = self.p, self.N, self.nu, self.d
-        net, nx, dt = self.net, self.net.nx, self.net.dt
+        """:meth:`CellQPs.triangle_qp_lb` over the copies that matter on ``cell``; its minimizer is offered."""
         keep, live = self._live_copies(cell)
-        lo_v: list[FloatArray] = [cell.lo.reshape(-1)]
-        hi_v: list[FloatArray] = [cell.hi.reshape(-1)]
-        ineq: list[tuple[Any, Any, FloatArray]] = []  # (row ids, col ids, values) blocks
-        rhs_in: list[FloatArray] = []
-        eq: list[tuple[Any, Any, FloatArray]] = []
-        rhs_eq: list[FloatArray] = []
-        n_in = n_eq = 0
-        ncol = d
-        quad: list[tuple[int, FloatArray, FloatArray]] = []  # (first column, W, reference) of the nominal states
-
-        def block(dst: list[tuple[Any, Any, FloatArray]], r0: int, cols: Any, M: FloatArray) -> None:
-            rr, cc = np.nonzero(M)
-            dst.append((r0 + rr, cols[cc], M[rr, cc]))
-
-        u_cols = np.arange(d)
-        for c, live_rows in zip(keep, live, strict=True):
-            cb, shift = cell.copies[c], self.shifts[c]
-            cb_pre = cb.pre
-            x_cols: FloatArray | None = None  # columns of x_i (None: x_0, a constant)
-            for i in range(N):
-                ui = u_cols[i * nu : (i + 1) * nu]
-                W0 = net.W[0]
-                if x_cols is None:
-                    in_cols, Win = ui, W0[:, nx:]
-                    const = W0[:, :nx] @ p.x + W0[:, nx:] @ shift[i] + net.b[0]
-                else:
-                    in_cols, Win = np.concatenate([x_cols, ui]), W0
-                    const = W0[:, nx:] @ shift[i] + net.b[0]
-                for layer in range(net.hidden):
-                    if layer:
-                        Win, const = net.W[layer], net.b[layer].copy()
-                    lo, hi = cb_pre[i][layer]
-                    n_l = lo.size
-                    a_cols = ncol + np.arange(n_l)
-                    ncol += n_l
-                    on, off = lo >= 0.0, hi <= 0.0
-                    unst = ~on & ~off
-                    lo_v.append(np.where(on, lo, 0.0))
-                    hi_v.append(np.maximum(hi, 0.0))
-                    cols = np.concatenate([in_cols, a_cols])
-                    # active: a = z, i.e. Win x - a = -const
-                    ia = np.flatnonzero(on)
-                    if ia.size:
-                        M = np.concatenate([Win[ia], -np.eye(n_l)[ia]], axis=1)
-                        block(eq, n_eq, cols, M)
-                        rhs_eq.append(-const[ia])
-                        n_eq += ia.size
-                    iu = np.flatnonzero(unst)
-                    if iu.size:
-                        slope = hi[iu] / (hi[iu] - lo[iu])
-                        # a >= z:  Win x - a <= -const;  a <= slope (z - lo):  a - slope Win x <= slope (const - lo)
-                        M1 = np.concatenate([Win[iu], -np.eye(n_l)[iu]], axis=1)
-                        M2 = np.concatenate([-slope[:, None] * Win[iu], np.eye(n_l)[iu]], axis=1)
-                        block(ineq, n_in, cols, np.concatenate([M1, M2]))
-                        rhs_in += [-const[iu], slope * (const[iu] - lo[iu])]
-                        n_in += 2 * iu.size
-                    in_cols = a_cols
-                # x_{i+1} = x_i + dt (W_L a + b_L)
-                nxt = ncol + np.arange(nx)
-                ncol += nx
-                lo_v.append(cb.slo[i])
-                hi_v.append(cb.shi[i])
-                if x_cols is None:
-                    cols = np.concatenate([nxt, in_cols])
-                    M = np.concatenate([np.eye(nx), -dt * net.W[-1]], axis=1)
-                    rhs_eq.append(p.x + dt * net.b[-1])
-                else:
-                    cols = np.concatenate([nxt, x_cols, in_cols])
-                    M = np.concatenate([np.eye(nx), -np.eye(nx), -dt * net.W[-1]], axis=1)
-                    rhs_eq.append(dt * net.b[-1])
-                block(eq, n_eq, cols, M)
-                n_eq += nx
-                x_cols = nxt
-                for r in live_rows:
-                    if r.step == i + 1:
-                        block(ineq, n_in, nxt, r.H)
-                        rhs_in.append(r.h)
-                        n_in += r.H.shape[0]
-                if c == 0:
-                    quad.append((int(nxt[0]), self.weights[i], p.refs[i + 1]))
-        G, gg = p.G, p.g
-        if G is not None and gg is not None and G.shape[0]:
-            block(ineq, n_in, u_cols, G)
-            rhs_in.append(gg)
-            n_in += G.shape[0]
-        g = np.zeros(ncol)
-        const_cost = self.c0
-        hr, hc, hv = [np.nonzero(self.Rb)[0]], [np.nonzero(self.Rb)[1]], [self.Rb[np.nonzero(self.Rb)]]
-        for c0, W, ref in quad:
-            rr, cc = np.nonzero(W)
-            hr.append(c0 + rr)
-            hc.append(c0 + cc)
-            hv.append(W[rr, cc])
-            g[c0 : c0 + nx] = -2.0 * W @ ref
-            const_cost += float(ref @ W @ ref)
-
-        def mat(blocks: list[tuple[Any, Any, FloatArray]], n_rows: int) -> sp.coo_array:
-            if not blocks:
-                return sp.coo_array((n_rows, ncol))
-            r_, c_, v_ = (np.concatenate(t) for t in zip(*blocks, strict=True))
-            return sp.coo_array((v_, (r_, c_)), shape=(n_rows, ncol))
-
-        # symmetrized in triplets: (W + W') / 2 per block, duplicates summed by the constructor
-        r_h, c_h, v_h = np.concatenate(hr), np.concatenate(hc), np.concatenate(hv) / 2.0
-        Hm = sp.coo_array(
-            (np.concatenate([v_h, v_h]), (np.concatenate([r_h, c_h]), np.concatenate([c_h, r_h]))), shape=(ncol, ncol)
-        )
-        lower, v = sparse_qp_lower_bound(
-            Hm,
-            g,
-            const_cost,
-            np.concatenate(lo_v),
-            np.concatenate(hi_v),
-            mat(ineq, n_in),
-            np.concatenate(rhs_in) if rhs_in else np.zeros(0),
-            mat(eq, n_eq),
-            np.concatenate(rhs_eq),
-        )
+        copies, shifts = [cell.copies[c] for c in keep], [self.shifts[c] for c in keep]
+        lower, v = self.qps.triangle_qp_lb(cell.lo, cell.hi, copies, shifts, live)
         self.info["triangle_qps"] = self.info.get("triangle_qps", 0) + 1
         if v is not None and lower < self.upper - self.gap_tol():
             # the relaxation's minimizer is a candidate incumbent (primal heuristic); with a
             # bound above the incumbent no point of the cell can improve on it
-            self._try_points(v[None, :d])
+            self._try_points(v[None])
         return lower
 
     # ------------------------------------------------------------------ leaves
     def _leaf(self, cell: _Cell) -> tuple[float, tuple[FloatArray, float, FloatArray] | None]:
-        """Solve a leaf exactly: one QP per activation pattern (over all copies).
+        """Solve a leaf exactly (:meth:`CellQPs.leaf`, over the copies that matter on it).
 
         Returns the certified lower bound of the leaf and, unless no pattern has a
         solution, its best candidate ``(u, error, xs)``: the controls, the affine model's
         error against ``NNDM.rollout`` and that rollout.
         """
-        p, d = self.p, self.d
         keep, live = self._live_copies(cell)
-        pats = [patterns_of(self.net, p.x, self.shifts[c], cell.copies[c]) for c in keep]
-        lo, hi = cell.lo.reshape(-1), cell.hi.reshape(-1)
-        # the cost of every nominal pattern, u'Hq u + gq'u + cq: (P0, d, d), (P0, d), (P0,)
-        nom = pats[0]
-        Ms = nom.M[:, 1:]  # (P0, N, n_x, d)
-        es = nom.m[:, 1:] - p.refs[1:]
-        WM = np.einsum("nij,pnjd->pnid", self._W_stack, Ms)
-        We = np.einsum("nij,pnj->pni", self._W_stack, es)
-        Hq0 = self.Rb + np.einsum("pnid,pnie->pde", Ms, WM)
-        gq0 = 2.0 * np.einsum("pnid,pni->pd", Ms, We)
-        cq0 = self.c0 + np.einsum("pni,pni->p", es, We)
-        # every combination of the copies' patterns (the last copy fastest, as itertools.product)
-        combos = np.indices([pt.M.shape[0] for pt in pats]).reshape(len(pats), -1)
-        # one copy: the combinations are its patterns in order (no gathers)
-        pick = [slice(None) if len(pats) == 1 else combos[c] for c in range(len(pats))]
-        # pattern rows are a partition, not constraints of the problem: never tightened
-        A_parts = [pt.SA[pick[c]] for c, pt in enumerate(pats)]
-        b_parts = [pt.Sb[pick[c]] for c, pt in enumerate(pats)]
-        n_part = sum(a.shape[1] for a in A_parts)
-        for c, pt in enumerate(pats):
-            for r in live[c]:
-                A_parts.append(np.einsum("rj,pjd->prd", r.H, pt.M[pick[c], r.step]))
-                b_parts.append(r.h - pt.m[pick[c], r.step] @ r.H.T)
-        n_combo = combos.shape[1]
-        G, gg = p.G, p.g
-        if G is not None and gg is not None and G.shape[0]:
-            A_parts.append(np.broadcast_to(G, (n_combo, *G.shape)))
-            b_parts.append(np.broadcast_to(gg, (n_combo, gg.size)))
-        A = np.concatenate(A_parts, axis=1) if A_parts else np.zeros((n_combo, 0, d))
-        b_true = np.concatenate(b_parts, axis=1) if b_parts else np.zeros((n_combo, 0))
-        b_tight = b_true.copy()
-        # a margin well inside the acceptance tolerance: the QP's own feasibility
-        # tolerance (1e-10) cannot push a candidate past `tol`
-        b_tight[:, n_part:] -= p.feas_tol / 10.0
-        # a pattern whose region misses the box is skipped without a solve
-        box_low = np.maximum(A, 0.0) @ lo + np.minimum(A, 0.0) @ hi
-        meets = ~np.any(box_low > b_true + 1e-12 * (1 + np.abs(b_true)), axis=1)
-        # and so is one whose cost cannot beat the incumbent anywhere in the box (its QP has
-        # more rows, hence a minimum at least that): nearly every pattern of a leaf
-        pat_lb = box_lower_bounds(Hq0, gq0, cq0, lo, hi)[combos[0]]
-        hopeless = meets & (pat_lb >= self.upper - self.gap_tol())
-        skipped = float(pat_lb[hopeless].min()) if hopeless.any() else math.inf
-        self.info["leaf_patterns_skipped"] = self.info.get("leaf_patterns_skipped", 0) + int(hopeless.sum())
-        sel = np.flatnonzero(meets & ~hopeless)
-        if sel.size == 0:
-            return skipped, None
-        k0 = combos[0, sel]
-        if sel.size == n_combo and len(pats) == 1:
-            out = self.qp.solve_batch(Hq0, gq0, cq0, lo, hi, A, b_tight, b_true)
-        else:
-            out = self.qp.solve_batch(Hq0[k0], gq0[k0], cq0[k0], lo, hi, A[sel], b_tight[sel], b_true[sel])
-        # a QP no solver could solve proves nothing beyond the cell's bound
-        lower = min(skipped, float(np.min(np.where(out.ok, out.lower, cell.lb))))
-        vals = np.where(out.ok & ~np.isnan(out.u[:, 0]), out.value, math.inf)
-        best = int(np.argmin(vals))
-        if not vals[best] < math.inf:
-            return lower, None
-        best_u = out.u[best]
-        pred = nom.M[k0[best]] @ best_u + nom.m[k0[best]]
-        xs = p.rollout(best_u)
-        return lower, (best_u, float(np.abs(pred - xs).max()), xs)
+        copies, shifts = [cell.copies[c] for c in keep], [self.shifts[c] for c in keep]
+        leaf = self.qps.leaf(cell.lo, cell.hi, copies, shifts, live, self.upper - self.gap_tol(), cell.lb)
+        self.info["leaf_patterns_skipped"] = self.info.get("leaf_patterns_skipped", 0) + leaf.skipped
+        return leaf.lower, leaf.found
 
     # ------------------------------------------------------------------ the loop
     def run(self, certify: Certifier | None = None, quick: Callable[[FloatArray], bool] | None = None) -> CellResult:
@@ -1217,7 +692,7 @@ class CellSearch:
             for _, cell in self._new_cells(root_lo[None], root_hi[None], np.array([-math.inf]), bounds[:1]):
                 heapq.heappush(heap, (cell.lb, next(counter), cell))
             return root_unstable
-        lb = float(self._box_lbs(root_lo[None], root_hi[None], [bounds[0][0]])[0])
+        lb = float(self.qps.box_lbs(root_lo[None], root_hi[None], [bounds[0][0]])[0])
         if lb >= self.upper - self.gap_tol() or self._infeasible(root_lo, root_hi, bounds[0]):
             return root_unstable
         self.nodes += 1
@@ -1437,7 +912,7 @@ class CellSearch:
     ) -> list[tuple[int, _Cell]]:
         """Bound a batch of cells ``(B, N, n_u)`` whose bounds are at least ``lbs`` ``(B,)``: the unpruned ones.
 
-        Each cell's bound is the best of ``lbs``, the state-box bound (:meth:`_box_lbs`)
+        Each cell's bound is the best of ``lbs``, the state-box bound (:meth:`CellQPs.box_lbs`)
         and, with coordinate rows, the separable one (:meth:`_separable_lb`); cells
         proven infeasible or whose bound cannot beat the incumbent are left out.
         ``bounds`` are the cells' CROWN bounds when already computed (:meth:`_bounds`);
@@ -1446,10 +921,10 @@ class CellSearch:
         if bounds is None:
             bounds = self._bounds(lo_all, hi_all, self.shifts)
         cut = self.upper - self.gap_tol()
-        lb_all = np.maximum(lbs, self._box_lbs(lo_all, hi_all, [b[0] for b in bounds]))
+        lb_all = np.maximum(lbs, self.qps.box_lbs(lo_all, hi_all, [b[0] for b in bounds]))
         alive = np.flatnonzero((lb_all < cut) & ~self._infeasible_batch(lo_all, hi_all, bounds)).tolist()
         sep, inside = None, None
-        if self._coordinate_box is not None and alive:
+        if self.qps.coordinate_box is not None and alive:
             sep, inside = self._separable_lb(lo_all, hi_all, [b[0] for b in bounds])
             lb_all = np.maximum(lb_all, sep)
         # leaves are solved exactly anyway (their QPs give the argmin, not only the bound)

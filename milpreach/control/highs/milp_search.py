@@ -31,12 +31,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from milpreach.control.highs.cell_bounds import Net
-from milpreach.control.highs.cells import (
-    CellOptions,
-    CellProblem,
-    CellResult,
-    Certification,
-)
+from milpreach.control.highs.cell_problem import CellProblem
+from milpreach.control.highs.cells import CellOptions, CellResult, Certification
 from milpreach.control.highs.patterns import region_at
 from milpreach.core import tolerances as tol
 from milpreach.core.sets import Box

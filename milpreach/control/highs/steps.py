@@ -25,14 +25,8 @@ from numpy.typing import ArrayLike
 
 from milpreach.bounds.reach import reach
 from milpreach.control.highs.adversary import AdversaryReport, _adversary, check_controls
-from milpreach.control.highs.cells import (
-    CellOptions,
-    CellProblem,
-    CellResult,
-    CellSearch,
-    Certification,
-    StateRows,
-)
+from milpreach.control.highs.cell_problem import CellProblem, StateRows
+from milpreach.control.highs.cells import CellOptions, CellResult, CellSearch, Certification
 from milpreach.control.highs.milp_search import MilpSearch
 from milpreach.control.mpc import FORMULATIONS, StepContext, StepSolver, register
 from milpreach.control.polish import bounds_violation, state_violation
