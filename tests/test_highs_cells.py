@@ -287,7 +287,7 @@ def test_earlier_steps_controls_are_split_first_and_finer() -> None:
 
     def coordinate_split(cell_lo: np.ndarray, cell_hi: np.ndarray) -> int:
         kids = search._bisect(cell_lo, cell_hi, 1)
-        assert kids is not None
+        assert kids[0].shape[0] == 2
         changed = np.flatnonzero(kids[0][0] != kids[0][1])  # the two children's lower corners
         assert changed.size == 1
         return int(changed[0])
@@ -311,10 +311,9 @@ def test_a_coordinate_narrower_than_min_width_is_not_split_whatever_its_weight()
     # everything else at 0.2: no coordinate may be split
     hi[0, :2] = lo[0, :2] + 0.25 * 4.0
     hi[0, 2:] = lo[0, 2:] + 0.2 * 4.0
-    assert search._bisect(lo, hi, 1) is None
+    assert search._bisect(lo, hi, 1)[0].shape[0] == 0
     hi[0, 5] = lo[0, 5] + 0.4 * 4.0  # only u_2's second control is wide enough
     kids = search._bisect(lo, hi, 3)
-    assert kids is not None
     assert kids[0].shape[0] == 2  # one bisection, then nothing is wide enough
     np.testing.assert_allclose(kids[0][1, 5] - kids[0][0, 5], 0.2 * 4.0)
 

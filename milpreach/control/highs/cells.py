@@ -670,7 +670,8 @@ class CellSearch:
         """
         root_lo, root_hi = np.array(self.p.lower), np.array(self.p.upper)
         levels = self._levels(1, 0)
-        kids = self._bisect(root_lo.reshape(1, -1), root_hi.reshape(1, -1), levels)
+        kid_lo, kid_hi, _ = self._bisect(root_lo.reshape(1, -1), root_hi.reshape(1, -1), levels)
+        kids = (kid_lo, kid_hi) if kid_lo.shape[0] else None
         if self._controls_infeasible(root_lo[None], root_hi[None])[0]:
             # nothing to search (the root's CROWN still counts its unstable neurons)
             kids = None
@@ -844,20 +845,19 @@ class CellSearch:
         the final gap.
         """
         levels = self._levels(len(cells), len(heap))
-        los, his, parents = [], [], []
-        for cell in cells:
-            kids = self._bisect(cell.lo.reshape(1, -1), cell.hi.reshape(1, -1), levels)
-            if kids is None:
-                self.unresolved = min(self.unresolved, cell.lb)
-                continue
-            los.append(kids[0])
-            his.append(kids[1])
-            parents += [cell] * kids[0].shape[0]
-        if not parents:
+        kid_lo, kid_hi, of = self._bisect(
+            np.stack([c.lo.reshape(-1) for c in cells]), np.stack([c.hi.reshape(-1) for c in cells]), levels
+        )
+        split = np.zeros(len(cells), dtype=bool)
+        split[of] = True
+        for k in np.flatnonzero(~split).tolist():
+            self.unresolved = min(self.unresolved, cells[k].lb)
+        if not of.size:
             return
+        parents = [cells[k] for k in of.tolist()]
         self._watch_frontier(heap)
-        lo_all = np.concatenate(los).reshape(-1, self.N, self.nu)
-        hi_all = np.concatenate(his).reshape(-1, self.N, self.nu)
+        lo_all = kid_lo.reshape(-1, self.N, self.nu)
+        hi_all = kid_hi.reshape(-1, self.N, self.nu)
         lbs = np.array([c.lb for c in parents])
         warm = None
         if all(c.tangent is not None and c.slopes is not None for c in parents):
@@ -874,33 +874,45 @@ class CellSearch:
             return max(1, min(_MAX_LEVELS, int(math.log2(target / n_cells))))
         return 1
 
-    def _bisect(self, lo: FloatArray, hi: FloatArray, levels: int) -> tuple[FloatArray, FloatArray] | None:
-        """The children ``(2^k, d)`` of a cell ``(1, d)`` bisected ``k <= levels`` times, along the widest coordinates.
+    def _bisect(self, lo: FloatArray, hi: FloatArray, levels: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The children of cells ``(P, d)``, each bisected ``k <= levels`` times along its widest coordinates.
 
+        Returns the children's ``lo, hi`` ``(M, d)`` and the row of ``lo`` each came from
+        ``(M,)``, a cell's ``2^k`` children together and in the order of its bisections.
         A coordinate's width is taken relative to the root box and weighted by
         ``split_weight``: ``sqrt(N - i)`` for the controls of step ``i``, which drive the
         neurons of ``N - i`` steps, so that the first steps' controls are split first
         among equally wide ones and finer overall (at ``N = 5``, a first-step coordinate
         of a quarter of the root's width is split before a last-step one of half).
         Other rules measured worse (benchmarks/README.md, "Design measurements").
-        Only widths above ``min_width`` compete.
-
-        None when the cell is narrower than ``min_width`` everywhere (it is not split).
+        Only widths above ``min_width`` compete; a cell narrower than ``min_width``
+        everywhere has no children (it is not split), one that becomes so stops there.
         """
-        if float(((hi - lo)[0] / self.root_width).max()) <= self.o.min_width:
-            return None
+        mw = self.o.min_width
+        parent = np.arange(lo.shape[0])
+        wide = ((hi - lo) / self.root_width).max(axis=1) > mw
+        lo, hi, parent = lo[wide], hi[wide], parent[wide]
         for _ in range(levels):
-            width = (hi[0] - lo[0]) / self.root_width
-            if width.max() <= self.o.min_width:
+            # all children of a cell have the same widths: they split (or stop) together
+            width = (hi - lo) / self.root_width
+            split = width.max(axis=1) > mw
+            if not split.any():
                 break
-            j = int(np.argmax(np.where(width > self.o.min_width, width * self.split_weight, -1.0)))
-            mid = (lo[:, j] + hi[:, j]) / 2.0
-            lo = np.concatenate([lo, lo])
-            hi = np.concatenate([hi, hi])
-            n = mid.size
-            hi[:n, j] = mid
-            lo[n:, j] = mid
-        return lo, hi
+            rows = np.flatnonzero(split)
+            j = np.argmax(np.where(width[rows] > mw, width[rows] * self.split_weight, -1.0), axis=1)
+            at = np.arange(rows.size)
+            mid = (lo[rows, j] + hi[rows, j]) / 2.0
+            lo1, hi1, lo2, hi2 = lo[rows], hi[rows], lo[rows], hi[rows]  # (copies)
+            hi1[at, j] = mid
+            lo2[at, j] = mid
+            keep = ~split
+            lo = np.concatenate([lo[keep], lo1, lo2])
+            hi = np.concatenate([hi[keep], hi1, hi2])
+            parent = np.concatenate([parent[keep], parent[rows], parent[rows]])
+            # a cell's lower halves, then its upper halves, as one cell bisected alone
+            order = np.argsort(parent, kind="stable")
+            lo, hi, parent = lo[order], hi[order], parent[order]
+        return lo, hi, parent
 
     def _new_cells(
         self,
