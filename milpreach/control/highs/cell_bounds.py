@@ -12,6 +12,7 @@ neurons' lower slopes optimized per cell.
 
 from __future__ import annotations
 
+import itertools
 import math
 import weakref
 from collections.abc import Sequence
@@ -353,21 +354,19 @@ def linearized_lb(
     """
     B, N, nu = lo.shape
     nx, dt, L = net.nx, net.dt, net.hidden
-    widths = [w.shape[0] for w in net.W[:L]]
-    offsets = np.cumsum([0, *widths])
-    # per step and layer: upper slope, upper intercept, lower slope, unstable mask, (B, n_l)
-    su_, tu_, sl_, un_ = [], [], [], []
-    for i, step in enumerate(pres):
-        for layer, (a, b) in enumerate(step):
-            su, tu, sl = relu_relaxation(a, b)
-            unstable = (a < 0.0) & (b > 0.0)
-            if slopes0 is not None:
-                o = i * offsets[-1] + offsets[layer]
-                sl = np.where(unstable, slopes0[:, o : o + widths[layer]], sl)
-            su_.append(su)
-            tu_.append(tu)
-            sl_.append(np.array(sl, dtype=np.float64))
-            un_.append(unstable)
+    # every (step, layer)'s neurons side by side, steps then layers: (B, K) arrays of the
+    # upper slopes, upper intercepts, lower slopes and unstable masks, and the columns of
+    # (step i, layer l) at cols[i L + l]
+    widths = [w.shape[0] for w in net.W[:L]] * N
+    ends = np.cumsum([0, *widths]).tolist()
+    cols = [slice(a, b) for a, b in itertools.pairwise(ends)]
+    relax = [relu_relaxation(a, b) for step in pres for a, b in step]
+    su_all = np.concatenate([r[0] for r in relax], axis=1)
+    tu_all = np.concatenate([r[1] for r in relax], axis=1)
+    sl_all = np.concatenate([r[2] for r in relax], axis=1).astype(np.float64)
+    un_all = np.concatenate([(a < 0.0) & (b > 0.0) for step in pres for a, b in step], axis=1)
+    if slopes0 is not None:
+        sl_all = np.where(un_all, slopes0, sl_all)
     WT = [w.T for w in net.W]
     lo_f, hi_f = lo.reshape(B, -1), hi.reshape(B, -1)
     r = np.broadcast_to(r_diag, (B, N * nu))
@@ -378,9 +377,9 @@ def linearized_lb(
     y = np.array(y0, dtype=np.float64)
     y[:, 0] = x
     y_out = y.copy()
-    sl_out = [s.copy() for s in sl_]
-    mom = [np.zeros_like(s) for s in sl_]
-    vel = [np.zeros_like(s) for s in sl_]
+    sl_out = sl_all.copy()
+    mom = np.zeros_like(sl_all)
+    vel = np.zeros_like(sl_all)
     rows = np.arange(B)  # the cells still taking rounds, as rows of the full batch
     for it in range(iterations + 1):
         n = rows.size
@@ -407,8 +406,8 @@ def linearized_lb(
                 cp = np.where(pos, c, 0.0)
                 on_upper[k] = pos
                 lower_coef[k] = c - cp  # the coefficients the lower lines took (<= 0)
-                bias = bias + np.einsum("bn,bn->b", cp, tu_[k])
-                c = (c - cp) * sl_[k] + cp * su_[k]
+                bias = bias + np.einsum("bn,bn->b", cp, tu_all[:, cols[k]])
+                c = (c - cp) * sl_all[:, cols[k]] + cp * su_all[:, cols[k]]
                 bias = bias + c @ net.b[layer]
                 c = c @ net.W[layer]
             A[:, i * nu : (i + 1) * nu] = c[:, nx:]
@@ -432,36 +431,35 @@ def linearized_lb(
         us = u.reshape(n, N, nu)
         xt = y.copy()
         bc1, bc2 = 1.0 - _ADAM_BETA1 ** (it + 1), 1.0 - _ADAM_BETA2 ** (it + 1)
+        # the slopes' gradient: -c z for the unstable neurons on their lower lines
+        grad = np.zeros_like(sl_all)
         for i in range(N):
             h = np.concatenate([xt[:, i], us[:, i]], axis=1)
             for layer in range(L):
                 k = i * L + layer
                 z = h @ WT[layer] + net.b[layer]
-                h = np.where(on_upper[k], su_[k] * z + tu_[k], sl_[k] * z)
-                # ascent on the slopes of the unstable neurons on their lower lines
-                grad = np.where(un_[k], -lower_coef[k] * z, 0.0)
-                mom[k] = _ADAM_BETA1 * mom[k] + (1.0 - _ADAM_BETA1) * grad
-                vel[k] = _ADAM_BETA2 * vel[k] + (1.0 - _ADAM_BETA2) * grad * grad
-                step = slope_step * (mom[k] / bc1) / (np.sqrt(vel[k] / bc2) + 1e-12)
-                sl_[k] = np.where(un_[k], np.clip(sl_[k] + step, 0.0, 1.0), sl_[k])
+                h = np.where(on_upper[k], su_all[:, cols[k]] * z + tu_all[:, cols[k]], sl_all[:, cols[k]] * z)
+                grad[:, cols[k]] = -lower_coef[k] * z
             xt[:, i + 1] = xt[:, i] + dt * (h @ WT[L] + net.b[L])
+        # one ascent step on every unstable neuron's lower slope
+        grad = np.where(un_all, grad, 0.0)
+        mom = _ADAM_BETA1 * mom + (1.0 - _ADAM_BETA1) * grad
+        vel = _ADAM_BETA2 * vel + (1.0 - _ADAM_BETA2) * grad * grad
+        step = slope_step * (mom / bc1) / (np.sqrt(vel / bc2) + 1e-12)
+        sl_all = np.where(un_all, np.clip(sl_all + step, 0.0, 1.0), sl_all)
         y = (1.0 - damping) * y + damping * xt
         if done.any():
             # the cells whose bound prunes them keep their tangents and slopes and leave
             gone, keep = rows[done], ~done
             y_out[gone] = y[done]
-            for k in range(N * L):
-                sl_out[k][gone] = sl_[k][done]
+            sl_out[gone] = sl_all[done]
             rows = rows[keep]
             y = y[keep]
-            for arrs in (su_, tu_, sl_, un_, mom, vel):
-                for k in range(N * L):
-                    arrs[k] = arrs[k][keep]
+            su_all, tu_all, sl_all, un_all = su_all[keep], tu_all[keep], sl_all[keep], un_all[keep]
+            mom, vel = mom[keep], vel[keep]
     y_out[rows] = y
-    for k in range(N * L):
-        sl_out[k][rows] = sl_[k]
-    slopes = np.concatenate(sl_out, axis=1) if sl_out else np.zeros((B, 0))
-    return best, best_u, y_out, slopes
+    sl_out[rows] = sl_all
+    return best, best_u, y_out, sl_out
 
 
 _NETS: weakref.WeakKeyDictionary[NNDM, Net] = weakref.WeakKeyDictionary()
