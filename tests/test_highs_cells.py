@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 
@@ -160,10 +161,21 @@ def test_a_cell_where_no_constraint_can_bind_skips_the_crown_qp() -> None:
     assert far._constraints_idle(cell)
     solves = far.qp.solves
     assert far._process(cell, None) == "split" and far.qp.solves == solves
-    near = CellSearch(problem_of(0), CellOptions(qp="clarabel"))
-    assert not near._constraints_idle(_root_cell(near))
     off = CellSearch(problem_of(0, bound=50.0), CellOptions(qp="clarabel", linearized=None))
     assert not off._constraints_idle(_root_cell(off))
+    # nominal box rows that bind: the separable bound keeps the states in the box, no QP
+    near = CellSearch(problem_of(0), CellOptions(qp="clarabel"))
+    assert near._live_copies(_root_cell(near))[1][0] and near._constraints_idle(_root_cell(near))
+    # a binding row across coordinates (no separable bound), a binding scenario copy or G
+    # rows: the QP is solved
+    problem = problem_of(0)
+    across = (StateRows(np.array([[1.0, 1.0]]), np.array([0.5]), 1),)
+    for search in (
+        CellSearch(dataclasses.replace(problem, nominal_rows=across), CellOptions(qp="clarabel")),
+        CellSearch(problem_of(0, scenario_rows=True), CellOptions(qp="clarabel"), [np.full((2, 2), 0.1)]),
+        CellSearch(dataclasses.replace(problem, G=np.ones((1, 4)), g=np.array([1.0])), CellOptions(qp="clarabel")),
+    ):
+        assert not search._constraints_idle(_root_cell(search))
 
 
 def test_the_adaptive_rule_switches_on_once_the_open_cells_stop_decreasing() -> None:

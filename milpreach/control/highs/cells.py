@@ -512,19 +512,23 @@ class CellSearch:
         return len(self.shifts) == 1 and (G is None or G.shape[0] == 0)
 
     def _constraints_idle(self, cell: _Cell) -> bool:
-        """True when no constraint can bind on ``cell`` and the linearized bound is on: its relaxation QP is skipped.
+        """True when only the nominal copy's rows can bind on ``cell`` and the linearized bound is on: no relaxation QP.
 
-        With no live scenario copy, no live nominal row and no ``G`` rows, the relaxation
-        QP only bounds the cost through CROWN's per-coordinate state bounds, which the
-        linearized bound (optimized towards the triangle relaxation's minimum) already
-        did when the cell was made; skipping it costs no soundness (a bound less) and, on
-        the closed loops measured, no cells (benchmarks/README.md, "Design measurements").
+        With no live scenario copy and no ``G`` rows, the relaxation QP bounds the cost
+        through CROWN's per-coordinate state bounds and the nominal rows. Without live
+        nominal rows the linearized bound (optimized towards the triangle relaxation's
+        minimum) already did as well when the cell was made; with them, when the rows
+        bound coordinates (the separable bound applies), the separable bound holds the
+        states in the rows' box, and the QP adds only the rows' coupling through the
+        controls, which on the closed loops measured paid less than it cost (a raised
+        bound pops the cell twice). Skipping it costs no soundness (a bound less)
+        (benchmarks/README.md, "Design measurements").
         """
         G = self.p.G
         if self.o.linearized is None or not self._convex or (G is not None and G.shape[0]):
             return False
         keep, live = self._live_copies(cell)
-        return len(keep) == 1 and not live[0]
+        return len(keep) == 1 and (not live[0] or self.qps.coordinate_box is not None)
 
     def _relaxation_lb(self, cell: _Cell) -> float:
         """:meth:`CellQPs.crown_qp_lb` over the copies that matter on ``cell``."""
