@@ -28,7 +28,7 @@ from milpreach.control.highs.adversary import AdversaryReport, _adversary, check
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
 from milpreach.control.highs.cells import CellOptions, CellResult, CellSearch, Certification
 from milpreach.control.highs.milp_search import MilpSearch
-from milpreach.control.mpc import FORMULATIONS, StepContext, StepSolver, register
+from milpreach.control.mpc import FORMULATIONS, StepContext, StepSolver, available_formulations, register
 from milpreach.control.polish import bounds_violation, state_violation
 from milpreach.control.problem import (
     RobustTracking,
@@ -307,7 +307,10 @@ class HighsStep(TemplateStep):
     def _ipopt_guess(self, x: FloatArray, refs: FloatArray, context: StepContext) -> FloatArray | None:
         if self._ipopt is None:
             key = (IPOPT_PARTNER[self.formulation], "ipopt")
-            if key not in FORMULATIONS:
+            # the IPOPT pairs register when their module is first imported
+            # (available_formulations imports every plugin): a controller built for HiGHS
+            # alone has not imported it yet
+            if key not in FORMULATIONS and key not in available_formulations():
                 return None
             self._ipopt = FORMULATIONS[key](self.prob)
         step = self._ipopt.solve(x, refs, context)
