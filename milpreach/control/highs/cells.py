@@ -893,15 +893,32 @@ class CellSearch:
         everywhere has no children (it is not split), one that becomes so stops there.
         """
         mw = self.o.min_width
-        parent = np.arange(lo.shape[0])
-        wide = ((hi - lo) / self.root_width).max(axis=1) > mw
-        lo, hi, parent = lo[wide], hi[wide], parent[wide]
+        parent = np.flatnonzero(((hi - lo) / self.root_width).max(axis=1) > mw)
+        lo, hi = lo[parent], hi[parent]
+        n, d = lo.shape
+        per_cell = 1  # rows per cell while every cell has split at every level (else 0)
         for _ in range(levels):
             # all children of a cell have the same widths: they split (or stop) together
             width = (hi - lo) / self.root_width
             split = width.max(axis=1) > mw
-            if not split.any():
+            n_split = int(np.count_nonzero(split))
+            if n_split == 0:
                 break
+            if per_cell and n_split == lo.shape[0]:
+                # a cell's lower halves, then its upper halves, as one cell bisected alone
+                j = np.argmax(np.where(width > mw, width * self.split_weight, -1.0), axis=1)
+                at = np.arange(lo.shape[0])
+                mid = (lo[at, j] + hi[at, j]) / 2.0
+                hi1, lo2 = hi.copy(), lo.copy()
+                hi1[at, j] = mid
+                lo2[at, j] = mid
+                lo = np.concatenate([lo.reshape(n, per_cell, d), lo2.reshape(n, per_cell, d)], axis=1)
+                hi = np.concatenate([hi1.reshape(n, per_cell, d), hi.reshape(n, per_cell, d)], axis=1)
+                per_cell *= 2
+                lo, hi = lo.reshape(-1, d), hi.reshape(-1, d)
+                continue
+            if per_cell:
+                parent, per_cell = np.repeat(parent, per_cell), 0
             rows = np.flatnonzero(split)
             j = np.argmax(np.where(width[rows] > mw, width[rows] * self.split_weight, -1.0), axis=1)
             at = np.arange(rows.size)
@@ -913,9 +930,10 @@ class CellSearch:
             lo = np.concatenate([lo[keep], lo1, lo2])
             hi = np.concatenate([hi[keep], hi1, hi2])
             parent = np.concatenate([parent[keep], parent[rows], parent[rows]])
-            # a cell's lower halves, then its upper halves, as one cell bisected alone
             order = np.argsort(parent, kind="stable")
             lo, hi, parent = lo[order], hi[order], parent[order]
+        if per_cell:
+            parent = np.repeat(parent, per_cell)
         return lo, hi, parent
 
     def _new_cells(
