@@ -58,7 +58,16 @@ class RowStack:
             self.step = np.concatenate([np.full(r.h.shape[0], r.step - 1) for r in self.rows])
         else:
             H, self.h, self.step = np.zeros((0, 0)), np.zeros(0), np.zeros(0, dtype=int)
-        self.Hp, self.Hn = np.maximum(H, 0.0), np.minimum(H, 0.0)
+        # [H]^+ and [H]^- placed in their step's block of rows: (n_steps n_x, R), so that a
+        # row's extreme over a batch of state boxes is two matrix products
+        n_steps = int(self.step.max()) + 1 if self.rows else 0
+        nx = H.shape[1]
+        self._n_steps = n_steps
+        self._Hp = np.zeros((n_steps * nx, H.shape[0]))
+        self._Hn = np.zeros((n_steps * nx, H.shape[0]))
+        for k, i in enumerate(self.step.tolist()):
+            self._Hp[i * nx : (i + 1) * nx, k] = np.maximum(H[k], 0.0)
+            self._Hn[i * nx : (i + 1) * nx, k] = np.minimum(H[k], 0.0)
         ends = np.cumsum([0, *(r.h.shape[0] for r in self.rows)]).tolist()
         self._spans = list(itertools.pairwise(ends))
 
@@ -74,11 +83,10 @@ class RowStack:
         return self._extreme(slo, shi)
 
     def _extreme(self, on_pos: FloatArray, on_neg: FloatArray) -> FloatArray:
+        B, n = on_pos.shape[0], self._n_steps
         if not len(self):
-            return np.zeros((on_pos.shape[0], 0))
-        return np.einsum("brn,rn->br", on_pos[:, self.step], self.Hp) + np.einsum(
-            "brn,rn->br", on_neg[:, self.step], self.Hn
-        )
+            return np.zeros((B, 0))
+        return on_pos[:, :n].reshape(B, -1) @ self._Hp + on_neg[:, :n].reshape(B, -1) @ self._Hn
 
     def select(self, keep: FloatArray) -> list[StateRows]:
         """The blocks restricted to the rows where ``keep`` ``(R,)`` is true (blocks left empty are dropped)."""
