@@ -11,6 +11,7 @@ import pytest
 import scipy.sparse as sp
 from conftest import seeded_nndm
 
+from milpreach.control.highs import cells as cells_module
 from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
 from milpreach.control.highs.cells import CellOptions, CellSearch, _Cell
@@ -942,3 +943,32 @@ def test_batch_cost_is_cost_row_by_row() -> None:
     cost, xs = problem.batch_cost(us)
     np.testing.assert_allclose(cost, [problem.cost(u) for u in us], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(xs[3], problem.rollout(us[3]), rtol=0.0, atol=1e-14)
+
+
+def test_a_split_that_would_end_past_the_time_limit_is_not_begun(monkeypatch: pytest.MonkeyPatch) -> None:
+    # a fake clock (one tick a reading) and splits of 100 ticks: the search stops before a
+    # split it cannot finish in time, so it ends within a few readings of its limit, not a
+    # split's length past it; its bounds still bracket the optimum (the unsplit cells are open)
+    problem = problem_of(2, N=2)
+    optimum = CellSearch(problem, CellOptions()).run().upper
+    clock = {"t": 0.0}
+
+    def tick() -> float:
+        clock["t"] += 1.0
+        return clock["t"]
+
+    split = CellSearch._split
+
+    def slow_split(self: CellSearch, *args: object) -> None:
+        clock["t"] += 100.0
+        split(self, *args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(cells_module.time, "perf_counter", tick)
+    monkeypatch.setattr(CellSearch, "_split", slow_split)
+    # (without the rule, the limits of 250 and 450 ticks end 56 and 24 ticks past them)
+    for limit in (150.0, 250.0, 350.0, 450.0):
+        clock["t"] = 0.0
+        res = CellSearch(problem, CellOptions(time_limit=limit)).run()
+        assert res.status is SolveStatus.TIME_LIMIT and "time limit" in res.message
+        assert res.time <= limit + 5.0
+        assert res.lower <= optimum + 1e-9 <= res.upper + 2e-9

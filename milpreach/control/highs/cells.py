@@ -589,12 +589,16 @@ class CellSearch:
         heap: list[tuple[float, int, _Cell]] = []
         counter = itertools.count()
         status, message = SolveStatus.OPTIMAL, "gap closed"
+        deadline = math.inf if o.time_limit is None else t0 + o.time_limit
+        timed_out = SolveStatus.TIME_LIMIT, "" if o.time_limit is None else f"time limit ({o.time_limit:g} s) reached"
+        # the last split's duration: a split that would end past the deadline is not begun
+        split_time = 0.0
         root_unstable = self._start(heap, counter, certify, quick)
         while heap:
             if heap[0][0] >= self.upper - self.gap_tol():
                 break
-            if o.time_limit is not None and time.perf_counter() - t0 > o.time_limit:
-                status, message = SolveStatus.TIME_LIMIT, f"time limit ({o.time_limit:g} s) reached"
+            if time.perf_counter() > deadline:
+                status, message = timed_out
                 break
             if o.node_limit is not None and self.nodes >= o.node_limit:
                 status, message = SolveStatus.NODE_LIMIT, f"node limit ({o.node_limit}) reached"
@@ -606,7 +610,12 @@ class CellSearch:
             while heap and len(batch) < take and heap[0][0] < self.upper - self.gap_tol():
                 batch.append(heapq.heappop(heap)[2])
             to_split: list[_Cell] = []
-            for cell in batch:
+            for i, cell in enumerate(batch):
+                if time.perf_counter() > deadline:
+                    # the cells not processed stay open: their bounds are in the final gap
+                    for rest in batch[i:]:
+                        heapq.heappush(heap, (rest.lb, next(counter), rest))
+                    break
                 if cell.lb >= self.upper - self.gap_tol():
                     continue
                 self.nodes += 1
@@ -615,8 +624,16 @@ class CellSearch:
                     to_split.append(cell)
                 elif action == "push":
                     heapq.heappush(heap, (cell.lb, next(counter), cell))
+            if to_split and time.perf_counter() + split_time > deadline:
+                # splitting them would end past the limit: they stay open, bounds and all
+                for cell in to_split:
+                    heapq.heappush(heap, (cell.lb, next(counter), cell))
+                status, message = timed_out
+                break
             if to_split:
+                t_split = time.perf_counter()
                 self._split(to_split, heap, counter, certify, quick)
+                split_time = time.perf_counter() - t_split
         open_lb = heap[0][0] if heap else math.inf
         # every cell dropped by its bound had it at least at the cut of its time, and the
         # cut only decreases with the incumbent: the proven bound is the final cut, not the
