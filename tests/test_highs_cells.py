@@ -14,6 +14,7 @@ from conftest import seeded_nndm
 from milpreach.control.highs import cells as cells_module
 from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
+from milpreach.control.highs.cell_qps import CellQPs
 from milpreach.control.highs.cells import CellOptions, CellSearch, _Cell
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
@@ -972,3 +973,31 @@ def test_a_split_that_would_end_past_the_time_limit_is_not_begun(monkeypatch: py
         assert res.status is SolveStatus.TIME_LIMIT and "time limit" in res.message
         assert res.time <= limit + 5.0
         assert res.lower <= optimum + 1e-9 <= res.upper + 2e-9
+
+
+def test_the_crown_qp_without_the_scenario_states_has_the_same_minimum(monkeypatch: pytest.MonkeyPatch) -> None:
+    # scenario copies with box rows lose their state variables (two rows on the controls
+    # per bounded coordinate): the same bound as the QP that keeps them, and the same
+    # verdict on the cells it proves infeasible
+    rng = np.random.default_rng(0)
+    pairs = []
+    for seed in range(4):
+        problem = problem_of(seed, N=2, bound=0.8, scenario_rows=True)
+        search = CellSearch(problem, CellOptions(qp="clarabel"), [rng.uniform(-0.3, 0.3, (2, 2)) for _ in range(3)])
+        for _ in range(10):
+            c, r = rng.uniform(-2, 2, (2, 2)), rng.uniform(0.05, 1.0, (2, 2))
+            lo, hi = np.clip(c - r, -2, 2), np.clip(c + r, -2, 2)
+            cell = _Cell(lo, hi, -np.inf, search._bounds(lo[None], hi[None], search.shifts)[0])
+            keep, live = search._live_copies(cell)
+            if len(keep) > 1:
+                pairs.append((search, cell, [cell.copies[k] for k in keep], live))
+    assert len(pairs) >= 10
+    # (a copy whose state box lies past a row keeps its states: the cell is infeasible)
+    n_projected = sum(s.qps._coordinate_limits(copies[1], live[1]) is not None for s, _, copies, live in pairs)
+    assert n_projected >= 10
+    projected = [s.qps.crown_qp_lb(cell.lo, cell.hi, copies, live) for s, cell, copies, live in pairs]
+    monkeypatch.setattr(CellQPs, "_coordinate_limits", lambda self, cb, live: None)
+    full = [s.qps.crown_qp_lb(cell.lo, cell.hi, copies, live) for s, cell, copies, live in pairs]
+    assert any(math.isinf(v) for v in full) and not all(math.isinf(v) for v in full)
+    for a, b in zip(projected, full, strict=True):
+        assert (math.isinf(a) and math.isinf(b)) or a == pytest.approx(b, rel=1e-7, abs=1e-7)

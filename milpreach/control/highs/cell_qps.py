@@ -215,12 +215,23 @@ class CellQPs:
     def crown_qp_lb(
         self, lo: FloatArray, hi: FloatArray, copies: Sequence[CopyBounds], live: Sequence[Sequence[StateRows]]
     ) -> float:
-        """The QP over CROWN's linear state bounds of ``copies`` on the cell ``[lo, hi]`` (a certified lower bound).
+        r"""The QP over CROWN's linear state bounds of ``copies`` on the cell ``[lo, hi]`` (a certified lower bound).
 
         ``live`` holds each copy's rows that may bind on the cell (the others are implied).
+        The nominal copy (the first) has its states as variables (the cost is on them). A
+        scenario copy whose live rows all bound coordinates has none: its states only
+        need to exist, and :math:`y_k` in
+        :math:`[\underline a_k u + \underline b_k, \overline a_k u + \overline b_k] \cap [l_k, h_k]`
+        with :math:`L \le y_k \le U` exists exactly when
+        :math:`\underline a_k u + \underline b_k \le U` and
+        :math:`\overline a_k u + \overline b_k \ge L` (CROWN's bounds and box hold on the
+        cell; the constant conditions are checked), two rows on the controls per bounded
+        coordinate instead of ``2 N n_x`` variables and rows per copy: the same minimum.
         """
         N, nx, d = self.N, self.net.nx, self.d
-        n_copies = len(copies)
+        projected = [c > 0 and self._coordinate_limits(cb, live[c]) is not None for c, cb in enumerate(copies)]
+        full = [c for c in range(len(copies)) if not projected[c]]
+        n_copies = len(full)
         nv = d + n_copies * N * nx
         H = np.zeros((nv, nv))
         g = np.zeros(nv)
@@ -237,7 +248,23 @@ class CellQPs:
         ylo, yhi = [], []
         eye = np.eye(nx)
         for c, cb in enumerate(copies):
-            base = d + c * N * nx
+            if projected[c]:
+                limits = self._coordinate_limits(cb, live[c])
+                assert limits is not None
+                for i, k, low, up in limits:
+                    Ll, ll, Lu, lu = cb.lins[i]
+                    if up < math.inf:  # lower bound of y_k <= U
+                        R = np.zeros((1, nv))
+                        R[0, :d] = Ll[k]
+                        rows.append(R)
+                        rhs.append(np.array([up - ll[k]]))
+                    if low > -math.inf:  # upper bound of y_k >= L
+                        R = np.zeros((1, nv))
+                        R[0, :d] = -Lu[k]
+                        rows.append(R)
+                        rhs.append(np.array([lu[k] - low]))
+                continue
+            base = d + full.index(c) * N * nx
             for i in range(N):
                 Ll, ll, Lu, lu = cb.lins[i]
                 cols = slice(base + i * nx, base + (i + 1) * nx)
@@ -268,6 +295,34 @@ class CellQPs:
         b = np.concatenate(rhs) if rhs else np.zeros(0)
         out = self.qp.solve(H, g, const, lo_v, hi_v, A, b)
         return out.lower
+
+    def _coordinate_limits(
+        self, cb: CopyBounds, live: Sequence[StateRows]
+    ) -> list[tuple[int, int, float, float]] | None:
+        """``(step index, coordinate, L, U)`` of every coordinate the rows ``live`` bound, or None.
+
+        None when some row involves more than one coordinate, or when a constant condition
+        of the projection (:meth:`crown_qp_lb`) fails (``L <= U``, ``l_k <= U``, ``L <= h_k``
+        with ``[l_k, h_k]`` the copy's state box): the copy then keeps its state variables.
+        """
+        limits: dict[tuple[int, int], list[float]] = {}
+        for r in live:
+            for row, h in zip(r.H, r.h, strict=True):
+                nz = np.flatnonzero(row)
+                if nz.size != 1:
+                    return None
+                k, a = int(nz[0]), float(row[nz[0]])
+                lim = limits.setdefault((r.step - 1, k), [-math.inf, math.inf])
+                if a > 0:
+                    lim[1] = min(lim[1], h / a)
+                else:
+                    lim[0] = max(lim[0], h / a)
+        out = []
+        for (i, k), (low, up) in limits.items():
+            if not (low <= up and cb.slo[i, k] <= up and low <= cb.shi[i, k]):
+                return None
+            out.append((i, k, low, up))
+        return out
 
     def triangle_qp_lb(
         self,
