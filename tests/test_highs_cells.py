@@ -784,9 +784,9 @@ def _linearized_of(
         search.net,
         p.x,
         p.refs,
-        search.weights,
-        search.c0,
-        search._r_diag,
+        search.cost.weights,
+        search.cost.c0,
+        search.cost.r_diag,
         lo[None],
         hi[None],
         nominal_pres([copies[0]]),
@@ -934,8 +934,8 @@ def test_the_linearized_bound_is_not_used_on_an_indefinite_cost() -> None:
     problem = CellProblem(
         base.dyn, base.x, base.refs, Q, base.Qf, base.R, base.lower, base.upper, nominal_rows=base.nominal_rows
     )
-    assert not CellSearch(problem, CellOptions())._convex
-    assert CellSearch(base, CellOptions())._convex
+    assert not CellSearch(problem, CellOptions()).cost.convex
+    assert CellSearch(base, CellOptions()).cost.convex
 
 
 def test_batch_cost_is_cost_row_by_row() -> None:
@@ -1001,3 +1001,39 @@ def test_the_crown_qp_without_the_scenario_states_has_the_same_minimum(monkeypat
     assert any(math.isinf(v) for v in full) and not all(math.isinf(v) for v in full)
     for a, b in zip(projected, full, strict=True):
         assert (math.isinf(a) and math.isinf(b)) or a == pytest.approx(b, rel=1e-7, abs=1e-7)
+
+
+@pytest.mark.parametrize("min_width", [1e-9, 0.01, 0.05, 0.3])
+def test_the_batched_bisection_is_each_cell_bisected_alone(min_width: float) -> None:
+    # reference: one cell at a time, each level along the then widest weighted coordinate,
+    # the new halves after the old ones; cells that stop early (min_width) mixed in
+    search = CellSearch(problem_of(0, N=3), CellOptions(min_width=min_width))
+
+    def alone(lo: np.ndarray, hi: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        los, his, of = [np.zeros((0, lo.shape[1]))], [np.zeros((0, lo.shape[1]))], []
+        for k in range(lo.shape[0]):
+            a, b = lo[k : k + 1], hi[k : k + 1]
+            if ((b - a)[0] / search.root_width).max() <= min_width:
+                continue
+            for _ in range(levels):
+                width = (b[0] - a[0]) / search.root_width
+                if width.max() <= min_width:
+                    break
+                j = int(np.argmax(np.where(width > min_width, width * search.split_weight, -1.0)))
+                mid = (a[:, j] + b[:, j]) / 2.0
+                a, b = np.concatenate([a, a]), np.concatenate([b, b])
+                b[: mid.size, j] = mid
+                a[mid.size :, j] = mid
+            los.append(a)
+            his.append(b)
+            of += [k] * a.shape[0]
+        return np.concatenate(los), np.concatenate(his), np.array(of, dtype=int)
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        P = int(rng.integers(1, 9))
+        lo = rng.uniform(-2.0, 0.0, (P, 6))
+        hi = lo + rng.uniform(0.0, 1.0, (P, 6)) * rng.choice([0.01, 1.0, 4.0], (P, 6))
+        for levels in (1, 2, 3, 5):
+            for got, want in zip(search._bisect(lo, hi, levels), alone(lo, hi, levels), strict=True):
+                np.testing.assert_array_equal(got, want)

@@ -62,18 +62,10 @@ def relu_back(lam: Any, bias: Any, relax: Relaxation, ops: ArrayOps = NUMPY) -> 
     from above in :math:`z`. Lower bounds travel as upper bounds of their negation.
     """
     su, tu, sl = relax
-    # lam diag(sl) + lam^+ diag(su - sl): the positive part switches to the upper slope
     pos = ops.pos(lam)
     bias = bias + ops.rowdot(pos, tu)
-    if ops is NUMPY:
-        # the same sum with two (batch, m, n) temporaries instead of four: these products
-        # are memory-bound, and the largest arrays of a batched CROWN pass
-        d = (su - sl)[..., None, :]
-        pos = np.multiply(pos, d, out=pos) if pos.ndim >= d.ndim else pos * d
-        out = lam * sl[..., None, :]
-        out += pos
-        return out, bias
-    return ops.scale_cols(lam, sl) + ops.scale_cols(pos, su - sl), bias
+    # the positive part switches to the upper slope (pos is not read again: the op may reuse it)
+    return ops.pick_slopes(lam, pos, sl, su), bias
 
 
 def affine_back(lam: Any, bias: Any, W: FloatArray, b: FloatArray, ops: ArrayOps = NUMPY) -> tuple[Any, Any]:

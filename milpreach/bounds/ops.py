@@ -65,6 +65,13 @@ class ArrayOps:
         """``M v``, a vector with one entry per row of ``M``."""
         raise NotImplementedError
 
+    def pick_slopes(self, M: Any, pos: Any, lower: Any, upper: Any) -> Any:
+        r"""``M diag(lower) + M^+ diag(upper - lower)`` with ``pos = M^+``: each entry times the slope its sign picks.
+
+        ``pos`` is consumed: an implementation may overwrite it.
+        """
+        return self.scale_cols(M, lower) + self.scale_cols(pos, upper - lower)
+
     def mul_const(self, M: Any, W: FloatArray) -> Any:
         """``M W`` for a constant matrix ``W``."""
         raise NotImplementedError
@@ -124,6 +131,16 @@ class NumpyOps(ArrayOps):
     @staticmethod
     def scale_cols(M: Any, v: Any) -> Any:
         return M * v[..., None, :]
+
+    @staticmethod
+    def pick_slopes(M: Any, pos: Any, lower: Any, upper: Any) -> Any:
+        # two (batch, m, n) temporaries instead of four (pos scaled in place): these
+        # products are memory-bound, and the largest arrays of a batched CROWN pass
+        d = (upper - lower)[..., None, :]
+        scaled = np.multiply(pos, d, out=pos) if pos.ndim >= d.ndim else pos * d
+        out = M * lower[..., None, :]
+        out += scaled
+        return out
 
     @staticmethod
     def rowdot(M: Any, v: Any) -> Any:

@@ -320,9 +320,6 @@ class CellSearch:
         self.qp = SmallQP(options.qp)
         self.cost = StepCost(problem)
         self.qps = CellQPs(problem, self.net, self.cost, self.qp)
-        self.weights, self.c0, self._r_diag = self.cost.weights, self.cost.c0, self.cost.r_diag
-        # the linearized bound needs convex stage costs (a tangent below the cost)
-        self._convex = self.cost.convex
         self.root_width = np.maximum((problem.upper - problem.lower).reshape(-1), 1e-300)
         # u_i drives the neurons of steps i..N-1 (N - i of them): the widest coordinate is
         # taken relative to the root box and weighted by sqrt(N - i) (see _bisect)
@@ -427,9 +424,9 @@ class CellSearch:
             self.net,
             p.x,
             p.refs,
-            self.weights,
-            self.c0,
-            self._r_diag,
+            self.cost.weights,
+            self.cost.c0,
+            self.cost.r_diag,
             lo,
             hi,
             nominal_pres(noms),
@@ -525,7 +522,7 @@ class CellSearch:
         (benchmarks/README.md, "Design measurements").
         """
         G = self.p.G
-        if self.o.linearized is None or not self._convex or (G is not None and G.shape[0]):
+        if self.o.linearized is None or not self.cost.convex or (G is not None and G.shape[0]):
             return False
         keep, live = self._live_copies(cell)
         return len(keep) == 1 and (not live[0] or self.qps.coordinate_box is not None)
@@ -918,31 +915,25 @@ class CellSearch:
             # all children of a cell have the same widths: they split (or stop) together
             width = (hi - lo) / self.root_width
             split = width.max(axis=1) > mw
-            n_split = int(np.count_nonzero(split))
-            if n_split == 0:
-                break
-            if per_cell and n_split == lo.shape[0]:
-                # a cell's lower halves, then its upper halves, as one cell bisected alone
-                j = np.argmax(np.where(width > mw, width * self.split_weight, -1.0), axis=1)
-                at = np.arange(lo.shape[0])
-                mid = (lo[at, j] + hi[at, j]) / 2.0
-                hi1, lo2 = hi.copy(), lo.copy()
-                hi1[at, j] = mid
-                lo2[at, j] = mid
-                lo = np.concatenate([lo.reshape(n, per_cell, d), lo2.reshape(n, per_cell, d)], axis=1)
-                hi = np.concatenate([hi1.reshape(n, per_cell, d), hi.reshape(n, per_cell, d)], axis=1)
-                per_cell *= 2
-                lo, hi = lo.reshape(-1, d), hi.reshape(-1, d)
-                continue
-            if per_cell:
-                parent, per_cell = np.repeat(parent, per_cell), 0
             rows = np.flatnonzero(split)
+            if rows.size == 0:
+                break
             j = np.argmax(np.where(width[rows] > mw, width[rows] * self.split_weight, -1.0), axis=1)
             at = np.arange(rows.size)
             mid = (lo[rows, j] + hi[rows, j]) / 2.0
             lo1, hi1, lo2, hi2 = lo[rows], hi[rows], lo[rows], hi[rows]  # (copies)
             hi1[at, j] = mid
             lo2[at, j] = mid
+            # a cell's lower halves, then its upper halves, as one cell bisected alone
+            if per_cell and rows.size == lo.shape[0]:
+                # every cell has per_cell rows in a block: interleave the halves' blocks
+                lo = np.concatenate([lo1.reshape(n, per_cell, d), lo2.reshape(n, per_cell, d)], axis=1)
+                hi = np.concatenate([hi1.reshape(n, per_cell, d), hi2.reshape(n, per_cell, d)], axis=1)
+                per_cell *= 2
+                lo, hi = lo.reshape(-1, d), hi.reshape(-1, d)
+                continue
+            if per_cell:
+                parent, per_cell = np.repeat(parent, per_cell), 0
             keep = ~split
             lo = np.concatenate([lo[keep], lo1, lo2])
             hi = np.concatenate([hi[keep], hi1, hi2])
@@ -983,7 +974,8 @@ class CellSearch:
         open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf_unstable]
         # each open cell's last tangents and slopes, for its children's first round
         last_of: dict[int, tuple[FloatArray, FloatArray]] = {}
-        if open_ and self.o.linearized is not None and self._convex:
+        # the linearized bound needs convex stage costs (a tangent below the cost)
+        if open_ and self.o.linearized is not None and self.cost.convex:
             first = None if warm is None else (warm[0][open_], warm[1][open_])
             noms = [bounds[k][0] for k in open_]
             lin, points, ys, slopes = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, first)
