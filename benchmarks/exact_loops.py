@@ -7,6 +7,7 @@ time limit); run one model at a time from the repository root::
     python -m benchmarks.exact_loops unicycle-2x64 3 5
     python -m benchmarks.exact_loops random1 3 4 --time-limit 60
     python -m benchmarks.exact_loops random1 3 4 --near 0.7   # started near the state bound
+    python -m benchmarks.exact_loops random1 3 4 --workers 1  # cells bounded on a process pool too
 
 Models: ``pendulum``, ``dubins`` (shipped, eps = 1, the paper's first start and task),
 ``unicycle-<size>`` (eps = 0.1, ``unicycle_tasks(1, 0)``), ``random<seed>`` (4 states, 2
@@ -19,9 +20,12 @@ Each step prints its wall and CPU time, status, cells and gap; the last line the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import multiprocessing
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -85,10 +89,24 @@ def loop(
     time_limit: float | None = 60.0,
     near: float | None = None,
     eps: float | None = None,
+    workers: int = 0,
 ) -> list[float]:
-    """Run ``steps`` closed-loop exact/highs steps (perturbations uniform in ``+-eps``, seed 1); returns wall times."""
+    """Run ``steps`` closed-loop exact/highs steps (perturbations uniform in ``+-eps``, seed 1); returns wall times.
+
+    ``workers > 0`` bounds large batches of cells on a process pool of that many workers
+    (``executor`` of the HiGHS steps) besides this process.
+    """
     prob, x, refs_of, eps = task(name, N, near, eps)
-    ctl = MPC(prob, formulation="exact", solver="highs", time_limit=time_limit)
+    with contextlib.ExitStack() as stack:
+        parallel: dict[str, Any] = {}
+        if workers > 0:
+            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("forkserver"))
+            parallel = {"executor": stack.enter_context(pool), "workers": workers}
+        ctl = MPC(prob, formulation="exact", solver="highs", time_limit=time_limit, **parallel)
+        return _run(prob, ctl, x, refs_of, eps, steps)
+
+
+def _run(prob: RobustTracking, ctl: MPC, x: np.ndarray, refs_of: Refs, eps: float, steps: int) -> list[float]:
     rng = np.random.default_rng(1)
     walls = []
     for k in range(steps):
@@ -117,8 +135,9 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=60.0, help="seconds per step (default 60)")
     ap.add_argument("--near", type=float, default=None, help="random models: start at the reference clipped to +-NEAR")
     ap.add_argument("--eps", type=float, default=None, help="perturbation bound instead of the model's own")
+    ap.add_argument("--workers", type=int, default=0, help="process-pool workers bounding cells (default 0: none)")
     args = ap.parse_args()
-    loop(args.model, args.horizon, args.steps, args.time_limit, args.near, args.eps)
+    loop(args.model, args.horizon, args.steps, args.time_limit, args.near, args.eps, args.workers)
 
 
 if __name__ == "__main__":

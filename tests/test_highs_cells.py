@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import multiprocessing
 import re
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ import scipy.sparse as sp
 from conftest import seeded_nndm
 
 from milpreach.control.highs import cells as cells_module
-from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres
+from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres, separable_min
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
 from milpreach.control.highs.cell_qps import CellQPs
 from milpreach.control.highs.cells import CellOptions, CellSearch, _Cell
@@ -780,7 +782,7 @@ def _linearized_of(
 ) -> tuple[float, np.ndarray]:
     copies = search._bounds(lo[None], hi[None], search.shifts)[0]
     p = search.p
-    lb, u, _, _ = linearized_lb(
+    lb, u, *_ = linearized_lb(
         search.net,
         p.x,
         p.refs,
@@ -1037,3 +1039,117 @@ def test_the_batched_bisection_is_each_cell_bisected_alone(min_width: float) -> 
         for levels in (1, 2, 3, 5):
             for got, want in zip(search._bisect(lo, hi, levels), alone(lo, hi, levels), strict=True):
                 np.testing.assert_array_equal(got, want)
+
+
+# ====================================================================== bounds inherited by children
+@pytest.mark.parametrize(("seed", "hidden", "N"), [(0, (8, 8), 2), (3, (10, 6), 3), (4, (12,), 1)])
+def test_a_cells_linearized_bound_as_a_function_of_u_bounds_its_sub_cells(
+    seed: int, hidden: tuple[int, ...], N: int
+) -> None:
+    # The best round's bound beta + sum (r u - a) u holds at every u of the cell (one
+    # relaxation of the whole cell), so its minimum over any sub-box is below every cost
+    # sampled there, and over the cell itself it is the cell's bound.
+    rng = np.random.default_rng(seed)
+    problem = CellProblem(
+        seeded_nndm(seed, 2, 2, hidden, 2.0, DT),
+        rng.uniform(-0.3, 0.3, 2),
+        rng.uniform(-1.2, 1.2, (N + 1, 2)),
+        np.eye(2),
+        2.0 * np.eye(2),
+        0.05 * np.eye(2),
+        np.full((N, 2), -2.0),
+        np.full((N, 2), 2.0),
+    )
+    search = CellSearch(problem, CellOptions(qp="clarabel"))
+    p, d = search.p, search.d
+    for _ in range(4):
+        c = rng.uniform(-1.5, 1.5, (N, 2))
+        lo, hi = np.maximum(c - 0.8, -2.0), np.minimum(c + 0.8, 2.0)
+        copies = search._bounds(lo[None], hi[None], search.shifts)[0]
+        lin = linearized_lb(
+            search.net, p.x, p.refs, search.cost.weights, search.cost.c0, search.cost.r_diag,
+            lo[None], hi[None], nominal_pres([copies[0]]), p.dyn.rollout(p.x, ((lo + hi) / 2.0)[None]), 6, 0.2,
+        )  # fmt: skip
+        r = np.broadcast_to(search.cost.r_diag, (1, d))
+        whole = separable_min(lin.coef, lin.base, r, lo.reshape(1, -1), hi.reshape(1, -1))
+        assert whole[0] == pytest.approx(lin.lb[0], rel=1e-12, abs=1e-12)
+        for _ in range(5):
+            a, b = rng.uniform(lo.reshape(-1), hi.reshape(-1), (2, d))
+            sub_lo, sub_hi = np.minimum(a, b), np.maximum(a, b)
+            bound = separable_min(lin.coef, lin.base, r, sub_lo[None], sub_hi[None])[0]
+            us = rng.uniform(sub_lo, sub_hi, (2000, d))
+            sampled = problem.batch_cost(us)[0].min()
+            assert bound <= sampled + 1e-9 * (1.0 + abs(sampled))
+            # a sub-box's minimum is never below the whole cell's
+            assert bound >= whole[0] - 1e-12
+
+
+def test_children_pruned_by_their_parents_bound_leave_the_optimum_unchanged(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The inherited bound only drops children whose own bounds would be at least as high:
+    # the search without it (the children bounded by CROWN first) finds the same optimum.
+    problem = problem_of(7, N=3, bound=1.0)
+    with_it = CellSearch(problem, CellOptions(qp="clarabel")).run()
+    assert with_it.info.get("inherited_prunes", 0) > 0
+    monkeypatch.setattr(cells_module, "separable_min", lambda coef, base, r, lo, hi: np.full(lo.shape[0], -np.inf))
+    without = CellSearch(problem, CellOptions(qp="clarabel")).run()
+    assert with_it.closed and without.closed
+    assert with_it.upper == pytest.approx(without.upper, abs=1e-7)
+
+
+# ====================================================================== parallel bounds
+class _FailingExecutor(Executor):
+    """An executor whose tasks fail (``where="submit"``: it refuses them; ``"result"``: they raise)."""
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+
+    def submit(self, fn, /, *args, **kwargs):  # type: ignore[no-untyped-def]
+        if self.where == "submit":
+            raise RuntimeError("the pool is broken")
+        fut: Future[object] = Future()
+        fut.set_exception(RuntimeError("the worker died"))
+        return fut
+
+
+def _summary(res: cells_module.CellResult) -> tuple[object, ...]:
+    return res.status, res.nodes, res.leaves, res.upper, res.lower
+
+
+@pytest.mark.parametrize("kind", ["thread", "process"])
+def test_cells_bounded_on_an_executor_give_the_search_without_it(kind: str) -> None:
+    # The chunks' results are merged in order and bounded from the same problem and
+    # scenarios (rebuilt from a pickle in the workers): the same cells, the same answer.
+    problem = problem_of(3, N=3, bound=0.8, scenario_rows=True)
+    scenarios = [np.full((3, 2), 0.1), np.full((3, 2), -0.1)]
+    serial = CellSearch(problem, CellOptions(qp="clarabel", batch=32, node_limit=400), scenarios).run()
+    if kind == "thread":
+        executor: Executor = ThreadPoolExecutor(2)
+    else:
+        executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"))
+    with executor:
+        options = CellOptions(qp="clarabel", batch=32, node_limit=400, executor=executor, workers=2)
+        search = CellSearch(problem, options, scenarios)
+        parallel = search.run()
+    assert _summary(parallel) == _summary(serial)
+    assert np.array_equal(parallel.u, serial.u)
+    assert "parallel_failures" not in parallel.info
+    assert parallel.info["parallel_batches"] > 0
+
+
+@pytest.mark.parametrize("where", ["submit", "result"])
+def test_a_failing_executor_is_reported_and_its_chunks_bounded_here(where: str) -> None:
+    problem = problem_of(3, N=3, bound=0.8)
+    options = CellOptions(qp="clarabel", batch=32, node_limit=300)
+    serial = CellSearch(problem, options).run()
+    parallel = CellSearch(problem, dataclasses.replace(options, executor=_FailingExecutor(where))).run()
+    assert _summary(parallel) == _summary(serial)
+    assert parallel.info["parallel_failures"] > 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [({"executor": 4}, "`executor` must be a concurrent.futures.Executor"), ({"workers": 0}, "`workers` must be")],
+)
+def test_bad_parallel_options_are_refused(kwargs: dict[str, object], message: str) -> None:
+    with pytest.raises(ValidationError, match=re.escape(message)):
+        CellOptions(**kwargs)  # type: ignore[arg-type]

@@ -678,7 +678,7 @@ def test_cell_lower_bounds_are_below_every_feasible_cost_in_the_cell(seed: int) 
         r = rng.uniform(0.05, 0.5, (N, 1))
         lo, hi = np.maximum(c - r, -2.0), np.minimum(c + r, 2.0)
         copies = search._bounds(lo[None], hi[None], search.shifts)[0]
-        sep, _ = search._separable_lb(lo[None], hi[None], [copies[0]])
+        sep, _, _ = search.qps.separable_lb(lo[None], hi[None], [copies[0]], np.inf)
         qp = search._relaxation_lb(_Cell(lo, hi, -np.inf, copies))
         us = rng.uniform(lo.reshape(-1), hi.reshape(-1), (500, N))
         feasible = [u for u in us if problem.violation(u) <= 0.0]

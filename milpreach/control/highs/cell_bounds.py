@@ -16,6 +16,7 @@ import itertools
 import math
 import weakref
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,12 +33,14 @@ __all__ = [
     "SLOPE_STEP",
     "BoundsBatch",
     "CopyBounds",
+    "Linearized",
     "Net",
     "cell_bounds",
     "gather",
     "linearized_lb",
     "net_of",
     "nominal_pres",
+    "separable_min",
 ]
 
 
@@ -56,6 +59,17 @@ class BoundsBatch:
     """The arrays of one :func:`cell_bounds` call, ``(B, ...)``, shared by its :class:`CopyBounds` views."""
 
     __slots__ = ("lins", "memo", "pres", "shi", "slo", "stacked")
+
+    def take(self, rows: Sequence[int]) -> BoundsBatch:
+        """The batch of items ``rows`` only (a copy; the memo is not kept)."""
+        ix = np.asarray(rows, dtype=np.intp)
+        return BoundsBatch(
+            [[(lo[ix], hi[ix]) for lo, hi in step] for step in self.pres],
+            self.slo[ix],
+            self.shi[ix],
+            [tuple(a[ix] for a in lin) for lin in self.lins],  # type: ignore[misc]
+            tuple(a[ix] for a in self.stacked),  # type: ignore[arg-type]
+        )
 
     def __init__(
         self,
@@ -92,6 +106,10 @@ class CopyBounds:
     def __init__(self, batch: BoundsBatch, k: int, unstable: int) -> None:
         self.batch, self.k, self.unstable = batch, k, unstable
         self.slo, self.shi = batch.slo[k], batch.shi[k]
+
+    def __reduce__(self) -> tuple[type, tuple[BoundsBatch, int, int]]:
+        # the views are rebuilt from the batch (pickled once for all of its copies)
+        return CopyBounds, (self.batch, self.k, self.unstable)
 
     @property
     def pre(self) -> list[list[tuple[FloatArray, FloatArray]]]:
@@ -273,6 +291,45 @@ def nominal_pres(noms: Sequence[CopyBounds]) -> list[list[tuple[FloatArray, Floa
     ]
 
 
+class Linearized(NamedTuple):
+    r"""What :func:`linearized_lb` found on a batch of cells.
+
+    Attributes
+    ----------
+    lb : ndarray, shape ``(B,)``
+        The bounds.
+    u : ndarray, shape ``(B, N n_u)``
+        The minimizing controls of the best round (points of the cells).
+    tangents : ndarray, shape ``(B, N + 1, n_x)``
+        The last tangent points (to warm-start the cells' children).
+    slopes : ndarray, shape ``(B, N * sum(n_l))``
+        The last lower slopes (likewise).
+    coef, base : ndarray, shapes ``(B, N n_u)`` and ``(B,)``
+        The best round's bound as a function of the controls: the cost is at least
+        :math:`\beta + \sum_j (r_j u_j - a_j) u_j` at every ``u`` of the cell (``a`` the
+        ``coef``, ``r`` the ``r_diag``), so also on any sub-cell, where its minimum is a
+        bound of the sub-cell without a CROWN pass (:func:`separable_min`).
+    """
+
+    lb: FloatArray
+    u: FloatArray
+    tangents: FloatArray
+    slopes: FloatArray
+    coef: FloatArray
+    base: FloatArray
+
+
+def separable_min(coef: FloatArray, base: FloatArray, r: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    r"""Minima of :math:`\beta + \sum_j (r_j u_j - a_j) u_j` over boxes ``[lo, hi]`` ``(B, d)`` (``r >= 0``).
+
+    Separable: each coordinate at its own minimizer clipped to its interval.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        free = np.where(r > 0.0, coef / (2.0 * r), np.where(coef > 0.0, hi, lo))
+    u = np.clip(free, lo, hi)
+    return base + np.einsum("bd,bd->b", r * u - coef, u)
+
+
 def linearized_lb(
     net: Net,
     x: FloatArray,
@@ -289,7 +346,7 @@ def linearized_lb(
     stop_at: float = math.inf,
     slopes0: FloatArray | None = None,
     slope_step: float = SLOPE_STEP,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+) -> Linearized:
     r"""Cost bounds of a batch of cells from one CROWN pass of the linearized cost through the whole horizon.
 
     A convex stage cost lies above its tangent at any point :math:`y^0_i`:
@@ -344,13 +401,7 @@ def linearized_lb(
 
     Returns
     -------
-    lb : ndarray, shape ``(B,)``
-    u : ndarray, shape ``(B, N n_u)``
-        The minimizing controls of the best round (points of the cells).
-    y : ndarray, shape ``(B, N + 1, n_x)``
-        The last tangent points (to warm-start the cells' children).
-    slopes : ndarray, shape ``(B, N * sum(n_l))``
-        The last lower slopes (likewise).
+    Linearized
     """
     B, N, nu = lo.shape
     nx, dt, L = net.nx, net.dt, net.hidden
@@ -374,6 +425,8 @@ def linearized_lb(
     sym = [w + w.T for w in weights]
     best = np.full(B, -np.inf)
     best_u = (lo_f + hi_f) / 2.0
+    best_coef = np.zeros((B, N * nu))
+    best_base = np.full(B, -np.inf)
     y = np.array(y0, dtype=np.float64)
     y[:, 0] = x
     y_out = y.copy()
@@ -420,10 +473,13 @@ def linearized_lb(
         with np.errstate(divide="ignore", invalid="ignore"):
             free = np.where(rr > 0.0, A / (2.0 * rr), np.where(A > 0.0, hi_r, lo_r))
         u = np.clip(free, lo_r, hi_r)
-        lb = const + np.einsum("bd,bd->b", rr * u - A, u) - total
+        base = const - total
+        lb = base + np.einsum("bd,bd->b", rr * u - A, u)
         better = lb > best[rows]
         best[rows[better]] = lb[better]
         best_u[rows[better]] = u[better]
+        best_coef[rows[better]] = A[better]
+        best_base[rows[better]] = base[better]
         done = best[rows] >= stop_at
         if it == iterations or done.all():
             break
@@ -459,7 +515,7 @@ def linearized_lb(
             mom, vel = mom[keep], vel[keep]
     y_out[rows] = y
     sl_out[rows] = sl_all
-    return best, best_u, y_out, sl_out
+    return Linearized(best, best_u, y_out, sl_out, best_coef, best_base)
 
 
 _NETS: weakref.WeakKeyDictionary[NNDM, Net] = weakref.WeakKeyDictionary()

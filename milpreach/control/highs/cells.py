@@ -66,23 +66,30 @@ linear neural network verification", NeurIPS 2018 (branch and bound over input d
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
 import math
+import pickle
 import time
+import uuid
 from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from milpreach.control.highs.cell_bounds import (
+    BoundsBatch,
     CopyBounds,
+    Linearized,
     cell_bounds,
     gather,
     linearized_lb,
     net_of,
     nominal_pres,
+    separable_min,
 )
 from milpreach.control.highs.cell_problem import CellProblem, RowStack, StateRows, StepCost
 from milpreach.control.highs.cell_qps import CellQPs
@@ -92,7 +99,7 @@ from milpreach.core.validation import FloatArray, readonly
 from milpreach.milp.status import SolveStatus
 from milpreach.solvers.qp import SmallQP
 
-__all__ = ["CellOptions", "CellResult", "CellSearch", "Certification"]
+__all__ = ["BoundedCells", "CellOptions", "CellPool", "CellResult", "CellSearch", "Certification"]
 
 
 # ====================================================================== problem data
@@ -141,6 +148,19 @@ class CellOptions:
         cell's controls (:func:`cell_bounds`): ``"backward"`` (the paper's, never looser)
         or ``"forward"`` (the earlier rule, kept for comparison). They coincide up to
         ``N = 2``.
+    executor : concurrent.futures.Executor or None
+        Where to bound cells in parallel: a batch of at least ``2 * 32`` new cells is cut
+        into ``workers + 1`` chunks, ``workers`` of them bounded by the executor
+        (:class:`CellPool`: each worker rebuilds the search from a pickled copy, once per
+        search and scenario set) and one here, while this process waits. The search is the
+        same as without it (the chunks' results are merged in order), so its cells and
+        answer do not depend on the executor. A chunk whose future fails is bounded here
+        instead (``info["parallel_failures"]``; ``info["parallel_batches"]`` counts the
+        batches cut into chunks). A ``ProcessPoolExecutor`` pays on
+        searches of thousands of cells (benchmarks/README.md, "Design measurements");
+        threads share numpy's GIL-free parts only. None (default): no parallelism.
+    workers : int
+        Chunks handed to ``executor`` per batch (its worker count; default 1).
     linearized : int or None
         Rounds of the linearized bound
         (:func:`~milpreach.control.highs.cell_bounds.linearized_lb`: the cost's tangent at a
@@ -161,10 +181,18 @@ class CellOptions:
     triangle_adaptive: bool = True
     substitution: str = "backward"
     linearized: int | None = 8
+    executor: Executor | None = field(default=None, compare=False)
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if self.substitution not in ("backward", "forward"):
             raise ValidationError(f"`substitution` must be 'backward' or 'forward'; got {self.substitution!r}.")
+        if self.executor is not None and not isinstance(self.executor, Executor):
+            raise ValidationError(
+                f"`executor` must be a concurrent.futures.Executor or None; got {type(self.executor).__name__}."
+            )
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ValidationError(f"`workers` must be a positive integer; got {self.workers!r}.")
 
 
 @dataclass(frozen=True)
@@ -254,8 +282,49 @@ class CellResult:
 
 
 # ====================================================================== the search
+@dataclass(frozen=True, eq=False)
+class BoundedCells:
+    """The cells of one batch that :meth:`CellSearch.bound_batch` kept, with what it found on them.
+
+    Attributes
+    ----------
+    kept : list of int
+        Rows of the batch kept (bound below the cut, not proven infeasible), in order.
+    lb : ndarray, shape ``(K,)``
+        Their bounds.
+    bounds : list of list of CopyBounds
+        Their CROWN bounds, ``[cell][copy]``.
+    inside : ndarray of bool, shape ``(K,)``, or None
+        Whether the separable bound is the relaxation QP's (None without coordinate rows).
+    linearized : ndarray of bool, shape ``(K,)``
+        Whether the linearized bound ran on the cell (its tangents and slopes are then
+        rows of ``tangents`` and ``slopes``).
+    tangents, slopes : ndarray or None
+        The last tangent points ``(K, N + 1, n_x)`` and lower slopes of the linearized bound.
+    lin_points : ndarray, shape ``(M, N n_u)``, or None
+        The linearized bounds' minimizers (candidate incumbents), of every cell it ran on.
+    sep_points : ndarray, shape ``(K, N n_u)``, or None
+        The separable bounds' minimizers of the kept cells.
+    lin_coef, lin_base : ndarray or None
+        The linearized bounds as functions of the controls (:class:`Linearized`), rows as
+        ``tangents``.
+    """
+
+    kept: list[int]
+    lb: FloatArray
+    bounds: list[list[CopyBounds]]
+    inside: FloatArray | None
+    linearized: FloatArray
+    tangents: FloatArray | None
+    slopes: FloatArray | None
+    lin_points: FloatArray | None
+    sep_points: FloatArray | None
+    lin_coef: FloatArray | None = None
+    lin_base: FloatArray | None = None
+
+
 class _Cell:
-    __slots__ = ("copies", "hi", "lb", "live", "lo", "relaxed", "slopes", "splits", "tangent", "triangle")
+    __slots__ = ("copies", "hi", "lb", "lin", "live", "lo", "relaxed", "slopes", "splits", "tangent", "triangle")
 
     def __init__(self, lo: FloatArray, hi: FloatArray, lb: float, copies: list[CopyBounds], splits: int = 0) -> None:
         self.lo = lo
@@ -269,6 +338,9 @@ class _Cell:
         self.tangent: FloatArray | None = None
         # and its last lower slopes of the neurons, likewise
         self.slopes: FloatArray | None = None
+        # the linearized bound as a function of the controls (Linearized.coef, .base): a
+        # bound of every sub-cell too
+        self.lin: tuple[FloatArray, float] | None = None
         # (number of copies, live copy indices, their live rows), see CellSearch._live_copies
         self.live: tuple[int, list[int], list[list[StateRows]]] | None = None
 
@@ -291,6 +363,10 @@ _SMALL_CELL_PATTERNS = 16
 
 # At most this many triangle QPs per cell processed (a triangle QP costs 5-20 cells' time).
 _TRIANGLE_SHARE = 0.1
+
+# A batch of new cells is bounded in parallel (CellOptions.executor) when every chunk would
+# have at least this many cells: smaller chunks cost more in pickling than they save.
+_PARALLEL_MIN = 32
 
 # The adaptive triangle rule (CellSearch._watch_frontier) compares the open cells every
 # _FRONTIER_WINDOW cells processed.
@@ -335,10 +411,10 @@ class CellSearch:
         self.info: dict[str, Any] = {}
         self._certify: Certifier | None = None
         self._quick: Callable[[FloatArray], bool] | None = None
-        self._sep_points = np.zeros((0, self.d))
         # the triangle rule (see _watch_frontier)
         self._tri_on = not options.triangle_adaptive
         self._frontier: tuple[int, int] | None = None  # (cells processed, open cells) at the last look
+        self._pool = None if options.executor is None else CellPool(self, options.executor, options.workers)
 
     # ------------------------------------------------------------------ scenarios
     def _add_shift(self, w: FloatArray) -> bool:
@@ -405,8 +481,13 @@ class CellSearch:
         return [flat[k * S : (k + 1) * S] for k in range(B)]
 
     def _linearized_lbs(
-        self, lo: FloatArray, hi: FloatArray, noms: Sequence[CopyBounds], warm: tuple[FloatArray, FloatArray] | None
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        self,
+        lo: FloatArray,
+        hi: FloatArray,
+        noms: Sequence[CopyBounds],
+        warm: tuple[FloatArray, FloatArray] | None,
+        cut: float,
+    ) -> Linearized:
         """:func:`~milpreach.control.highs.cell_bounds.linearized_lb` of cells ``(B, N, n_u)``.
 
         The first tangents and slopes are ``warm`` (the parents' last ones) when given,
@@ -433,16 +514,9 @@ class CellSearch:
             y0,
             rounds,
             _TANGENT_DAMPING,
-            self.upper - self.gap_tol(),
+            cut,
             slopes,
         )
-
-    def _separable_lb(
-        self, lo: FloatArray, hi: FloatArray, noms: Sequence[CopyBounds]
-    ) -> tuple[FloatArray, FloatArray]:
-        """:meth:`CellQPs.separable_lb` of cells ``(B, N, n_u)``; its iterates are kept for the primal heuristic."""
-        bound, inside, self._sep_points = self.qps.separable_lb(lo, hi, noms, self.upper - self.gap_tol())
-        return bound, inside
 
     def _infeasible(self, cell_lo: FloatArray, cell_hi: FloatArray, copies: Sequence[CopyBounds]) -> bool:
         """True when some row is violated on the whole cell (sound: boxes are outer bounds)."""
@@ -504,7 +578,7 @@ class CellSearch:
         return cell.live[1], cell.live[2]
 
     def _qp_adds_nothing(self) -> bool:
-        """True when the relaxation QP would only repeat :meth:`_separable_lb` (no scenario, no ``G`` rows)."""
+        """True when the relaxation QP would only repeat the separable bound (no scenario, no ``G`` rows)."""
         G = self.p.G
         return len(self.shifts) == 1 and (G is None or G.shape[0] == 0)
 
@@ -877,6 +951,21 @@ class CellSearch:
         lo_all = kid_lo.reshape(-1, self.N, self.nu)
         hi_all = kid_hi.reshape(-1, self.N, self.nu)
         lbs = np.array([c.lb for c in parents])
+        if any(c.lin is not None for c in parents):
+            # the parents' linearized bounds hold on their children: minimized over each
+            # child's box they prune children before any CROWN pass
+            coef = np.stack([np.zeros(self.d) if c.lin is None else c.lin[0] for c in parents])
+            base = np.array([-np.inf if c.lin is None else c.lin[1] for c in parents])
+            lbs = np.maximum(
+                lbs, separable_min(coef, base, np.broadcast_to(self.cost.r_diag, coef.shape), kid_lo, kid_hi)
+            )
+            live = np.flatnonzero(lbs < self.upper - self.gap_tol())
+            self.info["inherited_prunes"] = self.info.get("inherited_prunes", 0) + lbs.size - live.size
+            if live.size < lbs.size:
+                parents = [parents[k] for k in live.tolist()]
+                lo_all, hi_all, lbs = lo_all[live], hi_all[live], lbs[live]
+            if not parents:
+                return
         warm = None
         if all(c.tangent is not None and c.slopes is not None for c in parents):
             warm = (np.stack([c.tangent for c in parents]), np.stack([c.slopes for c in parents]))
@@ -954,49 +1043,90 @@ class CellSearch:
     ) -> list[tuple[int, _Cell]]:
         """Bound a batch of cells ``(B, N, n_u)`` whose bounds are at least ``lbs`` ``(B,)``: the unpruned ones.
 
-        Each cell's bound is the best of ``lbs``, the state-box bound (:meth:`CellQPs.box_lbs`)
-        and, with coordinate rows, the separable one (:meth:`_separable_lb`); cells
-        proven infeasible or whose bound cannot beat the incumbent are left out.
+        :meth:`bound_batch` bounds them (spread over ``options.executor`` when one is
+        given and the batch is large); the relaxations' minimizers it found are then
+        offered as incumbents (:meth:`_try_points`) and the surviving cells made.
         ``bounds`` are the cells' CROWN bounds when already computed (:meth:`_bounds`);
         ``warm`` the parents' last tangents and slopes of the linearized bound.
         """
+        cut = self.upper - self.gap_tol()
+        if bounds is None and self._pool is not None and lo_all.shape[0] >= 2 * _PARALLEL_MIN:
+            parts = self._pool.bound(lo_all, hi_all, lbs, warm, cut)
+        else:
+            parts = [(0, self.bound_batch(lo_all, hi_all, lbs, cut, bounds, warm))]
+        # the linearized bounds' points first, then the separable ones (as one batch would)
+        for _, part in parts:
+            if part.lin_points is not None:
+                self._try_points(part.lin_points)
+        out = []
+        for start, part in parts:
+            for j, k in enumerate(part.kept):
+                child = _Cell(lo_all[start + k], hi_all[start + k], float(part.lb[j]), part.bounds[j])
+                if part.tangents is not None and part.linearized[j]:
+                    child.tangent, child.slopes = part.tangents[j], part.slopes[j]
+                    child.lin = (part.lin_coef[j], float(part.lin_base[j]))
+                if part.inside is not None and part.inside[j] and self._qp_adds_nothing():
+                    child.relaxed = len(part.bounds[j])
+                out.append((start + k, child))
+        for _, part in parts:
+            if part.sep_points is not None and len(part.kept):
+                self._try_points(part.sep_points)
+        return out
+
+    def bound_batch(
+        self,
+        lo_all: FloatArray,
+        hi_all: FloatArray,
+        lbs: FloatArray,
+        cut: float,
+        bounds: list[list[CopyBounds]] | None = None,
+        warm: tuple[FloatArray, FloatArray] | None = None,
+    ) -> BoundedCells:
+        """Bound a batch of cells ``(B, N, n_u)`` whose bounds are at least ``lbs``; keep those below ``cut``.
+
+        Each cell's bound is the best of ``lbs``, the state-box bound (:meth:`CellQPs.box_lbs`),
+        with coordinate rows the separable one (:meth:`CellQPs.separable_lb`), and on
+        the cells that are not leaves the linearized one (:meth:`_linearized_lbs`);
+        cells proven infeasible or whose bound reaches ``cut`` are left out. Reads the
+        problem and the scenarios only (not the incumbent): a worker holding a copy of
+        the search computes the same (:class:`CellPool`).
+        """
         if bounds is None:
             bounds = self._bounds(lo_all, hi_all, self.shifts)
-        cut = self.upper - self.gap_tol()
         lb_all = np.maximum(lbs, self.qps.box_lbs(lo_all, hi_all, [b[0] for b in bounds]))
         alive = np.flatnonzero((lb_all < cut) & ~self._infeasible_batch(lo_all, hi_all, bounds)).tolist()
-        sep, inside = None, None
+        sep, inside, sep_points = None, None, None
         if self.qps.coordinate_box is not None and alive:
-            sep, inside = self._separable_lb(lo_all, hi_all, [b[0] for b in bounds])
+            sep, inside, sep_points = self.qps.separable_lb(lo_all, hi_all, [b[0] for b in bounds], cut)
             lb_all = np.maximum(lb_all, sep)
         # leaves are solved exactly anyway (their QPs give the argmin, not only the bound)
         leaf_unstable = int(math.log2(self.o.max_patterns))
         open_ = [k for k in alive if lb_all[k] < cut and sum(cb.unstable for cb in bounds[k]) > leaf_unstable]
-        # each open cell's last tangents and slopes, for its children's first round
-        last_of: dict[int, tuple[FloatArray, FloatArray]] = {}
+        lin = None
         # the linearized bound needs convex stage costs (a tangent below the cost)
         if open_ and self.o.linearized is not None and self.cost.convex:
             first = None if warm is None else (warm[0][open_], warm[1][open_])
             noms = [bounds[k][0] for k in open_]
-            lin, points, ys, slopes = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, first)
-            lb_all[open_] = np.maximum(lb_all[open_], lin)
-            self._try_points(points)
-            last_of = {k: (ys[j], slopes[j]) for j, k in enumerate(open_)}
-        out = []
-        for k in alive:
-            if lb_all[k] >= cut:
-                continue
-            copies = bounds[k]
-            lb = float(lb_all[k])
-            child = _Cell(lo_all[k], hi_all[k], lb, copies)
-            if k in last_of:
-                child.tangent, child.slopes = last_of[k]
-            if inside is not None and inside[k] and self._qp_adds_nothing():
-                child.relaxed = len(copies)
-            out.append((k, child))
-        if sep is not None and out:
-            self._try_points(self._sep_points[[k for k, _ in out]])
-        return out
+            lin = self._linearized_lbs(lo_all[open_], hi_all[open_], noms, first, cut)
+            lb_all[open_] = np.maximum(lb_all[open_], lin.lb)
+        kept = [k for k in alive if lb_all[k] < cut]
+        # each kept cell's last tangents and slopes (for its children's first round)
+        row_of = {k: j for j, k in enumerate(open_)}
+        linearized = np.array([k in row_of for k in kept], dtype=bool)
+        rows = [row_of.get(k, 0) for k in kept]
+        return BoundedCells(
+            kept=kept,
+            lb=lb_all[kept],
+            bounds=[bounds[k] for k in kept],
+            inside=None if inside is None else inside[kept],
+            linearized=linearized,
+            tangents=None if lin is None else lin.tangents[rows],
+            slopes=None if lin is None else lin.slopes[rows],
+            lin_points=None if lin is None else lin.u,
+            sep_points=None if sep_points is None else sep_points[kept],
+            lin_coef=None if lin is None else lin.coef[rows],
+            lin_base=None if lin is None else lin.base[rows],
+        )
 
     def _try_points(self, us: FloatArray) -> None:
         """Primal heuristic: offer the cheapest of candidate controls ``(B, d)`` that beats the incumbent.
@@ -1022,3 +1152,122 @@ class CellSearch:
             # and xs[k] is their NNDM rollout already
             v = U[k].reshape(-1).copy()
             self._offer(v, xs[k], p.cost(v, xs[k]), None, 0.0)
+
+
+# ====================================================================== parallel bounds
+class CellPool:
+    """Bounds the chunks of a batch of new cells on an executor's workers, and one chunk here.
+
+    Each task carries the search's problem, options and scenarios, pickled once per
+    scenario set (:meth:`_blob`), with a token that names them: a worker rebuilds the
+    search from the first task of a token it has not seen (:func:`_bound_remote`) and
+    reuses it for the next ones. The chunks' results are returned in order, so that the
+    search merges them as it would one batch. A chunk whose future raises (a broken pool,
+    a pickling error) is bounded here instead and counted in ``info["parallel_failures"]``.
+    """
+
+    def __init__(self, search: CellSearch, executor: Executor, workers: int) -> None:
+        self.search, self.executor, self.workers = search, executor, workers
+        self._id = uuid.uuid4().hex
+        self._blobs: tuple[int, str, bytes] | None = None
+
+    def _blob(self) -> tuple[str, bytes]:
+        s = self.search
+        n = len(s.shifts)
+        if self._blobs is None or self._blobs[0] != n:
+            options = dataclasses.replace(s.o, executor=None, workers=1)
+            blob = pickle.dumps((s.p, options, s.scenarios), protocol=pickle.HIGHEST_PROTOCOL)
+            self._blobs = (n, f"{self._id}:{n}", blob)
+        return self._blobs[1], self._blobs[2]
+
+    def bound(
+        self,
+        lo: FloatArray,
+        hi: FloatArray,
+        lbs: FloatArray,
+        warm: tuple[FloatArray, FloatArray] | None,
+        cut: float,
+    ) -> list[tuple[int, BoundedCells]]:
+        """:meth:`CellSearch.bound_batch` of ``lo, hi`` ``(B, N, n_u)`` in chunks: ``[(first row, result)]``."""
+        B = lo.shape[0]
+        n = max(1, min(self.workers + 1, B // _PARALLEL_MIN))
+        edges = np.linspace(0, B, n + 1).round().astype(int).tolist()
+        chunks = list(itertools.pairwise(edges))
+        token, blob = self._blob()
+        info = self.search.info
+        info["parallel_batches"] = info.get("parallel_batches", 0) + 1
+
+        def part(a: int, b: int) -> tuple[FloatArray, ...]:
+            w = None if warm is None else (warm[0][a:b], warm[1][a:b])
+            return lo[a:b], hi[a:b], lbs[a:b], w
+
+        futures: list[Future[BoundedCells] | None] = []
+        for a, b in chunks[1:]:
+            try:
+                futures.append(self.executor.submit(_bound_remote, token, blob, *part(a, b), cut))
+            except Exception:  # a pool that cannot take tasks: the chunk is bounded here
+                futures.append(None)
+        a0, b0 = chunks[0]
+        out = [(a0, self.search.bound_batch(*part(a0, b0)[:3], cut, None, part(a0, b0)[3]))]
+        for (a, b), fut in zip(chunks[1:], futures, strict=True):
+            res = None
+            if fut is not None:
+                try:
+                    res = fut.result()
+                except Exception:  # any failure of the pool: the chunk is bounded here
+                    res = None
+            if res is None:
+                info["parallel_failures"] = info.get("parallel_failures", 0) + 1
+                la, ha, lba, wa = part(a, b)
+                res = self.search.bound_batch(la, ha, lba, cut, None, wa)
+            out.append((a, res))
+        return out
+
+
+# The searches a worker rebuilt, by token (a few: a pool may serve several controllers).
+_REMOTE: dict[str, CellSearch] = {}
+_REMOTE_KEEP = 4
+
+
+def _bound_remote(
+    token: str,
+    blob: bytes,
+    lo: FloatArray,
+    hi: FloatArray,
+    lbs: FloatArray,
+    warm: tuple[FloatArray, FloatArray] | None,
+    cut: float,
+) -> BoundedCells:
+    """A worker's :meth:`CellSearch.bound_batch` for :class:`CellPool`: the search rebuilt once per token."""
+    search = _REMOTE.get(token)
+    if search is None:
+        problem, options, scenarios = pickle.loads(blob)
+        search = CellSearch(problem, options, scenarios)
+        while len(_REMOTE) >= _REMOTE_KEEP:
+            _REMOTE.pop(next(iter(_REMOTE)))
+        _REMOTE[token] = search
+    with blas_single_threaded():
+        res = search.bound_batch(lo, hi, lbs, cut, None, warm)
+    return dataclasses.replace(res, bounds=_compact(res.bounds))
+
+
+def _compact(bounds: list[list[CopyBounds]]) -> list[list[CopyBounds]]:
+    """The same copies on batches of their own cells only (what a worker sends back is what was kept)."""
+    if not bounds:
+        return bounds
+    by_batch: dict[int, tuple[BoundsBatch, list[int]]] = {}
+    for copies in bounds:
+        for cb in copies:
+            by_batch.setdefault(id(cb.batch), (cb.batch, []))[1].append(cb.k)
+    new: dict[int, tuple[BoundsBatch, dict[int, int]]] = {}
+    for key, (batch, ks) in by_batch.items():
+        rows = sorted(set(ks))
+        new[key] = (batch.take(rows), {k: j for j, k in enumerate(rows)})
+    out = []
+    for copies in bounds:
+        row = []
+        for cb in copies:
+            batch, index = new[id(cb.batch)]
+            row.append(CopyBounds(batch, index[cb.k], cb.unstable))
+        out.append(row)
+    return out

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -214,6 +215,12 @@ class HighsStep(TemplateStep):
         loop (:mod:`milpreach.control.highs.milp_search`) — the same global optimum, usually much
         slower (tens of seconds at ``N = 3`` on the shipped models, against a fraction of
         a second), kept as an independent exact solver.
+    executor : concurrent.futures.Executor, optional
+        Bound large batches of cells in parallel on it (``method="cells"``): see
+        :class:`~milpreach.control.highs.cells.CellOptions` ``executor``. The search and
+        its answer are the same with or without it. The controller does not shut it down.
+    workers : int
+        Chunks per batch handed to ``executor`` (its worker count; default 1).
     check_tol : float, optional
         Tolerance of the re-check of the returned controls; default
         :func:`~milpreach.control.simulate.violation_tolerance` (``1e-9`` of the scale of ``X``).
@@ -232,6 +239,7 @@ class HighsStep(TemplateStep):
     certifies_infeasibility = True
     options: ClassVar[tuple[str, ...]] = (
         "check_tol",
+        "executor",
         "gap_abs",
         "gap_rel",
         "max_patterns",
@@ -240,6 +248,7 @@ class HighsStep(TemplateStep):
         "qp",
         "time_limit",
         "warm_start",
+        "workers",
     )
 
     def __init__(
@@ -255,6 +264,8 @@ class HighsStep(TemplateStep):
         warm_start: str = "previous",
         check_tol: float | None = None,
         method: str = "cells",
+        executor: Executor | None = None,
+        workers: int = 1,
         **unknown: Any,
     ) -> None:
         self._reject_unknown(unknown)
@@ -282,6 +293,8 @@ class HighsStep(TemplateStep):
             time_limit=tl,
             node_limit=nl,
             qp=_resolve_qp(qp),
+            executor=executor,
+            workers=workers,
         )
         self.tight_controls = prob.tightened_controls()
         self._ipopt: StepSolver | None = None
