@@ -156,9 +156,11 @@ class CellOptions:
         same as without it (the chunks' results are merged in order), so its cells and
         answer do not depend on the executor. A chunk whose future fails is bounded here
         instead (``info["parallel_failures"]``; ``info["parallel_batches"]`` counts the
-        batches cut into chunks). A ``ProcessPoolExecutor`` pays on
-        searches of thousands of cells (benchmarks/README.md, "Design measurements");
-        threads share numpy's GIL-free parts only. None (default): no parallelism.
+        batches cut into chunks). A ``ProcessPoolExecutor`` of one worker
+        on a 2-core machine gained 0-35 % of a step's wall time on closed loops, and its
+        first step pays the workers' start; threads lose (the bounds are many small numpy
+        calls, serialized by the GIL) (benchmarks/README.md, "Design measurements").
+        None (default): no parallelism.
     workers : int
         Chunks handed to ``executor`` per batch (its worker count; default 1).
     linearized : int or None
