@@ -32,7 +32,8 @@ from benchmarks._models import random_tracking
 from benchmarks._report import Section, Table
 from benchmarks._timing import timed_once
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
-from milpreach.control.highs.cells import CellOptions, CellSearch
+from milpreach.control.highs.cells import CellSearch
+from milpreach.control.highs.search_types import CellOptions
 from milpreach.control.highs.steps import _resolve_qp
 from milpreach.control.problem import RobustTracking, state_constraint_blocks
 from milpreach.control.simulate import violation_tolerance

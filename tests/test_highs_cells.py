@@ -17,7 +17,8 @@ from milpreach.control.highs import cells as cells_module
 from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres, separable_min
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
 from milpreach.control.highs.cell_qps import CellQPs
-from milpreach.control.highs.cells import CellOptions, CellSearch, _Cell
+from milpreach.control.highs.cells import CellSearch, _Cell
+from milpreach.control.highs.search_types import CellOptions, CellResult
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
 from milpreach.milp.status import SolveStatus
@@ -1111,7 +1112,7 @@ class _FailingExecutor(Executor):
         return fut
 
 
-def _summary(res: cells_module.CellResult) -> tuple[object, ...]:
+def _summary(res: CellResult) -> tuple[object, ...]:
     return res.status, res.nodes, res.leaves, res.upper, res.lower
 
 

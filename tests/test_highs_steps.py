@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 from milpreach.control.highs.adversary import adversary
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
-from milpreach.control.highs.cells import CellOptions, CellSearch, _Cell
+from milpreach.control.highs.cells import CellSearch, _Cell
+from milpreach.control.highs.search_types import CellOptions
 from milpreach.control.highs.steps import ExactHighs, NaiveHighs, formulation_violation
 from milpreach.control.mpc import MPC, available_formulations
 from milpreach.control.problem import RobustTracking, state_constraint_blocks

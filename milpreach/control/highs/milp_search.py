@@ -32,8 +32,8 @@ import scipy.sparse as sp
 
 from milpreach.control.highs.cell_bounds import Net
 from milpreach.control.highs.cell_problem import CellProblem
-from milpreach.control.highs.cells import CellOptions, CellResult, Certification
 from milpreach.control.highs.patterns import region_at
+from milpreach.control.highs.search_types import CellOptions, CellResult, Certification
 from milpreach.core import tolerances as tol
 from milpreach.core.sets import Box
 from milpreach.core.validation import FloatArray

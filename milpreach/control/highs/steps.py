@@ -27,8 +27,9 @@ from numpy.typing import ArrayLike
 from milpreach.bounds.reach import reach
 from milpreach.control.highs.adversary import AdversaryReport, _adversary, check_controls
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
-from milpreach.control.highs.cells import CellOptions, CellResult, CellSearch, Certification
+from milpreach.control.highs.cells import CellSearch
 from milpreach.control.highs.milp_search import MilpSearch
+from milpreach.control.highs.search_types import CellOptions, CellResult, Certification
 from milpreach.control.mpc import FORMULATIONS, StepContext, StepSolver, available_formulations, register
 from milpreach.control.polish import bounds_violation, state_violation
 from milpreach.control.problem import (
@@ -217,7 +218,7 @@ class HighsStep(TemplateStep):
         a second), kept as an independent exact solver.
     executor : concurrent.futures.Executor, optional
         Bound large batches of cells in parallel on it (``method="cells"``): see
-        :class:`~milpreach.control.highs.cells.CellOptions` ``executor``. The search and
+        :class:`~milpreach.control.highs.search_types.CellOptions` ``executor``. The search and
         its answer are the same with or without it. The controller does not shut it down.
     workers : int
         Chunks per batch handed to ``executor`` (its worker count; default 1).
