@@ -411,11 +411,11 @@ def linearized_lb(
     widths = [w.shape[0] for w in net.W[:L]] * N
     ends = np.cumsum([0, *widths]).tolist()
     cols = [slice(a, b) for a, b in itertools.pairwise(ends)]
-    relax = [relu_relaxation(a, b) for step in pres for a, b in step]
-    su_all = np.concatenate([r[0] for r in relax], axis=1)
-    tu_all = np.concatenate([r[1] for r in relax], axis=1)
-    sl_all = np.concatenate([r[2] for r in relax], axis=1).astype(np.float64)
-    un_all = np.concatenate([(a < 0.0) & (b > 0.0) for step in pres for a, b in step], axis=1)
+    lo_all = np.concatenate([a for step in pres for a, _ in step], axis=1)
+    hi_all = np.concatenate([b for step in pres for _, b in step], axis=1)
+    su_all, tu_all, sl_all = relu_relaxation(lo_all, hi_all)
+    sl_all = sl_all.astype(np.float64)
+    un_all = (lo_all < 0.0) & (hi_all > 0.0)
     if slopes0 is not None:
         sl_all = np.where(un_all, slopes0, sl_all)
     WT = [w.T for w in net.W]
