@@ -18,6 +18,7 @@ from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
 from milpreach.control.highs.cell_qps import CellQPs
 from milpreach.control.highs.cells import CellSearch, _Cell
+from milpreach.control.highs.patterns import patterns_of
 from milpreach.control.highs.search_types import CellOptions, CellResult
 from milpreach.core.errors import ValidationError
 from milpreach.core.nndm import NNDM
@@ -1154,3 +1155,36 @@ def test_a_failing_executor_is_reported_and_its_chunks_bounded_here(where: str) 
 def test_bad_parallel_options_are_refused(kwargs: dict[str, object], message: str) -> None:
     with pytest.raises(ValidationError, match=re.escape(message)):
         CellOptions(**kwargs)  # type: ignore[arg-type]
+
+
+# ====================================================================== activation patterns
+@pytest.mark.parametrize(("seed", "hidden", "N", "nu"), [(0, (8, 8), 2, 2), (1, (6, 6, 6), 3, 1), (2, (10,), 4, 1)])
+def test_each_pattern_is_the_rollout_on_its_region_and_the_regions_cover_the_cell(
+    seed: int, hidden: tuple[int, ...], N: int, nu: int
+) -> None:
+    # At a sampled control of a small cell exactly one pattern's sign rows hold (up to
+    # ties on a kink), and its affine map gives the NNDM rollout of the shifted controls.
+    rng = np.random.default_rng(seed)
+    dyn = seeded_nndm(seed, 2, nu, hidden, 2.0, DT)
+    net = net_of(dyn)
+    checked = 0
+    for _ in range(30):
+        c = rng.uniform(-1.0, 1.0, (N, nu))
+        r = rng.uniform(0.005, 0.08, (N, nu))
+        lo, hi = c - r, c + r
+        x = rng.uniform(-0.3, 0.3, 2)
+        shift = rng.uniform(-0.1, 0.1, (N, nu))
+        cb = cell_bounds(net, x, lo[None], hi[None], shift)[0]
+        if not 1 <= cb.unstable <= 8:
+            continue
+        pats = patterns_of(net, x, shift, cb)
+        assert pats.M.shape == (1 << cb.unstable, N + 1, 2, N * nu)
+        us = rng.uniform(lo.reshape(-1), hi.reshape(-1), (50, N * nu))
+        xs = dyn.rollout(x, us.reshape(-1, N, nu) + shift)
+        for u, want in zip(us, xs, strict=True):
+            holds = np.all(pats.SA @ u <= pats.Sb + 1e-9, axis=1)
+            assert holds.sum() >= 1
+            p = int(np.flatnonzero(holds)[0])
+            assert np.allclose(pats.M[p] @ u + pats.m[p], want, atol=1e-9)
+        checked += 1
+    assert checked >= 5

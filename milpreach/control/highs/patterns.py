@@ -45,7 +45,9 @@ def patterns_of(net: Net, x: FloatArray, shift: FloatArray, bounds: CopyBounds) 
     k = sum(js.size for step in unstable for js in step)
     P = 1 << k
     on_all = ((np.arange(P)[:, None] >> np.arange(k)[None, :]) & 1).astype(bool)  # (P, k): pattern bits
-    M = np.zeros((P, nx, d))
+    # the maps of x_i, one per pattern, kept as (n_x, P, d): each layer's product is then
+    # one matrix product over all patterns (not P small ones)
+    M = np.zeros((nx, P, d))
     m = np.broadcast_to(x, (P, nx)).copy()
     Ms, ms = [M], [m]
     SA = np.zeros((P, k, d))
@@ -53,33 +55,42 @@ def patterns_of(net: Net, x: FloatArray, shift: FloatArray, bounds: CopyBounds) 
     t0 = 0
     eye_u = np.eye(nu)
     for i in range(N):
-        A = np.concatenate([M, np.zeros((P, nu, d))], axis=1)
-        A[:, nx:, i * nu : (i + 1) * nu] = eye_u
+        A = np.concatenate([M, np.zeros((nu, P, d))], axis=0)
+        A[nx:, :, i * nu : (i + 1) * nu] = eye_u[:, None, :]
         a = np.concatenate([m, np.broadcast_to(shift[i], (P, nu))], axis=1)
+        cols = None  # the previous layer's neurons that are not always off (None: every input)
         for layer in range(net.hidden):
-            A = net.W[layer] @ A
-            a = a @ net.W[layer].T + net.b[layer]
+            W = net.W[layer] if cols is None else net.W[layer][:, cols]
+            A = (W @ A.reshape(W.shape[1], P * d)).reshape(W.shape[0], P, d)
+            a = a @ W.T + net.b[layer]
             lo = pre[i][layer][0]
             js = unstable[i][layer]
-            mask = np.broadcast_to(lo >= 0.0, (P, lo.size)).copy()
+            # the neurons always off on the cell are dropped; the unstable ones are kept
+            # and zeroed where their pattern bit is off
+            live = lo >= 0.0
+            live[js] = True
+            cols = np.flatnonzero(live)
             if js.size:
                 ts = slice(t0, t0 + js.size)
                 t0 += js.size
                 on = on_all[:, ts]
-                mask[:, js] = on
                 # on: pre >= 0, i.e. -A u <= a; off: pre <= 0, i.e. A u <= -a
                 sign = np.where(on, -1.0, 1.0)
-                SA[:, ts] = sign[:, :, None] * A[:, js]
+                SA[:, ts] = sign[:, :, None] * A[js].transpose(1, 0, 2)
                 Sb[:, ts] = -sign * a[:, js]
-            A = A * mask[:, :, None]
-            a = a * mask
-        A = net.W[-1] @ A
-        a = a @ net.W[-1].T + net.b[-1]
+                A[js] *= on.T[:, :, None]
+                a[:, js] *= on
+            A = A[cols]
+            a = a[:, cols]
+        W = net.W[-1][:, cols]
+        A = (W @ A.reshape(W.shape[1], P * d)).reshape(W.shape[0], P, d)
+        a = a @ W.T + net.b[-1]
         M = M + dt * A
         m = m + dt * a
         Ms.append(M)
         ms.append(m)
-    return Patterns(np.stack(Ms, axis=1), np.stack(ms, axis=1), SA, Sb)
+    # (N + 1, n_x, P, d) -> (P, N + 1, n_x, d)
+    return Patterns(np.ascontiguousarray(np.stack(Ms).transpose(2, 0, 1, 3)), np.stack(ms, axis=1), SA, Sb)
 
 
 def region_at(dyn: NNDM, x: FloatArray, shift: FloatArray, u: FloatArray) -> Patterns:
