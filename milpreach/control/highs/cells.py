@@ -28,7 +28,9 @@ module splits the box into cells:
   (:func:`~milpreach.control.highs.cell_bounds.linearized_lb`); a few rounds of ascent
   on its tangent points and on the unstable neurons' lower slopes, warm-started from the
   parent cell's, move it towards its best value, the minimum over the triangle
-  relaxation of every neuron;
+  relaxation of every neuron; the best round's bound is a separable quadratic of
+  :math:`\hat u` valid on the whole cell, so minimized over each child's box it bounds
+  the children before their own CROWN pass, and prunes many of them without one;
 - a cell with few unstable neurons is a *leaf*: each activation pattern of its unstable
   neurons makes every copy affine in :math:`\hat u` on a polyhedron, so the leaf is solved
   exactly by one small QP per pattern — the big-M MILP's disjunction, enumerated; a small
@@ -42,7 +44,9 @@ module splits the box into cells:
   CROWN's per-coordinate bounds stay loose on small cells), a cell too large for a leaf
   that CROWN's QP leaves open is bounded by the QP over the triangle relaxation of all its
   neurons (:meth:`~milpreach.control.highs.cell_qps.CellQPs.triangle_qp_lb`), certified the same way;
-- the minimizers of the cells' relaxations are tried as incumbents (primal heuristic).
+- the minimizers of the cells' relaxations are tried as incumbents (primal heuristic);
+- optionally, large batches of new cells are bounded in chunks on a
+  ``concurrent.futures.Executor`` (:class:`CellPool`), with the same result.
 
 A leaf's best point is offered to a *certifier* (the adversary of the ``exact``
 formulation); a rejected point adds its worst perturbations as scenarios, and the leaf is
@@ -140,8 +144,8 @@ class BoundedCells:
     slopes: FloatArray | None
     lin_points: FloatArray | None
     sep_points: FloatArray | None
-    lin_coef: FloatArray | None = None
-    lin_base: FloatArray | None = None
+    lin_coef: FloatArray | None
+    lin_base: FloatArray | None
 
 
 class _Cell:
