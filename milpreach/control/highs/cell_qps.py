@@ -159,29 +159,33 @@ class CellQPs:
         box2 = np.concatenate([box_lo, -box_hi], axis=1)
         ref2 = np.concatenate([ref, -ref])
         q2 = np.concatenate([q, q])
-        L2T = L2.transpose(0, 2, 1)
         R2 = 2.0 * Rb
 
+        # the rows of the cells still iterating (the others are done: dropped from the arrays)
+        at = np.arange(B)
+        A2, a2, b2, u_lo, u_hi = L2, l2, box2, ulo, uhi
+
         def parts(u: FloatArray) -> tuple[FloatArray, FloatArray]:
-            # u is (..., B, d): the line search evaluates several candidates per cell at once;
+            # u is (..., n, d): the line search evaluates several candidates per cell at once;
             # returns phi and, per row, its error e (0 where the box, not the bound, binds)
-            y = (L2 @ u[..., None])[..., 0] + l2
-            e = np.maximum(0.0, np.maximum(y, box2) - ref2)
+            y = (A2 @ u[..., None])[..., 0] + a2
+            e = np.maximum(0.0, np.maximum(y, b2) - ref2)
             val = self.cost.c0 + (q2 * e * e).sum(axis=-1) + ((u @ Rb) * u).sum(axis=-1)
-            return val, e * (y > box2)
+            return val, e * (y > b2)
 
         def phi(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
             val, e = parts(u)
             w = 2.0 * q2 * e
-            grad = (w[:, None, :] @ L2)[:, 0] + u @ R2
-            hess = (L2T * (2.0 * q2 * (e > 0))[:, None, :]) @ L2
+            grad = (w[:, None, :] @ A2)[:, 0] + u @ R2
+            hess = (A2.transpose(0, 2, 1) * (2.0 * q2 * (e > 0))[:, None, :]) @ A2
             return val, grad, hess + R2
 
         u = (ulo + uhi) / 2.0
         val, grad, hess = phi(u)
+        # every cell's last point, value and gradient (the bound is their tangent plane)
+        u_out, val_out, grad_out = u.copy(), val.copy(), grad.copy()
         eye = np.eye(d)
         steps = np.array([1.0, 0.5, 0.25, 0.1])[:, None, None]
-        rows = np.arange(B)
         # a cell whose line search found nothing would find nothing again (same point)
         stuck = np.zeros(B, dtype=bool)
         for _ in range(8):
@@ -189,17 +193,23 @@ class CellQPs:
             # bound equals phi, so a cell whose bound is within rounding of phi is done
             # (this saves the last round, which only confirmed it: 3-4 rounds -> 2-3); so
             # is a cell whose bound already prunes it
-            gap = -np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1)
-            if np.all(stuck | (gap <= 1e-12 * (1.0 + np.abs(val))) | (val - gap >= cut)):
+            gap = -np.minimum(grad * (u_lo - u), grad * (u_hi - u)).sum(axis=1)
+            done = stuck | (gap <= 1e-12 * (1.0 + np.abs(val))) | (val - gap >= cut)
+            if np.all(done):
                 break
+            if np.any(done):
+                keep = ~done
+                at, A2, a2, b2, u_lo, u_hi = at[keep], A2[keep], a2[keep], b2[keep], u_lo[keep], u_hi[keep]
+                u, val, grad, hess, stuck = u[keep], val[keep], grad[keep], hess[keep], stuck[keep]
+            rows = np.arange(at.size)
             # Newton on the coordinates not pinned at a bound by their gradient
-            pinned = ((u <= ulo) & (grad > 0)) | ((u >= uhi) & (grad < 0))
+            pinned = ((u <= u_lo) & (grad > 0)) | ((u >= u_hi) & (grad < 0))
             mask = pinned[:, :, None] | pinned[:, None, :]
             reg = 1e-12 * (1.0 + np.abs(hess).max(axis=(1, 2)))[:, None, None]
             Hf = np.where(mask, 0.0, hess) + eye * (pinned[:, :, None] + reg)
             step = -np.linalg.solve(Hf, np.where(pinned, 0.0, grad)[:, :, None])[:, :, 0]
-            # the four step lengths of the line search, evaluated together: (4, B, d)
-            cand = np.clip(u + steps * step, ulo, uhi)
+            # the four step lengths of the line search, evaluated together: (4, n, d)
+            cand = np.clip(u + steps * step, u_lo, u_hi)
             cv = parts(cand)[0]
             pick = np.argmin(cv, axis=0)
             best_val = cv[pick, rows]
@@ -209,6 +219,8 @@ class CellQPs:
             stuck |= ~better
             u = np.where(better[:, None], cand[pick, rows], u)
             val, grad, hess = phi(u)
+            u_out[at], val_out[at], grad_out[at] = u, val, grad
+        u, val, grad = u_out, val_out, grad_out
         bound = np.asarray(val + np.minimum(grad * (ulo - u), grad * (uhi - u)).sum(axis=1), dtype=np.float64)
         return bound, inside, u
 
