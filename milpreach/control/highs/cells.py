@@ -75,6 +75,7 @@ import heapq
 import itertools
 import math
 import pickle
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -1022,9 +1023,13 @@ class CellPool:
         info = self.search.info
         info["parallel_batches"] = info.get("parallel_batches", 0) + 1
 
-        def part(a: int, b: int) -> tuple[FloatArray, ...]:
+        def part(a: int, b: int) -> tuple[Any, ...]:
             w = None if warm is None else (warm[0][a:b], warm[1][a:b])
             return lo[a:b], hi[a:b], lbs[a:b], w
+
+        def here(a: int, b: int) -> BoundedCells:
+            la, ha, lba, wa = part(a, b)
+            return self.search.bound_batch(la, ha, lba, cut, None, wa)
 
         futures: list[Future[BoundedCells] | None] = []
         for a, b in chunks[1:]:
@@ -1032,8 +1037,7 @@ class CellPool:
                 futures.append(self.executor.submit(_bound_remote, token, blob, *part(a, b), cut))
             except Exception:  # a pool that cannot take tasks: the chunk is bounded here
                 futures.append(None)
-        a0, b0 = chunks[0]
-        out = [(a0, self.search.bound_batch(*part(a0, b0)[:3], cut, None, part(a0, b0)[3]))]
+        out = [(chunks[0][0], here(*chunks[0]))]
         for (a, b), fut in zip(chunks[1:], futures, strict=True):
             res = None
             if fut is not None:
@@ -1043,15 +1047,16 @@ class CellPool:
                     res = None
             if res is None:
                 info["parallel_failures"] = info.get("parallel_failures", 0) + 1
-                la, ha, lba, wa = part(a, b)
-                res = self.search.bound_batch(la, ha, lba, cut, None, wa)
+                res = here(a, b)
             out.append((a, res))
         return out
 
 
-# The searches a worker rebuilt, by token (a few: a pool may serve several controllers).
+# The searches a worker rebuilt, by token (a few: a pool may serve several controllers),
+# behind a lock for the threads of a thread pool.
 _REMOTE: dict[str, CellSearch] = {}
 _REMOTE_KEEP = 4
+_REMOTE_LOCK = threading.Lock()
 
 
 def _bound_remote(
@@ -1064,13 +1069,14 @@ def _bound_remote(
     cut: float,
 ) -> BoundedCells:
     """A worker's :meth:`CellSearch.bound_batch` for :class:`CellPool`: the search rebuilt once per token."""
-    search = _REMOTE.get(token)
-    if search is None:
-        problem, options, scenarios = pickle.loads(blob)
-        search = CellSearch(problem, options, scenarios)
-        while len(_REMOTE) >= _REMOTE_KEEP:
-            _REMOTE.pop(next(iter(_REMOTE)))
-        _REMOTE[token] = search
+    with _REMOTE_LOCK:
+        search = _REMOTE.get(token)
+        if search is None:
+            problem, options, scenarios = pickle.loads(blob)
+            search = CellSearch(problem, options, scenarios)
+            while len(_REMOTE) >= _REMOTE_KEEP:
+                _REMOTE.pop(next(iter(_REMOTE)))
+            _REMOTE[token] = search
     with blas_single_threaded():
         res = search.bound_batch(lo, hi, lbs, cut, None, warm)
     return dataclasses.replace(res, bounds=_compact(res.bounds))
