@@ -119,9 +119,7 @@ def run(cfg: Config) -> Section:
         alone: list[float | None] = [None, None]
         if side == "violated":  # sampling decides these; time the exact engines without it
             for i, engine in enumerate((_bab_case, _milp_case)):
-                t_e, (outcome, _) = timed_once(
-                    lambda prop=prop, engine=engine: _exact_alone(engine, net, prop, limit)
-                )
+                t_e, (outcome, _) = timed_once(lambda prop=prop, engine=engine: _exact_alone(engine, net, prop, limit))
                 alone[i] = t_e if outcome == "found" else None
         rows.append(
             (

@@ -212,9 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("net", help="a .onnx, .nnet or .npz network file")
     p.add_argument("prop", help="a .vnnlib property file (it asserts the unsafe region)")
     p.add_argument("--timeout", type=float, default=None, help="seconds (default: none); unknown/timeout after it")
-    p.add_argument(
-        "--method", choices=("bab", "milp"), default="bab", help="exact engine after CROWN (default: bab)"
-    )
+    p.add_argument("--method", choices=("bab", "milp"), default="bab", help="exact engine after CROWN (default: bab)")
     p.add_argument("--out", default=None, help="write the VNN-COMP result file (unsat | sat + counterexample | ...)")
     p.set_defaults(func=_cmd_vnnlib)
 

@@ -542,7 +542,8 @@ def check_exact_hull(
     )
 
 
-def recheck_solution(enc: Any, result: Any, *, upto: int | None = None, tol: float = tolerances.RESIMULATION
+def recheck_solution(
+    enc: Any, result: Any, *, upto: int | None = None, tol: float = tolerances.RESIMULATION
 ) -> InvariantCheck:
     r"""Invariant 4: a MILP solution, re-evaluated by ``net.forward``, matches its encoded states.
 

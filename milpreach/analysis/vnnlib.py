@@ -482,9 +482,7 @@ def _residual_network(
     return ReLUNetwork([*weights, R], [*biases, r])
 
 
-def _found(
-    net: ReLUNetwork, prop: VnnlibProperty, k: int, x: FloatArray
-) -> tuple[FloatArray, FloatArray] | None:
+def _found(net: ReLUNetwork, prop: VnnlibProperty, k: int, x: FloatArray) -> tuple[FloatArray, FloatArray] | None:
     """``(x, net.forward(x))`` when ``x`` (clipped to the box) is in case ``k`` up to ``1e-6`` relative."""
     box, h = prop.boxes[k], prop.h[k]
     x = np.clip(x, box.lower, box.upper)
