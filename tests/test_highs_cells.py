@@ -14,7 +14,14 @@ import scipy.sparse as sp
 from conftest import seeded_nndm
 
 from milpreach.control.highs import cells as cells_module
-from milpreach.control.highs.cell_bounds import cell_bounds, linearized_lb, net_of, nominal_pres, separable_min
+from milpreach.control.highs.cell_bounds import (
+    Linearized,
+    cell_bounds,
+    linearized_lb,
+    net_of,
+    nominal_pres,
+    separable_min,
+)
 from milpreach.control.highs.cell_problem import CellProblem, StateRows
 from milpreach.control.highs.cell_qps import CellQPs
 from milpreach.control.highs.cells import CellSearch, _Cell
@@ -779,12 +786,13 @@ def test_the_search_optimum_is_the_brute_force_pattern_enumeration_at_n_2(seed: 
 
 
 # ====================================================================== the linearized bound
-def _linearized_of(
+def _linearized(
     search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: int, slopes: np.ndarray | None = None
-) -> tuple[float, np.ndarray]:
+) -> Linearized:
+    """The linearized bound of the one cell ``[lo, hi]``, from its centre's rollout."""
     copies = search._bounds(lo[None], hi[None], search.shifts)[0]
     p = search.p
-    lb, u, *_ = linearized_lb(
+    return linearized_lb(
         search.net,
         p.x,
         p.refs,
@@ -799,7 +807,29 @@ def _linearized_of(
         0.2,
         slopes0=slopes,
     )
-    return float(lb[0]), u[0]
+
+
+def _linearized_of(
+    search: CellSearch, lo: np.ndarray, hi: np.ndarray, rounds: int, slopes: np.ndarray | None = None
+) -> tuple[float, np.ndarray]:
+    lin = _linearized(search, lo, hi, rounds, slopes)
+    return float(lin.lb[0]), lin.u[0]
+
+
+def _free_problem(
+    rng: np.random.Generator, seed: int, hidden: tuple[int, ...], N: int, nu: int, ref: float
+) -> CellProblem:
+    """A random net at ``N`` with weights ``I, 2 I, 0.05 I``, controls in ``[-2, 2]`` and no state rows."""
+    return CellProblem(
+        seeded_nndm(seed, 2, nu, hidden, 2.0, DT),
+        rng.uniform(-0.3, 0.3, 2),
+        rng.uniform(-ref, ref, (N + 1, 2)),
+        np.eye(2),
+        2.0 * np.eye(2),
+        0.05 * np.eye(nu),
+        np.full((N, nu), -2.0),
+        np.full((N, nu), 2.0),
+    )
 
 
 @pytest.mark.parametrize(
@@ -861,16 +891,7 @@ def test_the_linearized_bound_is_below_the_triangle_qp_and_rises_towards_it(
     # bounds), its best value over both; the rounds are an ascent on that dual, and 200 of
     # them close nearly all the distance from CROWN's own slopes (round 0) to it
     rng = np.random.default_rng(seed)
-    problem = CellProblem(
-        seeded_nndm(seed, 2, 1, hidden, 2.0, DT),
-        rng.uniform(-0.3, 0.3, 2),
-        rng.uniform(-1.0, 1.0, (N + 1, 2)),
-        np.eye(2),
-        2.0 * np.eye(2),
-        0.05 * np.eye(1),
-        np.full((N, 1), -2.0),
-        np.full((N, 1), 2.0),
-    )
+    problem = _free_problem(rng, seed, hidden, N, 1, 1.0)
     search = CellSearch(problem, CellOptions(qp="clarabel"))
     closed = []
     for _ in range(4):
@@ -1052,26 +1073,13 @@ def test_a_cells_linearized_bound_as_a_function_of_u_bounds_its_sub_cells(
     # relaxation of the whole cell), so its minimum over any sub-box is below every cost
     # sampled there, and over the cell itself it is the cell's bound.
     rng = np.random.default_rng(seed)
-    problem = CellProblem(
-        seeded_nndm(seed, 2, 2, hidden, 2.0, DT),
-        rng.uniform(-0.3, 0.3, 2),
-        rng.uniform(-1.2, 1.2, (N + 1, 2)),
-        np.eye(2),
-        2.0 * np.eye(2),
-        0.05 * np.eye(2),
-        np.full((N, 2), -2.0),
-        np.full((N, 2), 2.0),
-    )
+    problem = _free_problem(rng, seed, hidden, N, 2, 1.2)
     search = CellSearch(problem, CellOptions(qp="clarabel"))
-    p, d = search.p, search.d
+    d = search.d
     for _ in range(4):
         c = rng.uniform(-1.5, 1.5, (N, 2))
         lo, hi = np.maximum(c - 0.8, -2.0), np.minimum(c + 0.8, 2.0)
-        copies = search._bounds(lo[None], hi[None], search.shifts)[0]
-        lin = linearized_lb(
-            search.net, p.x, p.refs, search.cost.weights, search.cost.c0, search.cost.r_diag,
-            lo[None], hi[None], nominal_pres([copies[0]]), p.dyn.rollout(p.x, ((lo + hi) / 2.0)[None]), 6, 0.2,
-        )  # fmt: skip
+        lin = _linearized(search, lo, hi, 6)
         r = np.broadcast_to(search.cost.r_diag, (1, d))
         whole = separable_min(lin.coef, lin.base, r, lo.reshape(1, -1), hi.reshape(1, -1))
         assert whole[0] == pytest.approx(lin.lb[0], rel=1e-12, abs=1e-12)

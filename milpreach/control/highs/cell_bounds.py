@@ -40,6 +40,7 @@ __all__ = [
     "linearized_lb",
     "net_of",
     "nominal_pres",
+    "separable_argmin",
     "separable_min",
 ]
 
@@ -319,15 +320,23 @@ class Linearized(NamedTuple):
     base: FloatArray
 
 
-def separable_min(coef: FloatArray, base: FloatArray, r: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
-    r"""Minima of :math:`\beta + \sum_j (r_j u_j - a_j) u_j` over boxes ``[lo, hi]`` ``(B, d)`` (``r >= 0``).
+def separable_argmin(
+    coef: FloatArray, base: FloatArray, r: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    r"""Minima and minimizers of :math:`\beta + \sum_j (r_j u_j - a_j) u_j` over boxes ``(B, d)`` (``r >= 0``).
 
-    Separable: each coordinate at its own minimizer clipped to its interval.
+    Separable: each coordinate at its own minimizer clipped to its interval (an end of it
+    where :math:`r_j = 0`, by the sign of :math:`a_j`). Returns ``(B,)`` and ``(B, d)``.
     """
     with np.errstate(divide="ignore", invalid="ignore"):
         free = np.where(r > 0.0, coef / (2.0 * r), np.where(coef > 0.0, hi, lo))
     u = np.clip(free, lo, hi)
-    return base + np.einsum("bd,bd->b", r * u - coef, u)
+    return base + np.einsum("bd,bd->b", r * u - coef, u), u
+
+
+def separable_min(coef: FloatArray, base: FloatArray, r: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """The minima of :func:`separable_argmin`."""
+    return separable_argmin(coef, base, r, lo, hi)[0]
 
 
 def linearized_lb(
@@ -469,12 +478,8 @@ def linearized_lb(
                 lam = lam - g[:, i - 1]
         total = bias + lam @ x
         # sum_i g_i x_i >= -A u - total on the cell: minimize r u^2 - A u per coordinate
-        rr, lo_r, hi_r = r[rows], lo_f[rows], hi_f[rows]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            free = np.where(rr > 0.0, A / (2.0 * rr), np.where(A > 0.0, hi_r, lo_r))
-        u = np.clip(free, lo_r, hi_r)
         base = const - total
-        lb = base + np.einsum("bd,bd->b", rr * u - A, u)
+        lb, u = separable_argmin(A, base, r[rows], lo_f[rows], hi_f[rows])
         better = lb > best[rows]
         best[rows[better]] = lb[better]
         best_u[rows[better]] = u[better]
