@@ -213,14 +213,14 @@ def test_the_adaptive_rule_switches_on_once_the_open_cells_stop_decreasing() -> 
     assert look(14145, [])  # on for the rest of the search
 
 
-def test_triangle_qps_take_at_most_a_tenth_of_the_cells_processed() -> None:
+def test_triangle_qps_take_at_most_their_share_of_the_cells_processed() -> None:
     # A fixed rule from the first cells on, on a model where CROWN's bounds leave the cells
     # open: the triangle QPs keep to their share of the search, and the optimum is the same
     problem = problem_of(2, N=2)
     free = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False))
     res = free.run()
     qps = res.info.get("triangle_qps", 0)
-    assert 0 < qps <= 0.1 * res.nodes + 1
+    assert 0 < qps <= cells_module._TRIANGLE_SHARE * res.nodes + 1
     plain = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=None)).run()
     assert res.upper == pytest.approx(plain.upper, rel=1e-7, abs=1e-9)
 

@@ -187,8 +187,9 @@ _TANGENT_DAMPING = 0.2
 _SMALL_CELL_WIDTH = 1.0 / 64.0
 _SMALL_CELL_PATTERNS = 16
 
-# At most this many triangle QPs per cell processed (a triangle QP costs 5-20 cells' time).
-_TRIANGLE_SHARE = 0.1
+# At most this many triangle QPs per cell processed: a triangle QP costs about 50 cells' time,
+# so the QPs take at most about a third of a search (benchmarks/README.md, "Design measurements").
+_TRIANGLE_SHARE = 0.01
 
 # A batch of new cells is bounded in parallel (CellOptions.executor) when every chunk would
 # have at least this many cells: smaller chunks cost more in pickling than they save.
