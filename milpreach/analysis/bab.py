@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from milpreach.bounds._checks import check_domain
 from milpreach.bounds.crown import relu_relaxation
 from milpreach.core.errors import ShapeError, SolverError, ValidationError
+from milpreach.core.memory import keep_freed_memory
 from milpreach.core.network import ReLUNetwork
 from milpreach.core.sets import Box
 from milpreach.core.validation import (
@@ -654,6 +655,7 @@ def _search(
 ) -> BabResult:
     """Best-first search maximising ``g``; ``stop_at`` is in the internal (max) sense."""
     t0 = time.perf_counter()
+    keep_freed_memory()  # the nodes' numpy temporaries: see milpreach.core.memory
     # an incumbent at or above `target` ends the search; a node bounded below `floor` is dropped
     target = math.inf if stop_at is None else stop_at
     floor = -math.inf if stop_at is None else stop_at

@@ -100,6 +100,7 @@ from milpreach.control.highs.cell_problem import CellProblem, RowStack, StateRow
 from milpreach.control.highs.cell_qps import CellQPs
 from milpreach.control.highs.search_types import CellOptions, CellResult, Certification
 from milpreach.core.blas import blas_single_threaded
+from milpreach.core.memory import keep_freed_memory
 from milpreach.core.validation import FloatArray, readonly
 from milpreach.milp.status import SolveStatus
 from milpreach.solvers.qp import SmallQP
@@ -467,6 +468,9 @@ class CellSearch:
         (:func:`~milpreach.core.blas.blas_single_threaded`): its products are
         batches of matrices of a few dozen rows, where OpenBLAS's threads only cost, and
         on a loaded machine a lot. The numbers are the same; only the thread count changes.
+        The first search of a process also tells glibc's malloc to keep freed memory
+        (:func:`~milpreach.core.memory.keep_freed_memory`), so that its many numpy
+        temporaries stop page-faulting.
 
         Parameters
         ----------
@@ -477,6 +481,7 @@ class CellSearch:
             ``u -> bool``: a cheap sufficient robustness test for the cell centres (a
             centre that fails it is simply not offered).
         """
+        keep_freed_memory()
         with blas_single_threaded():
             return self._run(certify, quick)
 
@@ -1078,6 +1083,7 @@ def _bound_remote(
             while len(_REMOTE) >= _REMOTE_KEEP:
                 _REMOTE.pop(next(iter(_REMOTE)))
             _REMOTE[token] = search
+    keep_freed_memory()
     with blas_single_threaded():
         res = search.bound_batch(lo, hi, lbs, cut, None, warm)
     return dataclasses.replace(res, bounds=_compact(res.bounds))
