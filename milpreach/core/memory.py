@@ -68,8 +68,8 @@ def _apply() -> str:
         return "skipped: no mallopt"
     mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     mallopt.restype = ctypes.c_int
-    # mallopt returns 1 on success; the mmap threshold first, as setting either one stops
-    # glibc adjusting both
+    # mallopt returns 1 on success. Both are set: setting either one stops glibc adjusting
+    # the other, and the trim threshold alone faulted more than glibc's defaults
     if mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) != 1 or mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) != 1:
         return "skipped: mallopt refused"
     return "set"
