@@ -120,9 +120,11 @@ def test_triangle_bound_is_exact_without_unstable_neurons() -> None:
 
 @pytest.mark.parametrize("seed", [0, 2, 5])
 def test_searches_with_and_without_the_triangle_bound_find_the_same_optimum(seed: int) -> None:
+    # (without the linearized bound, which would make the triangle QPs skip the cells where
+    # no constraint can bind)
     problem = problem_of(seed, hidden=(6, 6))
-    plain = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=None)).run()
-    tri = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False))
+    plain = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=None, linearized=None)).run()
+    tri = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False, linearized=None))
     res = tri.run()
     assert plain.status is res.status is SolveStatus.OPTIMAL
     assert tri.info["triangle_qps"] > 0
@@ -163,6 +165,23 @@ def test_the_triangle_bound_is_solved_only_where_the_crown_qp_leaves_the_cell_op
     cell = _root_cell(search)
     search._process(cell, None)
     assert "triangle_qps" not in search.info and cell.lb == pytest.approx(crown)
+
+
+def test_the_triangle_qp_is_solved_only_where_a_constraint_can_bind() -> None:
+    # with the linearized bound on: rows far outside the reachable states, no triangle QP;
+    # a scenario copy whose rows can bind, one
+    options = CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False)
+    far = CellSearch(problem_of(0, bound=50.0), options)
+    far.nodes = 1
+    cell = _root_cell(far)
+    assert far._constraints_idle(cell)
+    assert far._process(cell, None) == "split" and "triangle_qps" not in far.info
+    live = CellSearch(problem_of(0, scenario_rows=True), options, [np.full((2, 2), 0.1)])
+    live.nodes = 1
+    cell = _root_cell(live)
+    assert not live._constraints_idle(cell)
+    live._process(cell, None)
+    assert live.info["triangle_qps"] == 1
 
 
 def test_a_cell_where_no_constraint_can_bind_skips_the_crown_qp() -> None:
@@ -217,11 +236,11 @@ def test_triangle_qps_take_at_most_their_share_of_the_cells_processed() -> None:
     # A fixed rule from the first cells on, on a model where CROWN's bounds leave the cells
     # open: the triangle QPs keep to their share of the search, and the optimum is the same
     problem = problem_of(2, N=2)
-    free = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False))
+    free = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=0, triangle_adaptive=False, linearized=None))
     res = free.run()
     qps = res.info.get("triangle_qps", 0)
     assert 0 < qps <= cells_module._TRIANGLE_SHARE * res.nodes + 1
-    plain = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=None)).run()
+    plain = CellSearch(problem, CellOptions(qp="clarabel", triangle_after=None, linearized=None)).run()
     assert res.upper == pytest.approx(plain.upper, rel=1e-7, abs=1e-9)
 
 

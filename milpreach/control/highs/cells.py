@@ -411,7 +411,7 @@ class CellSearch:
         return len(self.shifts) == 1 and (G is None or G.shape[0] == 0)
 
     def _constraints_idle(self, cell: _Cell) -> bool:
-        """True when only the nominal copy's rows can bind on ``cell`` and the linearized bound is on: no relaxation QP.
+        """True when only nominal rows can bind on ``cell``, the linearized bound on: no relaxation or triangle QP.
 
         With no live scenario copy and no ``G`` rows, the relaxation QP bounds the cost
         through CROWN's per-coordinate state bounds and the nominal rows. Without live
@@ -421,7 +421,9 @@ class CellSearch:
         states in the rows' box, and the QP adds only the rows' coupling through the
         controls, which on the closed loops measured paid less than it cost (a raised
         bound pops the cell twice). Skipping it costs no soundness (a bound less)
-        (benchmarks/README.md, "Design measurements").
+        (benchmarks/README.md, "Design measurements"). The triangle QP is skipped on the
+        same cells: there it bounds the same relaxation's minimum that the linearized
+        bound went towards, at the cost of about 50 cells, and rarely prunes.
         """
         G = self.p.G
         if self.o.linearized is None or not self.cost.convex or (G is not None and G.shape[0]):
@@ -674,8 +676,10 @@ class CellSearch:
                 cell.lb = max(cell.lb, bound)
             after = o.triangle_after
             # the triangle QP only where CROWN's QP left the cell open (it costs 5-20 of
-            # them), and at most one for every _TRIANGLE_SHARE^-1 cells processed: where
-            # splitting closes the cells faster, the QPs cannot take over the search
+            # them) and some constraint can bind (elsewhere the linearized bound already
+            # went towards the same relaxation's minimum), and at most one for every
+            # _TRIANGLE_SHARE^-1 cells processed: where splitting closes the cells faster,
+            # the QPs cannot take over the search
             if (
                 self._tri_on
                 and cell.triangle < n
@@ -683,6 +687,7 @@ class CellSearch:
                 and self.nodes > after
                 and self.info.get("triangle_qps", 0) < _TRIANGLE_SHARE * self.nodes
                 and cell.lb < self.upper - self.gap_tol()
+                and not self._constraints_idle(cell)
             ):
                 cell.triangle = n
                 bound = self._triangle_lb(cell)

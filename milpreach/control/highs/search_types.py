@@ -58,7 +58,10 @@ class CellOptions:
         True: after ``triangle_after`` cells, switch the triangle QP on only once the
         open cells stop decreasing (:meth:`~milpreach.control.highs.cells.CellSearch._watch_frontier`); False: on from
         ``triangle_after`` cells, whatever the search does (a fixed threshold). Either
-        way it bounds only the cells too large for a leaf that CROWN's QP left open.
+        way it bounds only the cells too large for a leaf that CROWN's QP left open and,
+        with the linearized bound on, where a constraint can bind (a scenario copy's
+        rows, ``G`` rows, or nominal rows across coordinates; elsewhere the linearized
+        bound went towards the same relaxation's minimum).
         Fixed thresholds win or lose by 2-3x on models of the same shapes; the adaptive
         rule follows the better one (benchmarks/README.md, "Design measurements").
     substitution : {"backward", "forward"}
