@@ -1125,6 +1125,35 @@ def test_children_pruned_by_their_parents_bound_leave_the_optimum_unchanged(monk
     assert with_it.upper == pytest.approx(without.upper, abs=1e-7)
 
 
+def test_a_batch_mostly_pruned_keeps_only_its_kept_cells_arrays() -> None:
+    # a cut that prunes most of 64 random cells: the kept cells' copies sit on batches of
+    # their own rows, with the same bounds as the full batch's
+    problem = problem_of(3, N=3, bound=0.8, scenario_rows=True)
+    search = CellSearch(problem, CellOptions(qp="clarabel"), [np.full((3, 2), 0.1)])
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(-2.0, 1.0, (64, 3, 2))
+    hi = lo + rng.uniform(0.05, 1.0, (64, 3, 2))
+    full = search._bounds(lo, hi, search.shifts)
+    lbs = np.full(64, -np.inf)
+    everything = search.bound_batch(lo, hi, lbs, np.inf, full)
+    cut = float(np.quantile(everything.lb, 0.3))
+    res = search.bound_batch(lo, hi, lbs, cut, full)
+    assert 0 < len(res.kept) < cells_module._COMPACT_BELOW * 64
+    for j, k in enumerate(res.kept):
+        for new, old in zip(res.bounds[j], full[k], strict=True):
+            # (one batch holds every copy of the cells bounded together)
+            assert new.batch is not old.batch and new.batch.slo.shape[0] == len(res.kept) * len(search.shifts)
+            assert new.unstable == old.unstable
+            assert np.array_equal(new.slo, old.slo) and np.array_equal(new.shi, old.shi)
+            for a, b in zip(new.stacked, old.stacked, strict=True):
+                assert np.array_equal(a, b)
+            for step_new, step_old in zip(new.pre, old.pre, strict=True):
+                for (l1, h1), (l2, h2) in zip(step_new, step_old, strict=True):
+                    assert np.array_equal(l1, l2) and np.array_equal(h1, h2)
+    # nothing pruned: the cells keep the batch they were bounded in
+    assert all(c.batch is f.batch for j, k in enumerate(everything.kept) for c, f in zip(everything.bounds[j], full[k]))
+
+
 # ====================================================================== parallel bounds
 class _FailingExecutor(Executor):
     """An executor whose tasks fail (``where="submit"``: it refuses them; ``"result"``: they raise)."""

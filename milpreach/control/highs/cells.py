@@ -192,6 +192,10 @@ _SMALL_CELL_PATTERNS = 16
 # so the QPs take at most about a third of a search (benchmarks/README.md, "Design measurements").
 _TRIANGLE_SHARE = 0.01
 
+# A batch of new cells of which fewer than this share is kept is compacted to the kept ones
+# (CellSearch.bound_batch): a long search otherwise holds most of every batch it bounded.
+_COMPACT_BELOW = 0.75
+
 # A batch of new cells is bounded in parallel (CellOptions.executor) when every chunk would
 # have at least this many cells: smaller chunks cost more in pickling than they save.
 _PARALLEL_MIN = 32
@@ -951,10 +955,15 @@ class CellSearch:
         row_of = {k: j for j, k in enumerate(open_)}
         linearized = np.array([k in row_of for k in kept], dtype=bool)
         rows = [row_of.get(k, 0) for k in kept]
+        kept_bounds = [bounds[k] for k in kept]
+        if len(kept) < _COMPACT_BELOW * len(bounds):
+            # the kept cells' arrays on batches of their own: the pruned cells' rows are
+            # freed now, not when the last kept cell of the batch is gone
+            kept_bounds = _compact(kept_bounds)
         return BoundedCells(
             kept=kept,
             lb=lb_all[kept],
-            bounds=[bounds[k] for k in kept],
+            bounds=kept_bounds,
             inside=None if inside is None else inside[kept],
             linearized=linearized,
             tangents=None if lin is None else lin.tangents[rows],
@@ -1095,7 +1104,7 @@ def _bound_remote(
 
 
 def _compact(bounds: list[list[CopyBounds]]) -> list[list[CopyBounds]]:
-    """The same copies on batches of their own cells only (what a worker sends back is what was kept)."""
+    """The same copies on batches of their own cells only (what a worker sends back, what a pruned batch keeps)."""
     if not bounds:
         return bounds
     by_batch: dict[int, tuple[BoundsBatch, list[int]]] = {}
@@ -1105,7 +1114,10 @@ def _compact(bounds: list[list[CopyBounds]]) -> list[list[CopyBounds]]:
     new: dict[int, tuple[BoundsBatch, dict[int, int]]] = {}
     for key, (batch, ks) in by_batch.items():
         rows = sorted(set(ks))
-        new[key] = (batch.take(rows), {k: j for j, k in enumerate(rows)})
+        if len(rows) == batch.slo.shape[0]:  # every row is kept: the batch as it is
+            new[key] = (batch, {k: k for k in rows})
+        else:
+            new[key] = (batch.take(rows), {k: j for j, k in enumerate(rows)})
     out = []
     for copies in bounds:
         row = []
