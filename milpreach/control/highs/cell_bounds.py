@@ -59,7 +59,7 @@ class Net:
 class BoundsBatch:
     """The arrays of one :func:`cell_bounds` call, ``(B, ...)``, shared by its :class:`CopyBounds` views."""
 
-    __slots__ = ("lins", "memo", "pres", "shi", "slo", "stacked")
+    __slots__ = ("memo", "pres", "shi", "slo", "stacked")
 
     def take(self, rows: Sequence[int]) -> BoundsBatch:
         """The batch of items ``rows`` only (a copy; the memo is not kept)."""
@@ -68,7 +68,6 @@ class BoundsBatch:
             [[(lo[ix], hi[ix]) for lo, hi in step] for step in self.pres],
             self.slo[ix],
             self.shi[ix],
-            [tuple(a[ix] for a in lin) for lin in self.lins],  # type: ignore[misc]
             tuple(a[ix] for a in self.stacked),  # type: ignore[arg-type]
         )
 
@@ -77,10 +76,11 @@ class BoundsBatch:
         pres: list[list[tuple[FloatArray, FloatArray]]],
         slo: FloatArray,
         shi: FloatArray,
-        lins: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]],
         stacked: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
     ) -> None:
-        self.pres, self.slo, self.shi, self.lins, self.stacked = pres, slo, shi, lins, stacked
+        # the linear bounds of every step stacked, (B, N, ...): each step's are views of
+        # them (CopyBounds.lins), not a second copy
+        self.pres, self.slo, self.shi, self.stacked = pres, slo, shi, stacked
         # arrays a caller derives from the whole batch once, for every cell that asks
         self.memo: dict[str, FloatArray] = {}
 
@@ -119,8 +119,8 @@ class CopyBounds:
 
     @property
     def lins(self) -> list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]]:
-        k = self.k
-        return [(L1[k], l1[k], L2[k], l2[k]) for L1, l1, L2, l2 in self.batch.lins]
+        L1, l1, L2, l2 = self.stacked
+        return [(L1[i], l1[i], L2[i], l2[i]) for i in range(L1.shape[0])]
 
     @property
     def stacked(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -244,7 +244,7 @@ def cell_bounds(
     stacked = tuple(np.stack([lin[t] for lin in lins_all], axis=1) for t in range(4))  # (B, N, ...)
     # unstable neurons per cell, counted in one pass over every (step, layer)
     unstable = sum(np.count_nonzero((a < 0.0) & (bb > 0.0), axis=1) for step in pres for a, bb in step)
-    batch = BoundsBatch(pres, slo_s, shi_s, lins_all, stacked)  # type: ignore[arg-type]
+    batch = BoundsBatch(pres, slo_s, shi_s, stacked)  # type: ignore[arg-type]
     return [CopyBounds(batch, k, n) for k, n in enumerate(unstable.tolist())]
 
 
