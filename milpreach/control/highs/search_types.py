@@ -51,7 +51,7 @@ class CellOptions:
     triangle_after : int or None
         No cell is bounded by the triangle relaxation QP
         (:meth:`~milpreach.control.highs.cell_qps.CellQPs.triangle_qp_lb`: every neuron
-        of every live copy, several times a cell's other work) within the
+        of every live copy, about 50 cells' other work) within the
         first this many cells; None: never. Steps that close within them (nearly all)
         never pay for it.
     triangle_adaptive : bool
