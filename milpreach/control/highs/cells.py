@@ -1111,18 +1111,17 @@ def _compact(bounds: list[list[CopyBounds]]) -> list[list[CopyBounds]]:
     for copies in bounds:
         for cb in copies:
             by_batch.setdefault(id(cb.batch), (cb.batch, []))[1].append(cb.k)
+    # the batches with rows to drop, taken down to the kept ones (a batch kept whole stays)
     new: dict[int, tuple[BoundsBatch, dict[int, int]]] = {}
     for key, (batch, ks) in by_batch.items():
         rows = sorted(set(ks))
-        if len(rows) == batch.slo.shape[0]:  # every row is kept: the batch as it is
-            new[key] = (batch, {k: k for k in rows})
-        else:
+        if len(rows) < batch.slo.shape[0]:
             new[key] = (batch.take(rows), {k: j for j, k in enumerate(rows)})
-    out = []
-    for copies in bounds:
-        row = []
-        for cb in copies:
-            batch, index = new[id(cb.batch)]
-            row.append(CopyBounds(batch, index[cb.k], cb.unstable))
-        out.append(row)
-    return out
+
+    def moved(cb: CopyBounds) -> CopyBounds:
+        if id(cb.batch) not in new:
+            return cb
+        batch, index = new[id(cb.batch)]
+        return CopyBounds(batch, index[cb.k], cb.unstable)
+
+    return [[moved(cb) for cb in copies] for copies in bounds]

@@ -54,15 +54,18 @@ def patterns_of(net: Net, x: FloatArray, shift: FloatArray, bounds: CopyBounds) 
     Sb = np.zeros((P, k))
     t0 = 0
     eye_u = np.eye(nu)
+
+    def affine(W: FloatArray, b: FloatArray, A: FloatArray, a: FloatArray) -> tuple[FloatArray, FloatArray]:
+        # a layer W z + b on every pattern's map (A (n, P, d), a (P, n)): one matrix product
+        return (W @ A.reshape(W.shape[1], P * d)).reshape(W.shape[0], P, d), a @ W.T + b
+
     for i in range(N):
         A = np.concatenate([M, np.zeros((nu, P, d))], axis=0)
         A[nx:, :, i * nu : (i + 1) * nu] = eye_u[:, None, :]
         a = np.concatenate([m, np.broadcast_to(shift[i], (P, nu))], axis=1)
         cols = None  # the previous layer's neurons that are not always off (None: every input)
         for layer in range(net.hidden):
-            W = net.W[layer] if cols is None else net.W[layer][:, cols]
-            A = (W @ A.reshape(W.shape[1], P * d)).reshape(W.shape[0], P, d)
-            a = a @ W.T + net.b[layer]
+            A, a = affine(net.W[layer] if cols is None else net.W[layer][:, cols], net.b[layer], A, a)
             lo = pre[i][layer][0]
             js = unstable[i][layer]
             # the neurons always off on the cell are dropped; the unstable ones are kept
@@ -82,9 +85,7 @@ def patterns_of(net: Net, x: FloatArray, shift: FloatArray, bounds: CopyBounds) 
                 a[:, js] *= on
             A = A[cols]
             a = a[:, cols]
-        W = net.W[-1][:, cols]
-        A = (W @ A.reshape(W.shape[1], P * d)).reshape(W.shape[0], P, d)
-        a = a @ W.T + net.b[-1]
+        A, a = affine(net.W[-1][:, cols], net.b[-1], A, a)
         M = M + dt * A
         m = m + dt * a
         Ms.append(M)
